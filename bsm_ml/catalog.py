@@ -1,0 +1,154 @@
+"""The Catalogue: one row per detection per MetaCalibration type, and its schema.
+
+Column names and units are the public contract of ``shared/design/catalogue.md``; they are
+defined here once and validated on read. Exposure-level values are repeated on every row so a
+single Parquet file is self-contained.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+__all__ = [
+    "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "FLAGS", "CatalogueError",
+    "empty_catalogue", "validate_catalogue", "read_catalogue", "write_catalogue",
+    "require_columns",
+]
+
+MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
+
+#: Catalogue columns (name -> (dtype, unit / meaning)). Stable interface: never rename.
+COLUMNS = {
+    "exposure_id": ("string", "unique id of the exposure the row comes from"),
+    "field_id": ("string", "id of the field; matched variants of one field share it"),
+    "mcal_type": ("string", "noshear, 1p, 1m, 2p, 2m"),
+    "x": ("float64", "centroid, pixels, 0-based, x = column"),
+    "y": ("float64", "centroid, pixels, 0-based, y = row"),
+    "flux": ("float64", "detection photometry (Kron/auto), image units"),
+    "flux_err": ("float64", "error of flux, image units"),
+    "mag": ("float64", "magnitude from flux and the zero point"),
+    "snr": ("float64", "detection S/N"),
+    "r_half_arcsec": ("float64", "observed half-light radius, arcsec"),
+    "flags": ("int64", "bit mask, 0 = good (see FLAGS)"),
+    "chi1": ("float64", "fixed-weight polarisation, uncorrected"),
+    "chi2": ("float64", "fixed-weight polarisation, uncorrected"),
+    "T_pix2": ("float64", "weighted size S[W r^2]/S[W], pixel^2"),
+    "psm11": ("float64", "smear polarisability, pixel^-2"),
+    "psm22": ("float64", "smear polarisability, pixel^-2"),
+    "psm12": ("float64", "smear polarisability, pixel^-2"),
+    "psm21": ("float64", "smear polarisability, pixel^-2"),
+    "psh11": ("float64", "shear polarisability"),
+    "psh22": ("float64", "shear polarisability"),
+    "psh12": ("float64", "shear polarisability"),
+    "psh21": ("float64", "shear polarisability"),
+    "psf_chi1": ("float64", "PSF polarisation, same weight (reconvolution PSF)"),
+    "psf_chi2": ("float64", "PSF polarisation, same weight (reconvolution PSF)"),
+    "psf_psm11": ("float64", "PSF smear polarisability, pixel^-2"),
+    "psf_psm22": ("float64", "PSF smear polarisability, pixel^-2"),
+    "psf_T_pix2": ("float64", "PSF weighted size, pixel^2"),
+    "psf_r2_arcsec2": ("float64", "PSF size R^2 = P11 + P22, arcsec^2"),
+    "p1": ("float64", "anisotropy p_1 = psf_chi1 / psf_psm11, pixel^2"),
+    "p2": ("float64", "anisotropy p_2 = psf_chi2 / psf_psm22, pixel^2"),
+    "b_sm": ("float64", "boost applied to this row (1 = KSB, 0 = none)"),
+    "chi_corr1": ("float64", "chi1 - b_sm psm11 p1"),
+    "chi_corr2": ("float64", "chi2 - b_sm psm22 p2"),
+    "noise_sigma": ("float64", "per-pixel noise sigma of the original image"),
+    "pixel_scale": ("float64", "arcsec per pixel"),
+    "sigma_w_arcsec": ("float64", "weight width used, arcsec"),
+    "zero_point": ("float64", "magnitude zero point"),
+}
+
+#: Simulation truth and matched-variant bookkeeping (NaN / empty for observed data).
+TRUTH_COLUMNS = {
+    "true_g1": ("float64", "applied shear g1"),
+    "true_g2": ("float64", "applied shear g2"),
+    "rotated": ("boolean", "galaxies rotated by 90 degrees in this variant"),
+    "psf_sign": ("Int64", "+1 / -1 for the PSF-ellipticity sign variant"),
+    "true_psf_e1": ("float64", "PSF ellipticity the image was drawn with"),
+    "true_psf_e2": ("float64", "PSF ellipticity the image was drawn with"),
+    "setup": ("string", "euclid, ground, ground_gradient, gaussian, ..."),
+}
+
+#: Flag bits (``flags`` column). Bits 0-7 come from the shape measurement (measure/), bits 8+
+#: from detection and selection bookkeeping (metadetect/).
+FLAGS = {
+    "CENTROID_NOT_CONVERGED": 1 << 0,
+    "STAMP_EDGE": 1 << 1,
+    "MASKED_CORE": 1 << 2,
+    "NONPOSITIVE_T": 1 << 3,
+    "NONPOSITIVE_PSM": 1 << 4,
+    "CENTROID_SHIFT": 1 << 5,
+    "SEP_PHOTOMETRY": 1 << 8,
+    "SEP_DEBLEND_DUPLICATE": 1 << 9,
+    "IMAGE_EDGE": 1 << 10,
+}
+
+
+class CatalogueError(ValueError):
+    """Raised for a catalogue that does not follow the schema."""
+
+
+def _all_columns():
+    return {**COLUMNS, **TRUTH_COLUMNS}
+
+
+def empty_catalogue() -> pd.DataFrame:
+    """A catalogue with no rows and the full schema (what an image without detections gives)."""
+    return pd.DataFrame({name: pd.Series(dtype=dtype) for name, (dtype, _) in
+                         _all_columns().items()})
+
+
+def require_columns(df: pd.DataFrame, columns, source: str = "catalogue") -> None:
+    """Raise CatalogueError listing every column of ``columns`` that ``df`` lacks."""
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise CatalogueError(f"{source}: missing column(s) {missing}")
+
+
+def validate_catalogue(df: pd.DataFrame, source: str = "catalogue") -> pd.DataFrame:
+    """Check the schema (all required columns, valid mcal_type) and normalise dtypes.
+
+    Truth columns are added (empty) if absent, as for observed data.
+    """
+    require_columns(df, COLUMNS, source)
+    df = df.copy()
+    for name, (dtype, _) in TRUTH_COLUMNS.items():
+        if name not in df.columns:
+            df[name] = pd.Series(pd.NA if dtype in ("boolean", "Int64", "string") else np.nan,
+                                 index=df.index, dtype=dtype)
+    for name, (dtype, _) in _all_columns().items():
+        try:
+            df[name] = df[name].astype(dtype)
+        except (TypeError, ValueError) as err:
+            raise CatalogueError(f"{source}: column {name!r} cannot be read as {dtype} "
+                                 f"({err})") from err
+    bad = ~df["mcal_type"].isin(MCAL_TYPES)
+    if bad.any():
+        raise CatalogueError(f"{source}: column 'mcal_type' has values "
+                             f"{sorted(set(df['mcal_type'][bad].astype(str)))} not in {MCAL_TYPES}")
+    return df
+
+
+def write_catalogue(df: pd.DataFrame, path) -> None:
+    """Write a catalogue to Parquet atomically (temporary file, then rename)."""
+    path = Path(path)
+    df = validate_catalogue(df, str(path))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    df.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def read_catalogue(path) -> pd.DataFrame:
+    """Read a catalogue (a Parquet file or a partitioned Parquet directory) and validate it."""
+    path = Path(path)
+    if not path.exists():
+        raise CatalogueError(f"{path}: no such catalogue")
+    try:
+        df = pd.read_parquet(path)
+    except Exception as err:
+        raise CatalogueError(f"{path}: not a readable Parquet catalogue ({err})") from err
+    return validate_catalogue(df, str(path))

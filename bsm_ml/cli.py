@@ -1,0 +1,46 @@
+"""The ``bsm-ml`` command: one verb per stage.
+
+Each verb lives in the module of its stage, which defines ``add_arguments(parser)`` and
+``run(args) -> int``; they are imported only when that verb is used, so ``bsm-ml --help`` stays
+fast and one stage's heavy imports (torch, dask) never slow another's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: verb -> (module, one-line help). Order is the order of the data flow.
+COMMANDS = {
+    "simulate": ("bsm_ml.sim.command", "simulate exposures (FITS) and their truth from a YAML config"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bsm-ml",
+        description="Data-driven weak-lensing shear calibration with a learned KSB boost b_sm.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        # Bad input: a clear one-line message naming the file/column/parameter, no traceback.
+        print(f"bsm-ml {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
