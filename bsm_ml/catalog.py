@@ -60,6 +60,10 @@ COLUMNS = {
     "pixel_scale": ("float64", "arcsec per pixel"),
     "sigma_w_arcsec": ("float64", "weight width used, arcsec"),
     "zero_point": ("float64", "magnitude zero point"),
+    # Additions to catalogue.md (allowed: "add columns freely").
+    "flux_w": ("float64", "fixed-weight flux S[W I] / (1 - T/(2 s^2)): continuous, for cuts"),
+    "mag_w": ("float64", "magnitude from flux_w (the science cut uses it; method.md 11)"),
+    "mcal_step": ("float64", "MetaCalibration shear step gamma (0.01)"),
 }
 
 #: Simulation truth and matched-variant bookkeeping (NaN / empty for observed data).
