@@ -86,6 +86,7 @@ FLAGS = {
     "NONPOSITIVE_T": 1 << 3,
     "NONPOSITIVE_PSM": 1 << 4,
     "CENTROID_SHIFT": 1 << 5,
+    "FLUX_W_UNDEFINED": 1 << 6,
     "SEP_PHOTOMETRY": 1 << 8,
     "SEP_DEBLEND_DUPLICATE": 1 << 9,
     "IMAGE_EDGE": 1 << 10,
