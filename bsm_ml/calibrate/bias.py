@@ -1,0 +1,166 @@
+"""Multiplicative and additive shear bias from matched variants (method.md 1, 5, 6).
+
+gamma_hat = (1 + m) g_true + c. The catalogue is reduced to sums per (field, variant class,
+mcal_type) (:func:`bsm_ml.calibrate.response.reduce_catalogue`); a variant class is the sign of
+true_g1, the sign of true_g2 and psf_sign. For a set C of classes, gamma_hat_a(C) =
+<chi_corr,a>_noshear(C) / R(C) with every mean a ratio of sums pooled over the exposures of C
+and R(C) the response of the same exposures, and g_a(C) is the row-weighted mean true shear.
+
+    1 + m_a = (gamma_hat_a(+) - gamma_hat_a(-)) / (g_a(+) - g_a(-))
+        (+/-: classes with true_g_a > 0 / < 0; NaN when the catalogue has no such pair, e.g.
+        component 2 of fields sheared only along g1, or observed data)
+    c_a = gamma_hat_a(all) - (1 + m_a) g_a(all)
+        (all exposures; m_a taken as 0 where it is NaN; for observed data g = 0, so
+        c_a = <chi_corr,a> / R, the plain estimate)
+    c_psf,a = (c_a(psf_sign = +1) - c_a(psf_sign = -1)) / 2
+        (the PSF-induced additive bias, from the PSF-sign variants; NaN without them)
+    m = mean of the available m_a
+
+In the +/- difference the shear-independent terms (intrinsic shapes, which the rotated variant
+already cancels in each group, pixel noise, PSF leakage) cancel, so sigma_m is far smaller than
+with independent galaxies. Errors are bootstrap standard deviations over fields: fields are
+resampled with replacement, keeping all variants of a field together, and every estimator is
+recomputed on the resampled sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+
+from bsm_ml.calibrate.response import _std, reduce_catalogue, shear_from_sums
+from bsm_ml.calibrate.selection import Selection
+
+__all__ = ["BiasResult", "bias", "bias_from_sums"]
+
+
+def _pooled(sums: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Sum ``(..., n_classes, 5, n_bins, 9)`` over the variant classes where ``keep``."""
+    return sums[..., keep, :, :, :].sum(axis=-4)
+
+
+def bias_from_sums(sums: np.ndarray, classes: pd.DataFrame, step: float, b=None) -> dict:
+    """m_a, c_a, c_psf,a, m and the response from sums ``(..., n_classes, 5, n_bins, 9)``.
+
+    ``b`` as in :func:`bsm_ml.calibrate.response.shear_from_sums`. Returns arrays of shape
+    ``(..., n_bins)`` keyed m1, m2, m, c1, c2, c_psf1, c_psf2, R, R11, R22, and booleans
+    ``paired1``, ``paired2``, ``psf_paired`` saying which estimators the variants allow.
+    """
+    every = np.ones(len(classes), bool)
+    full = shear_from_sums(_pooled(sums, every), step, b)
+    nan = np.full(full.R.shape, np.nan)
+    out = {"R": full.R, "R11": full.R11, "R22": full.R22}
+    for a in (0, 1):
+        sign = classes[f"g{a + 1}_sign"].to_numpy()
+        paired = bool((sign > 0).any() and (sign < 0).any())
+        if paired:
+            plus = shear_from_sums(_pooled(sums, sign > 0), step, b)
+            minus = shear_from_sums(_pooled(sums, sign < 0), step, b)
+            out[f"m{a + 1}"] = ((plus.gamma[..., a] - minus.gamma[..., a])
+                                / (plus.g_true[..., a] - minus.g_true[..., a]) - 1)
+        else:
+            out[f"m{a + 1}"] = nan
+        out[f"paired{a + 1}"] = paired
+    available = [out[f"m{a + 1}"] for a in (0, 1) if out[f"paired{a + 1}"]]
+    out["m"] = np.mean(available, axis=0) if available else nan
+
+    def additive(est, a):
+        m_a = out[f"m{a + 1}"] if out[f"paired{a + 1}"] else 0.0
+        return est.gamma[..., a] - (1 + m_a) * est.g_true[..., a]
+
+    for a in (0, 1):
+        out[f"c{a + 1}"] = additive(full, a)
+    psf = classes["psf_sign"].to_numpy()
+    out["psf_paired"] = bool((psf > 0).any() and (psf < 0).any())
+    for a in (0, 1):
+        if out["psf_paired"]:
+            plus = shear_from_sums(_pooled(sums, psf > 0), step, b)
+            minus = shear_from_sums(_pooled(sums, psf < 0), step, b)
+            out[f"c_psf{a + 1}"] = 0.5 * (additive(plus, a) - additive(minus, a))
+        else:
+            out[f"c_psf{a + 1}"] = nan
+    return out
+
+
+_ESTIMATES = ("m1", "m2", "m", "c1", "c2", "c_psf1", "c_psf2", "R", "R11", "R22")
+
+
+@dataclasses.dataclass
+class BiasResult:
+    """m and c of a catalogue with bootstrap errors over fields (see the module docstring).
+
+    Attributes ``m1, m2, m, c1, c2, c_psf1, c_psf2, R, R11, R22`` and their ``*_err``; ``N``
+    selected noshear rows, ``n_fields``, ``n_exposures``, ``n_boot``, ``b`` (the boost used:
+    a float, or "stored" for the catalogue's chi_corr columns, or "per-row").
+    """
+
+    m1: float
+    m1_err: float
+    m2: float
+    m2_err: float
+    m: float
+    m_err: float
+    c1: float
+    c1_err: float
+    c2: float
+    c2_err: float
+    c_psf1: float
+    c_psf1_err: float
+    c_psf2: float
+    c_psf2_err: float
+    R: float
+    R_err: float
+    R11: float
+    R11_err: float
+    R22: float
+    R22_err: float
+    N: int
+    n_fields: int
+    n_exposures: int
+    n_boot: int
+    b: float | str
+
+    def to_dict(self) -> dict:
+        """Plain JSON-serialisable dict (NaN for estimators the variants do not allow)."""
+        return dataclasses.asdict(self)
+
+    def table(self) -> str:
+        """The result as a small text table."""
+        lines = [f"N = {self.N} selected noshear rows, {self.n_fields} fields, "
+                 f"{self.n_exposures} exposures, b = {self.b}, {self.n_boot} bootstrap "
+                 f"resamples of fields",
+                 f"{'':8s} {'value':>12s} {'error':>10s}"]
+        for k in _ESTIMATES:
+            v, e = getattr(self, k), getattr(self, k + "_err")
+            if np.isfinite(v):
+                lines.append(f"{k:8s} {v:12.4e} {e:10.2e}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.table()
+
+
+def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boot: int = 500,
+         rng: np.random.Generator, source: str = "catalogue") -> BiasResult:
+    """m and c of ``cat`` with bootstrap errors over fields (method.md 5, 6).
+
+    Parameters
+    ----------
+    cat : catalogue DataFrame (all five mcal_types; truth columns for m).
+    b : None (use the stored chi_corr columns), a float, or a per-row array: the boost.
+    selection : the science cut, applied to each mcal_type's own rows.
+    n_boot : bootstrap resamples of fields.
+    rng : numpy Generator for the resampling.
+    """
+    sums = reduce_catalogue(cat, b=b, selection=selection, source=source)
+    est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step)
+    values = {}
+    for k in _ESTIMATES:
+        v = est[k][..., 0]
+        values[k], values[k + "_err"] = float(v[0]), float(_std(v))
+    n = int(sums.data[..., 0, 0, 0].sum())
+    b_label = "stored" if b is None else ("per-row" if np.ndim(b) else float(b))
+    return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
+                      n_boot=n_boot, b=b_label)

@@ -1,0 +1,289 @@
+"""Corrected polarisations, the MetaCalibration response and the ensemble shear (method.md 3, 5).
+
+Everything here works on catalogue DataFrames with one row per detection per ``mcal_type``:
+noshear rows give the shapes, 1p/1m/2p/2m rows the response; the five catalogues are never
+matched. A catalogue is reduced once to sums of the selected rows per (field, variant class,
+mcal_type, bin) -- a :class:`CatalogueSums` -- and every estimator (response, shear, m, c, b_sm)
+is a ratio of such sums. A bootstrap over fields then only resamples the small sums table.
+
+Estimators (averages are over the selected rows of one catalogue, pooled over exposures):
+
+    chi_corr_a(b) = chi_a - b P^sm_aa p_a                                  (method.md 3)
+    R11 = (<chi_corr,1>_1p - <chi_corr,1>_1m) / (2 gamma),  R22 from 2p/2m  (method.md 5)
+    R = (R11 + R22) / 2
+    gamma_hat_a = <chi_corr,a>_noshear / R      (average first, then divide; never per galaxy)
+
+with gamma the MetaCalibration step (column ``mcal_step``, 0.01 if empty).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+
+from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
+from bsm_ml.calibrate.selection import Selection, require_selected, select
+
+__all__ = [
+    "DEFAULT_STEP", "corrected_chi", "mcal_step", "CatalogueSums", "reduce_catalogue",
+    "EnsembleShear", "shear_from_sums", "ShearResponse", "shear_response",
+]
+
+#: MetaCalibration step gamma used when the catalogue's ``mcal_step`` column is empty.
+DEFAULT_STEP = 0.01
+
+#: Columns the shape part of every estimator reads.
+SHAPE_COLUMNS = ("exposure_id", "field_id", "mcal_type", "chi1", "chi2", "psm11", "psm22",
+                 "p1", "p2", "mcal_step")
+
+# Quantities summed per cell of a CatalogueSums table (last axis).
+N, E1, E2, CHI1, CHI2, S1, S2, G1, G2 = range(9)
+_N_QUANTITIES = 9
+
+_TYPE_INDEX = {t: i for i, t in enumerate(MCAL_TYPES)}
+_NS, _1P, _1M, _2P, _2M = (_TYPE_INDEX[t] for t in ("noshear", "1p", "1m", "2p", "2m"))
+
+
+def _column(cat, name) -> np.ndarray:
+    return cat[name].to_numpy(dtype=float, na_value=np.nan)
+
+
+def corrected_chi(cat: pd.DataFrame, b=None) -> tuple[np.ndarray, np.ndarray]:
+    """Anisotropy-corrected polarisations chi_corr_a = chi_a - b P^sm_aa p_a (method.md 3).
+
+    Parameters
+    ----------
+    cat : DataFrame with chi1, chi2, psm11, psm22 (pixel^-2), p1, p2 (pixel^2).
+    b : None, float or array of len(cat)
+        The boost. None returns the catalogue's stored ``chi_corr1``, ``chi_corr2`` (corrected
+        inside MetaDetection with the ``b_sm`` column, e.g. by a learned model); a float or a
+        per-row array recomputes the correction. Only the diagonal of P^sm is used.
+    """
+    if b is None:
+        require_columns(cat, ("chi_corr1", "chi_corr2"))
+        return _column(cat, "chi_corr1"), _column(cat, "chi_corr2")
+    require_columns(cat, ("chi1", "chi2", "psm11", "psm22", "p1", "p2"))
+    b = np.asarray(b, dtype=float)
+    if b.ndim and b.shape != (len(cat),):
+        raise ValueError(f"corrected_chi: b must be a scalar or have one value per row "
+                         f"({len(cat)}), got shape {b.shape}")
+    return (_column(cat, "chi1") - b * _column(cat, "psm11") * _column(cat, "p1"),
+            _column(cat, "chi2") - b * _column(cat, "psm22") * _column(cat, "p2"))
+
+
+def mcal_step(cat: pd.DataFrame, source: str = "catalogue") -> float:
+    """The MetaCalibration step gamma of the catalogue (``mcal_step``; 0.01 if all empty).
+
+    All sheared rows must share one step: the response formula divides pooled means by it.
+    """
+    require_columns(cat, ("mcal_type", "mcal_step"), source)
+    sheared = cat["mcal_type"].to_numpy(dtype=object) != "noshear"
+    steps = _column(cat, "mcal_step")[sheared]
+    steps = np.unique(steps[np.isfinite(steps)])
+    if steps.size == 0:
+        return DEFAULT_STEP
+    if steps.size > 1:
+        raise CatalogueError(f"{source}: column 'mcal_step' has several values "
+                             f"{steps.tolist()}; reduce catalogues with one step at a time")
+    if steps[0] <= 0:
+        raise CatalogueError(f"{source}: column 'mcal_step' must be positive, got {steps[0]}")
+    return float(steps[0])
+
+
+@dataclasses.dataclass
+class CatalogueSums:
+    """Sums of the selected rows per (field, variant class, mcal_type, bin).
+
+    Attributes
+    ----------
+    data : array (n_fields, n_classes, 5, n_bins, 9)
+        Per cell: N (rows), E1, E2 (sum of chi_corr at the reduction's b), CHI1, CHI2 (sum of
+        the uncorrected chi), S1, S2 (sum of P^sm_aa p_a), G1, G2 (sum of true_g, 0 if absent).
+        Since chi_corr(b) = chi - b P^sm p, CHI - b S gives the sums for any scalar b.
+        mcal_type axis in the order of ``bsm_ml.catalog.MCAL_TYPES``.
+    fields : array of str
+        Field ids, the bootstrap units (``exposure_id`` where ``field_id`` is empty).
+    classes : DataFrame
+        One row per variant class: ``g1_sign``, ``g2_sign`` (sign of the true shear, 0 if none
+        or unknown) and ``psf_sign`` (+1/-1, 0 if unknown).
+    step : float
+        MetaCalibration step.
+    n_exposures : int
+    """
+
+    data: np.ndarray
+    fields: np.ndarray
+    classes: pd.DataFrame
+    step: float
+    n_exposures: int
+
+    @property
+    def n_fields(self) -> int:
+        return len(self.fields)
+
+    def resampled(self, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+        """Sums over fields: index 0 the full sample, 1..n_boot bootstrap resamples of fields.
+
+        Returns an array (1 + n_boot, n_classes, 5, n_bins, 9). Fields are drawn with
+        replacement (multinomial counts), so matched variants of a field stay together.
+        """
+        n = self.n_fields
+        weights = np.ones((1, n))
+        if n_boot > 0:
+            weights = np.vstack([weights, rng.multinomial(n, np.full(n, 1.0 / n), size=n_boot)])
+        return np.tensordot(weights, self.data, axes=(1, 0))
+
+
+def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),
+                     bin_index: np.ndarray | None = None, n_bins: int = 1,
+                     source: str = "catalogue") -> CatalogueSums:
+    """Select (each mcal_type on its own rows) and reduce ``cat`` to a :class:`CatalogueSums`.
+
+    Parameters
+    ----------
+    cat : catalogue DataFrame (``bsm_ml.catalog`` schema; the truth columns are optional).
+    b : None, float or per-row array; the boost of E1, E2 (see :func:`corrected_chi`).
+    selection : the cut, applied row by row.
+    bin_index : optional int array of len(cat), the bin of each row (-1: in no bin).
+    n_bins : number of bins.
+    """
+    require_columns(cat, SHAPE_COLUMNS + selection.columns + (() if b is not None else
+                                                              ("chi_corr1", "chi_corr2")), source)
+    step = mcal_step(cat, source)
+    mask = select(cat, selection)
+    if bin_index is not None:
+        bin_index = np.asarray(bin_index)
+        mask &= bin_index >= 0
+    require_selected(cat, mask, selection, source)
+    if b is not None and np.ndim(b):
+        b = np.asarray(b, dtype=float)[mask]
+    sub = cat[mask]
+    e1, e2 = corrected_chi(sub, b)
+    quantities = {"chi_corr1": e1, "chi_corr2": e2}
+    for name in ("chi1", "chi2", "psm11", "psm22", "p1", "p2"):
+        quantities[name] = _column(sub, name)
+    for name, values in quantities.items():
+        bad = ~np.isfinite(values)
+        if bad.any():
+            raise CatalogueError(f"{source}: column {name!r} is not finite in {int(bad.sum())} "
+                                 f"selected row(s) (flag them)")
+
+    g1 = _column(sub, "true_g1") if "true_g1" in sub else np.zeros(len(sub))
+    g2 = _column(sub, "true_g2") if "true_g2" in sub else np.zeros(len(sub))
+    g1, g2 = np.nan_to_num(g1), np.nan_to_num(g2)
+    psf_sign = (np.nan_to_num(_column(sub, "psf_sign")) if "psf_sign" in sub
+                else np.zeros(len(sub)))
+
+    exposure_code, exposures = pd.factorize(sub["exposure_id"])
+    field = sub["field_id"].astype("string")
+    field = field.mask(field.isna() | (field == ""), sub["exposure_id"].astype("string"))
+    field_code, fields = pd.factorize(field, sort=True)
+    label = (np.sign(g1) + 1) * 9 + (np.sign(g2) + 1) * 3 + (np.sign(psf_sign) + 1)
+    class_code, labels = pd.factorize(label.astype(int), sort=True)
+    classes = np.stack([labels // 9 - 1, labels // 3 % 3 - 1, labels % 3 - 1], axis=1)
+    type_code, types = pd.factorize(sub["mcal_type"])
+    type_code = np.array([_TYPE_INDEX[t] for t in types])[type_code]
+    bin_code = np.zeros(len(sub), int) if bin_index is None else bin_index[mask]
+
+    shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)
+    cell = np.ravel_multi_index((field_code, class_code, type_code, bin_code), shape)
+    columns = [np.ones(len(sub)), e1, e2, quantities["chi1"], quantities["chi2"],
+               quantities["psm11"] * quantities["p1"], quantities["psm22"] * quantities["p2"],
+               g1, g2]
+    size = int(np.prod(shape))
+    data = np.stack([np.bincount(cell, weights=w, minlength=size) for w in columns], axis=-1)
+    return CatalogueSums(
+        data=data.reshape(shape + (_N_QUANTITIES,)), fields=np.asarray(fields, dtype=object),
+        step=step,
+        classes=pd.DataFrame(classes, columns=["g1_sign", "g2_sign", "psf_sign"]),
+        n_exposures=len(exposures))
+
+
+@dataclasses.dataclass
+class EnsembleShear:
+    """Pooled means, response and shear of a sums table (arrays with the table's leading axes).
+
+    mean : (..., 5, n_bins, 2) <chi_corr_a> per mcal_type; R11, R22, R : (..., n_bins);
+    gamma : (..., n_bins, 2) gamma_hat_a = <chi_corr_a>_noshear / R; g_true : (..., n_bins, 2)
+    row-weighted mean true shear of the noshear rows; n : (..., n_bins) noshear rows.
+    """
+
+    mean: np.ndarray
+    R11: np.ndarray
+    R22: np.ndarray
+    R: np.ndarray
+    gamma: np.ndarray
+    g_true: np.ndarray
+    n: np.ndarray
+
+
+def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
+    """Response and shear from pooled sums ``(..., 5, n_bins, 9)`` (method.md 5).
+
+    ``b=None`` uses E (chi_corr at the reduction's b); otherwise chi_corr = CHI - b S with b a
+    scalar or an array broadcastable to ``(..., n_bins)``. Average first, then divide.
+    """
+    n = sums[..., N]
+    if b is None:
+        num = sums[..., E1:E2 + 1]
+    else:
+        b = np.broadcast_to(np.asarray(b, float), sums.shape[:-3] + sums.shape[-2:-1])
+        num = sums[..., CHI1:CHI2 + 1] - b[..., None, :, None] * sums[..., S1:S2 + 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = num / n[..., None]
+        R11 = (mean[..., _1P, :, 0] - mean[..., _1M, :, 0]) / (2 * step)
+        R22 = (mean[..., _2P, :, 1] - mean[..., _2M, :, 1]) / (2 * step)
+        R = 0.5 * (R11 + R22)
+        gamma = mean[..., _NS, :, :] / R[..., None]
+        g_true = sums[..., _NS, :, G1:G2 + 1] / n[..., _NS, :, None]
+    return EnsembleShear(mean=mean, R11=R11, R22=R22, R=R, gamma=gamma, g_true=g_true,
+                         n=n[..., _NS, :])
+
+
+def _std(x: np.ndarray) -> np.ndarray:
+    """Bootstrap standard deviation over the replicate axis 0 (replicate 0 is the estimate)."""
+    if len(x) <= 2:
+        return np.full(x.shape[1:], np.nan)
+    with np.errstate(invalid="ignore"):
+        return np.std(x[1:], axis=0, ddof=1)
+
+
+@dataclasses.dataclass
+class ShearResponse:
+    """Response and ensemble shear of a catalogue, with bootstrap errors over fields."""
+
+    R11: float
+    R11_err: float
+    R22: float
+    R22_err: float
+    R: float
+    R_err: float
+    gamma1: float
+    gamma1_err: float
+    gamma2: float
+    gamma2_err: float
+    N: int
+    n_fields: int
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def shear_response(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),
+                   n_boot: int = 200, rng: np.random.Generator) -> ShearResponse:
+    """R11, R22, R and gamma_hat = <chi_corr>_noshear / R of the whole catalogue (method.md 5).
+
+    All exposures are pooled (ratio of sums); errors are bootstrap standard deviations over
+    fields (``n_boot`` resamples drawn from ``rng``).
+    """
+    sums = reduce_catalogue(cat, b=b, selection=selection)
+    pooled = sums.resampled(n_boot, rng).sum(axis=1)     # over variant classes
+    est = shear_from_sums(pooled, sums.step)
+    vals = {"R11": est.R11[:, 0], "R22": est.R22[:, 0], "R": est.R[:, 0],
+            "gamma1": est.gamma[:, 0, 0], "gamma2": est.gamma[:, 0, 1]}
+    out = {}
+    for k, v in vals.items():
+        out[k], out[k + "_err"] = float(v[0]), float(_std(v))
+    return ShearResponse(**out, N=int(est.n[0, 0]), n_fields=sums.n_fields)

@@ -1,0 +1,137 @@
+"""The science selection (method.md sections 5 and 11).
+
+The paper's sample is 20 < m < 24.5, S/N > 10, no flags. The magnitude cut uses the continuous
+fixed-weight magnitude ``mag_w`` by default: sep's Kron magnitude ``mag`` jumps between the
+sheared copies of a faint galaxy and made sigma_m 4.6x larger in the reference tests (method.md
+section 11); ``mag`` stays a column and can be chosen with ``mag_column="mag"``.
+
+The cut is evaluated row by row on each row's own values, so it is applied to every
+MetaCalibration catalogue separately (never with the noshear decision carried over to the
+sheared copies): the response then includes the selection response.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
+
+__all__ = ["Selection", "select", "require_selected", "add_selection_arguments",
+           "selection_from_args"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """A catalogue cut: ``mag_min < mag_column < mag_max``, ``snr > snr_min``, no flags.
+
+    Parameters
+    ----------
+    mag_min, mag_max : float
+        Magnitude range (exclusive), in the catalogue's magnitude system (zero point per setup).
+    snr_min : float
+        Detection S/N threshold (exclusive).
+    flags : int
+        Flag bits that are *tolerated* (see ``bsm_ml.catalog.FLAGS``); 0 keeps only rows with
+        ``flags == 0``.
+    mag_column : str
+        Column the magnitude cut uses: ``"mag_w"`` (continuous fixed-weight magnitude, the
+        default) or ``"mag"`` (Kron).
+    """
+
+    mag_min: float = 20.0
+    mag_max: float = 24.5
+    snr_min: float = 10.0
+    flags: int = 0
+    mag_column: str = "mag_w"
+
+    def __post_init__(self):
+        if not self.mag_min < self.mag_max:
+            raise ValueError(f"Selection: mag_min ({self.mag_min}) must be < mag_max "
+                             f"({self.mag_max})")
+        if int(self.flags) != self.flags or self.flags < 0:
+            raise ValueError(f"Selection: flags must be a non-negative integer bit mask, "
+                             f"got {self.flags!r}")
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Catalogue columns the cut reads."""
+        return (self.mag_column, "snr", "flags")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "Selection":
+        """Build from a mapping (e.g. the ``selection:`` block of a YAML config)."""
+        d = dict(d or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"Selection: unknown parameter(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    @classmethod
+    def from_yaml(cls, path) -> "Selection":
+        """Read a YAML file holding the parameters, at top level or under ``selection:``."""
+        path = Path(path)
+        with open(path) as f:
+            d = yaml.safe_load(f) or {}
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: expected a mapping of selection parameters")
+        if "selection" in d:
+            d = d["selection"]
+        try:
+            return cls.from_dict(d)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path}: {err}") from err
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
+    """Boolean mask of the rows of ``cat`` that pass ``selection``.
+
+    Each row is judged on its own values, so for a catalogue holding all five mcal_types every
+    type is selected on its own measurements. Rows with NaN magnitude or S/N are rejected.
+    """
+    require_columns(cat, selection.columns)
+    mag = cat[selection.mag_column].to_numpy(dtype=float, na_value=np.nan)
+    snr = cat["snr"].to_numpy(dtype=float, na_value=np.nan)
+    flags = cat["flags"].to_numpy(dtype=np.int64)
+    return ((mag > selection.mag_min) & (mag < selection.mag_max) & (snr > selection.snr_min)
+            & ((flags & ~np.int64(selection.flags)) == 0))
+
+
+def add_selection_arguments(parser) -> None:
+    """Add the selection options to an argparse parser (shared by the calibrate verbs)."""
+    d = Selection()
+    g = parser.add_argument_group("selection (method.md section 5)")
+    g.add_argument("--selection", metavar="YAML",
+                   help="YAML file with selection parameters (overridden by the options below)")
+    g.add_argument("--mag-min", type=float, help=f"lower magnitude cut (default {d.mag_min})")
+    g.add_argument("--mag-max", type=float, help=f"upper magnitude cut (default {d.mag_max})")
+    g.add_argument("--snr-min", type=float, help=f"S/N cut (default {d.snr_min})")
+    g.add_argument("--flags", type=int, help="tolerated flag bits (default 0: no flags)")
+    g.add_argument("--mag-column", help=f"magnitude column of the cut (default {d.mag_column})")
+
+
+def selection_from_args(args) -> Selection:
+    """The Selection given by the options of ``add_selection_arguments``."""
+    sel = Selection.from_yaml(args.selection) if args.selection else Selection()
+    overrides = {k: getattr(args, k) for k in ("mag_min", "mag_max", "snr_min", "flags",
+                                               "mag_column") if getattr(args, k) is not None}
+    return dataclasses.replace(sel, **overrides)
+
+
+def require_selected(cat: pd.DataFrame, mask: np.ndarray, selection: Selection,
+                     source: str = "catalogue") -> None:
+    """Raise CatalogueError if ``mask`` keeps no row of some mcal_type."""
+    n_all = cat["mcal_type"].value_counts()
+    n_kept = cat["mcal_type"][mask].value_counts()
+    for t in MCAL_TYPES:
+        if n_kept.get(t, 0) == 0:
+            raise CatalogueError(f"{source}: the selection {selection.to_dict()} keeps no "
+                                 f"{t!r} row (of {int(n_all.get(t, 0))})")
