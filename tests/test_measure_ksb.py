@@ -1,0 +1,204 @@
+"""Tests of bsm_ml.measure.ksb: PSF quantities, the anisotropy correction, GalSim's KSB.
+
+Gaussian profiles are drawn exactly (``method='no_pixel'``, float64); see test_measure_moments
+for the sampling tolerances.
+"""
+
+import galsim
+import numpy as np
+import pytest
+
+from bsm_ml.measure import correct, measure_psf, measure_stamps, p_gamma
+
+S = 2.0          # weight width, pixels (pixel_scale = 1 unless stated)
+N = 64
+
+
+def draw(prof, n=N, scale=1.0):
+    return prof.drawImage(nx=n, ny=n, scale=scale, method="no_pixel", dtype=np.float64).array
+
+
+def tensor(row, name):
+    return np.array([[row[f"{name}11"], row[f"{name}12"]], [row[f"{name}21"], row[f"{name}22"]]])
+
+
+def psf_tensor(psf, name):
+    return np.array([[psf[f"psf_{name}11"], psf[f"psf_{name}12"]],
+                     [psf[f"psf_{name}21"], psf[f"psf_{name}22"]]])
+
+
+def measure_psf_px(prof):
+    return measure_psf(draw(prof, 41), psf_pixel_scale=1.0, image_pixel_scale=1.0,
+                       sigma_w_arcsec=S)
+
+
+def corrected(gal, psf_prof, b=1.0):
+    psf = measure_psf_px(psf_prof)
+    row = measure_stamps(draw(galsim.Convolve(gal, psf_prof))[None], pixel_scale=1.0,
+                         sigma_w_arcsec=S).iloc[0]
+    return row, psf, correct(row.chi1, row.chi2, row.psm11, row.psm22, psf["p1"], psf["p2"], b)
+
+
+def elliptical_psf(e):
+    return galsim.Gaussian(sigma=1.5).shear(g1=e, g2=0.5 * e)
+
+
+def test_round_galaxy_correction_exact_to_first_order():
+    """Gaussian galaxy x elliptical Gaussian PSF: KSB is exact to first order in e (method.md 3).
+
+    The residual is odd in e, hence O(e^3): at e = 0.05 it is 8.2e-4 |chi*| (component 1), and
+    halving e divides it by ~8 (a first-order error would divide it by 2).
+    """
+    gal = galsim.Gaussian(sigma=2.5)
+    residual = {}
+    for e in (0.05, 0.025):
+        _, psf, (c1, c2) = corrected(gal, elliptical_psf(e))
+        assert abs(c1) < 1e-3 * abs(psf["psf_chi1"]) and abs(c2) < 1e-3 * abs(psf["psf_chi2"])
+        residual[e] = np.hypot(c1, c2)
+    assert 6 < residual[0.05] / residual[0.025] < 10
+
+
+def test_mean_boost_nulling_residual_is_one():
+    """Mean b nulling <chi_corr> over galaxy ellipticities uniform in -0.5..0.5 is 1 within 2%.
+
+    A symmetric grid of intrinsic (e1, e2) in [-0.5, 0.5]^2 has zero mean chi with a round PSF,
+    so b = <chi> / <P^sm_aa p_a> per component (method.md 7). Achieved 1.006 and 1.001.
+    """
+    grid = np.linspace(-0.5, 0.5, 9)
+    psf_prof = elliptical_psf(0.05)
+    psf = measure_psf_px(psf_prof)
+    stamps = np.stack([draw(galsim.Convolve(galsim.Gaussian(sigma=2.5).shear(e1=e1, e2=e2),
+                                            psf_prof)) for e1 in grid for e2 in grid])
+    df = measure_stamps(stamps, pixel_scale=1.0, sigma_w_arcsec=S)
+    assert (df["flags"] == 0).all()
+    b1 = df.chi1.sum() / (df.psm11 * psf["p1"]).sum()
+    b2 = df.chi2.sum() / (df.psm22 * psf["p2"]).sum()
+    assert abs(b1 - 1) < 0.02 and abs(b2 - 1) < 0.02
+    # and the correction with that b nulls the mean (linearity in b).
+    c1, c2 = correct(df.chi1, df.chi2, df.psm11, df.psm22, psf["p1"], psf["p2"], b1)
+    assert abs(c1.mean()) < 1e-12
+
+
+def test_correct_broadcasting_and_limits():
+    chi1, chi2 = np.array([0.1, -0.2]), np.array([0.05, 0.0])
+    psm11, psm22 = np.array([0.02, 0.03]), np.array([0.025, 0.01])
+    c1, c2 = correct(chi1, chi2, psm11, psm22, 0.5, -0.4, 0.0)
+    np.testing.assert_array_equal(c1, chi1)
+    np.testing.assert_array_equal(c2, chi2)
+    c1, c2 = correct(chi1, chi2, psm11, psm22, 0.5, -0.4, np.array([1.0, 2.0]))
+    np.testing.assert_allclose(c1, chi1 - np.array([1.0, 2.0]) * psm11 * 0.5)
+    np.testing.assert_allclose(c2, chi2 + np.array([1.0, 2.0]) * psm22 * 0.4)
+
+
+def _galsim_ksb(gal_img, psf_img):
+    res = galsim.hsm.EstimateShear(galsim.Image(gal_img), galsim.Image(psf_img),
+                                   shear_est="KSB",
+                                   hsmparams=galsim.hsm.HSMParams(ksb_sig_weight=S))
+    return np.array([res.corrected_g1, res.corrected_g2])
+
+
+def _our_ksb(gal_img, psf_img):
+    row = measure_stamps(gal_img[None], pixel_scale=1.0, sigma_w_arcsec=S).iloc[0]
+    psf = measure_psf(psf_img, psf_pixel_scale=1.0, image_pixel_scale=1.0, sigma_w_arcsec=S)
+    chi = np.array([row.chi1, row.chi2])
+    chi_corr = np.array(correct(row.chi1, row.chi2, row.psm11, row.psm22, psf["p1"],
+                                psf["p2"], 1.0))
+    pg = p_gamma(tensor(row, "psh"), tensor(row, "psm"), psf_tensor(psf, "psh"),
+                 psf_tensor(psf, "psm"))
+    return np.linalg.solve(pg, chi_corr), np.linalg.solve(pg, chi - chi_corr)
+
+
+GALAXIES = {"gaussian": galsim.Gaussian(sigma=2.5),
+            "sersic1.5": galsim.Sersic(n=1.5, half_light_radius=2.5),
+            "sersic4": galsim.Sersic(n=4.0, half_light_radius=2.0)}
+
+
+@pytest.mark.parametrize("name", list(GALAXIES))
+def test_agrees_with_galsim_ksb(name):
+    """Independent cross-check: GalSim's KSB at the same fixed weight (``ksb_sig_weight = s``,
+    HSM's weight is exp(-r^2 / 2 sigma^2) too).
+
+    GalSim's centroid comes from its adaptive moments; for these centred symmetric profiles it
+    is the same point. Its tensors differ from Hoekstra et al. (1998) beyond first order in the
+    galaxy ellipticity, and its smear tensor has a different isotropic term (method.md 3), so:
+
+    - round PSF (only P^gamma matters): shears agree to first order: relative difference
+      1.3e-6 at g = (0.002, 0.001), growing as g^2 (1.3e-4 at g = 0.02); asserted < 1e-5;
+    - PSF e = (0.05, -0.03): the two PSF corrections differ by 0.3-1.0% of the correction
+      itself (additive, about 5e-4 |e_PSF| in g); asserted < 2%.
+    """
+    g = (0.002, 0.001)
+    gal = GALAXIES[name].shear(g1=g[0], g2=g[1])
+    round_psf = galsim.Gaussian(sigma=1.5)
+    ours, _ = _our_ksb(draw(galsim.Convolve(gal, round_psf)), draw(round_psf, 41))
+    theirs = _galsim_ksb(draw(galsim.Convolve(gal, round_psf)), draw(round_psf, 41))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5)
+    np.testing.assert_allclose(ours, g, rtol=0.01)     # KSB recovers the shear of a Gaussian
+
+    psf = galsim.Gaussian(sigma=1.5).shear(g1=0.05, g2=-0.03)
+    ours, correction = _our_ksb(draw(galsim.Convolve(gal, psf)), draw(psf, 41))
+    theirs = _galsim_ksb(draw(galsim.Convolve(gal, psf)), draw(psf, 41))
+    assert np.linalg.norm(correction) > 0.02        # the PSF leaks ~ 0.04 into g uncorrected
+    assert np.linalg.norm(ours - theirs) < 0.02 * np.linalg.norm(correction)
+
+
+def test_psf_units_oversampled_round_gaussian():
+    """An oversampled PSF gives P^sm*, T* in IMAGE pixels: compare the round-Gaussian formulas.
+
+    Image pixels 0.1", PSF image 5x oversampled, sigma_psf = 0.15" (v = 2.25 image pix^2),
+    sigma_w = 0.2" (s = 2 image pixels).
+    """
+    scale, over, sigma = 0.1, 5, 0.15
+    img = draw(galsim.Gaussian(sigma=sigma), n=41 * over, scale=scale / over)
+    psf = measure_psf(img, psf_pixel_scale=scale / over, image_pixel_scale=scale,
+                      sigma_w_arcsec=0.2)
+    v, s = (sigma / scale) ** 2, 0.2 / scale
+    np.testing.assert_allclose(psf["psf_psm11"], s**2 / (2 * v * (v + s**2)), rtol=1e-9)
+    np.testing.assert_allclose(psf["psf_psh22"], 2 * s**2 / (v + s**2), rtol=1e-9)
+    np.testing.assert_allclose(psf["psf_T_pix2"], 2 * v * s**2 / (v + s**2), rtol=1e-9)
+    np.testing.assert_allclose(psf["psf_r2_arcsec2"], 2 * sigma**2, rtol=1e-9)
+    assert abs(psf["p1"]) < 1e-12 and abs(psf["p2"]) < 1e-12
+
+
+@pytest.mark.parametrize("setup", ["ground_moffat", "gaussian_0.2"])
+def test_oversampled_psf_gives_native_p(setup):
+    """5x oversampled effective PSF and the same effective PSF at native sampling: same p.
+
+    "Same PSF at native sampling" = the continuous effective PSF (optics x pixel) evaluated at
+    the image's pixel centres (drawn with method='no_pixel'), i.e. every 5th pixel of the
+    oversampled image, not a rebinned image. Both are pixel sums approximating the same
+    integrals; the difference is the native sampling error: measured 8e-7 (Moffat beta=2, FWHM
+    0.7" at 0.2"/px, sigma_w 0.6") and 2e-4 (Gaussian FWHM 0.2" at 0.1"/px, sigma_w 0.2").
+    (For the undersampled Euclid-like Airy at 0.1"/px it is 5e-3 in p1: measure such PSFs
+    oversampled.)
+    """
+    optics, scale, sigma_w, n = {
+        "ground_moffat": (galsim.Moffat(beta=2, fwhm=0.7), 0.2, 0.6, 41),
+        "gaussian_0.2": (galsim.Gaussian(fwhm=0.2), 0.1, 0.2, 31)}[setup]
+    eff = galsim.Convolve(optics.shear(g1=0.05, g2=0.02), galsim.Pixel(scale))
+    fine = draw(eff, n=5 * n, scale=scale / 5)
+    native = draw(eff, n=n, scale=scale)
+    # no_pixel draws surface brightness x pixel area: 25 x smaller values on the fine grid;
+    # GalSim's FFT drawings (default gsparams) agree to 1e-3 of the peak for the Moffat.
+    np.testing.assert_allclose(25 * fine[2::5, 2::5], native, rtol=0, atol=2e-3 * native.max())
+    a = measure_psf(fine, psf_pixel_scale=scale / 5, image_pixel_scale=scale,
+                    sigma_w_arcsec=sigma_w)
+    b = measure_psf(native, psf_pixel_scale=scale, image_pixel_scale=scale,
+                    sigma_w_arcsec=sigma_w)
+    np.testing.assert_allclose([a["p1"], a["p2"]], [b["p1"], b["p2"]], rtol=1e-3)
+    assert a["p1"] > 0 and a["p2"] > 0
+
+
+def test_measure_psf_rejects_bad_images():
+    good = draw(galsim.Gaussian(sigma=1.5), 41)
+    kw = dict(psf_pixel_scale=1.0, image_pixel_scale=1.0, sigma_w_arcsec=S)
+    bad = good.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        measure_psf(bad, **kw)
+    with pytest.raises(ValueError, match="flagged"):
+        measure_psf(good[15:26, 15:26], **kw)          # 11 px < 2 * 4 s
+    with pytest.raises(ValueError, match="2-d"):
+        measure_psf(good[None], **kw)
+    with pytest.raises(ValueError, match="psf_pixel_scale"):
+        measure_psf(good, psf_pixel_scale=0.0, image_pixel_scale=1.0, sigma_w_arcsec=S)
