@@ -14,6 +14,8 @@ import sys
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
     "simulate": ("bsm_ml.sim.command", "simulate exposures (FITS) and their truth from a YAML config"),
+    "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
+    "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),
 }
 
 

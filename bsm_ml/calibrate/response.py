@@ -25,6 +25,7 @@ import pandas as pd
 
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 from bsm_ml.calibrate.selection import Selection, require_selected, select
+from bsm_ml.measure.ksb import correct
 
 __all__ = [
     "DEFAULT_STEP", "corrected_chi", "mcal_step", "CatalogueSums", "reduce_catalogue",
@@ -59,7 +60,8 @@ def corrected_chi(cat: pd.DataFrame, b=None) -> tuple[np.ndarray, np.ndarray]:
     b : None, float or array of len(cat)
         The boost. None returns the catalogue's stored ``chi_corr1``, ``chi_corr2`` (corrected
         inside MetaDetection with the ``b_sm`` column, e.g. by a learned model); a float or a
-        per-row array recomputes the correction. Only the diagonal of P^sm is used.
+        per-row array recomputes the correction (``bsm_ml.measure.correct``, the formula
+        MetaDetection applies). Only the diagonal of P^sm is used.
     """
     if b is None:
         require_columns(cat, ("chi_corr1", "chi_corr2"))
@@ -69,8 +71,7 @@ def corrected_chi(cat: pd.DataFrame, b=None) -> tuple[np.ndarray, np.ndarray]:
     if b.ndim and b.shape != (len(cat),):
         raise ValueError(f"corrected_chi: b must be a scalar or have one value per row "
                          f"({len(cat)}), got shape {b.shape}")
-    return (_column(cat, "chi1") - b * _column(cat, "psm11") * _column(cat, "p1"),
-            _column(cat, "chi2") - b * _column(cat, "psm22") * _column(cat, "p2"))
+    return correct(*(_column(cat, c) for c in ("chi1", "chi2", "psm11", "psm22", "p1", "p2")), b)
 
 
 def mcal_step(cat: pd.DataFrame, source: str = "catalogue") -> float:

@@ -1,0 +1,75 @@
+"""``bsm-ml boost CAT``: the scalar b_sm, b_sm in bins, c before and after (method.md 7).
+
+Prints b_sm and the additive bias at b = 0, 1, b_sm; ``--json OUT`` writes the result (with
+the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, written as one CSV
+(``--bins-csv``, default OUT with suffix ``_bins.csv``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bsm_ml.catalog import read_catalogue, require_columns
+from bsm_ml.calibrate.bias_command import add_common_arguments, write_json
+from bsm_ml.calibrate.boost import boost, boost_in_bins
+from bsm_ml.calibrate.selection import selection_from_args
+
+__all__ = ["add_arguments", "run", "parse_bins"]
+
+
+def parse_bins(text: str) -> tuple[str, int]:
+    """``"COLUMN:N"`` -> (column, N)."""
+    column, sep, n = text.rpartition(":")
+    if not sep or not column or not n.isdigit() or int(n) < 1:
+        raise argparse.ArgumentTypeError(f"--bins expects COLUMN:N with N >= 1, got {text!r}")
+    return column, int(n)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p)
+    p.add_argument("--bins", type=parse_bins, action="append", default=[],
+                   metavar="COLUMN:N", help="N quantile bins of COLUMN, e.g. mag_w:8 "
+                   "r_half_arcsec:8 (repeatable)")
+    p.add_argument("--bins-csv", type=Path, default=None,
+                   help="CSV of the bins (default: the --json path with suffix _bins.csv)")
+
+
+def run(args) -> int:
+    if args.n_boot < 2:
+        raise ValueError(f"--n-boot must be >= 2, got {args.n_boot}")
+    selection = selection_from_args(args)
+    cat = read_catalogue(args.catalogue)
+    source = str(args.catalogue)
+    require_columns(cat, [column for column, _ in args.bins], source)
+    rng = np.random.default_rng(args.seed)
+    result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source)
+    print(result.table())
+    tables = [boost_in_bins(cat, column, n, selection=selection, n_boot=args.n_boot, rng=rng,
+                            source=source) for column, n in args.bins]
+    # With PSF-sign variants b_sm moves only the PSF-induced part c_psf: show that one.
+    c = "c_psf" if result.method == "psf_difference" else "c"
+    for t in tables:
+        print(f"\nb_sm in bins of {t['column'].iloc[0]}:")
+        print(t[["bin", "lo", "hi", "n", "b_sm", "b_sm_err", f"{c}1_b1", f"{c}1_bsm",
+                 f"{c}2_b1", f"{c}2_bsm"]].to_string(index=False,
+                                                    float_format=lambda v: f"{v:.4g}"))
+    bins = pd.concat(tables, ignore_index=True) if tables else None
+    csv = args.bins_csv or (args.json.with_name(args.json.stem + "_bins.csv")
+                            if args.json and bins is not None else None)
+    if bins is not None and csv is not None:
+        tmp = csv.with_name(f".{csv.name}.{os.getpid()}.tmp")
+        bins.to_csv(tmp, index=False)
+        os.replace(tmp, csv)
+    if args.json:
+        out = {"catalogue": source, "selection": selection.to_dict(), "seed": args.seed,
+               **result.to_dict()}
+        if bins is not None:
+            out["bins"] = bins.to_dict(orient="records")
+            out["bins_csv"] = str(csv)
+        write_json(args.json, out)
+    return 0
