@@ -162,9 +162,9 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
         b = np.asarray(b, dtype=float)[mask]
     sub = cat[mask]
     e1, e2 = corrected_chi(sub, b)
-    quantities = {"chi_corr1": e1, "chi_corr2": e2}
-    for name in ("chi1", "chi2", "psm11", "psm22", "p1", "p2"):
-        quantities[name] = _column(sub, name)
+    quantities = {name: _column(sub, name) for name in ("chi1", "chi2", "psm11", "psm22",
+                                                         "p1", "p2")}
+    quantities.update(chi_corr1=e1, chi_corr2=e2)
     for name, values in quantities.items():
         bad = ~np.isfinite(values)
         if bad.any():

@@ -1,0 +1,128 @@
+"""m and c from matched variants, with bootstrap errors over fields (method.md 5, 6)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bsm_ml.catalog import CatalogueError
+from bsm_ml.calibrate import Selection, bias, select
+from synthetic import expected_response, synthetic_catalogue
+
+M_TRUE, C_TRUE, B_TRUE = 0.01, (2e-4, -1.5e-4), 1.3
+
+SHEAR_LAYOUTS = {
+    "g1": (0.01, 0.0),
+    "both": (0.01, -0.01),
+    "alternate": np.array([[0.01, 0.0], [0.0, 0.01]] * 15),
+}
+
+
+@pytest.mark.parametrize("layout", SHEAR_LAYOUTS)
+def test_m_and_c_recovered_from_matched_variants(layout):
+    rng = np.random.default_rng(10)
+    cat = synthetic_catalogue(rng, 30, 300, m_true=M_TRUE, c_true=C_TRUE, b_true=B_TRUE,
+                              shear=SHEAR_LAYOUTS[layout])
+    r = bias(cat, b=B_TRUE, n_boot=300, rng=rng)
+    comps = (1,) if layout == "g1" else (1, 2)
+    for a in comps:
+        m, err = getattr(r, f"m{a}"), getattr(r, f"m{a}_err")
+        assert abs(m - M_TRUE) < 3 * err and err < 5e-3, (a, m, err)
+    if layout == "g1":
+        assert np.isnan(r.m2) and r.m == r.m1
+    for a in (1, 2):
+        c, err = getattr(r, f"c{a}"), getattr(r, f"c{a}_err")
+        assert abs(c - C_TRUE[a - 1]) < 3 * err and err < 1e-3, (a, c, err)
+        c_psf, err = getattr(r, f"c_psf{a}"), getattr(r, f"c_psf{a}_err")
+        assert abs(c_psf) < 3 * err, (a, c_psf, err)       # exact boost: no PSF leakage
+    assert r.N == int((select(cat) & (cat.mcal_type == "noshear")).sum())
+    assert r.n_fields == 30 and r.n_exposures == 240
+
+
+def test_psf_induced_additive_bias_of_the_stored_correction():
+    """Stored chi_corr (b = 1) leaves (b_true - 1) <P^sm p> / R of PSF leakage (method.md 3)."""
+    rng = np.random.default_rng(11)
+    cat = synthetic_catalogue(rng, 20, 300, b_true=B_TRUE, psf_e=(0.04, -0.02), stored_b=1.0)
+    r = bias(cat, n_boot=300, rng=rng)
+    assert r.b == "stored"
+    ns = cat[select(cat) & (cat.mcal_type == "noshear") & (cat.psf_sign == 1)]
+    for a in (1, 2):
+        leak = (B_TRUE - 1) * np.mean(ns[f"psm{a}{a}"] * ns[f"p{a}"]) / expected_response()
+        c_psf, err = getattr(r, f"c_psf{a}"), getattr(r, f"c_psf{a}_err")
+        # The expectation uses the analytic response, known to ~R_err/R (~0.3%).
+        assert abs(c_psf - leak) < 3 * err + 0.01 * abs(leak), (a, c_psf, leak, err)
+        assert abs(c_psf) > 30 * err
+
+
+def test_matched_variants_shrink_the_errors():
+    kw = dict(m_true=M_TRUE, c_true=C_TRUE, b_true=B_TRUE, variants=("shear_sign", "rotation"))
+    matched = bias(synthetic_catalogue(np.random.default_rng(12), 30, 300, **kw), b=B_TRUE,
+                   n_boot=300, rng=np.random.default_rng(0))
+    unmatched = bias(synthetic_catalogue(np.random.default_rng(13), 30, 300, matched=False,
+                                         **kw), b=B_TRUE, n_boot=300,
+                     rng=np.random.default_rng(0))
+    ratio_m = unmatched.m_err / matched.m_err
+    ratio_c = unmatched.c1_err / matched.c1_err
+    # Measured: sigma_m 10x-40x smaller, sigma_c about 2x (the shared measurement noise does
+    # not cancel in the sum over variants).
+    assert ratio_m > 10, ratio_m
+    assert ratio_c > 1.5, ratio_c
+    assert abs(unmatched.m - M_TRUE) < 3 * unmatched.m_err
+
+
+def test_bootstrap_error_matches_scatter_over_realisations():
+    """40 independent realisations: std of the estimates vs the mean bootstrap error.
+
+    The sample standard deviation of K = 40 values has a relative uncertainty
+    1/sqrt(2 (K - 1)) = 11%; the tolerance of 20% (about 1.8 of those sigma, plus the
+    bootstrap's own ~sqrt((n-1)/n) bias for n = 30 fields) is checked for m and for c1.
+    """
+    rng = np.random.default_rng(14)
+    k = 40
+    m, m_err, c, c_err = (np.empty(k) for _ in range(4))
+    for i in range(k):
+        cat = synthetic_catalogue(rng, 30, 100, m_true=M_TRUE, c_true=C_TRUE, b_true=B_TRUE,
+                                  variants=("shear_sign", "rotation"))
+        r = bias(cat, b=B_TRUE, n_boot=200, rng=rng)
+        m[i], m_err[i], c[i], c_err[i] = r.m, r.m_err, r.c1, r.c1_err
+    for est, err in ((m, m_err), (c, c_err)):
+        scatter = est.std(ddof=1)
+        assert abs(err.mean() / scatter - 1) < 0.2, (err.mean(), scatter)
+    assert abs(m.mean() - M_TRUE) < 3 * m.std(ddof=1) / np.sqrt(k)
+    assert abs(c.mean() - C_TRUE[0]) < 3 * c.std(ddof=1) / np.sqrt(k)
+
+
+def test_observed_catalogue_gives_plain_estimates():
+    """No truth: m is NaN, c = <chi_corr> / R with a bootstrap over fields."""
+    rng = np.random.default_rng(15)
+    cat = synthetic_catalogue(rng, 20, 300, c_true=C_TRUE, shear=(0.0, 0.0), variants=(),
+                              b_true=B_TRUE)
+    for col in ("true_g1", "true_g2"):
+        cat[col] = np.nan
+    cat["psf_sign"] = pd.array([pd.NA] * len(cat), dtype="Int64")
+    r = bias(cat, b=B_TRUE, n_boot=300, rng=rng)
+    assert np.isnan(r.m1) and np.isnan(r.m2) and np.isnan(r.c_psf1)
+    ns = select(cat) & (cat.mcal_type == "noshear")
+    for a in (1, 2):
+        chi = cat[f"chi{a}"][ns] - B_TRUE * cat[f"psm{a}{a}"][ns] * cat[f"p{a}"][ns]
+        assert getattr(r, f"c{a}") == pytest.approx(chi.mean() / r.R, rel=1e-10)
+        assert abs(getattr(r, f"c{a}") - C_TRUE[a - 1]) < 3 * getattr(r, f"c{a}_err")
+
+
+def test_per_row_boost_equals_scalar_boost_and_table():
+    rng = np.random.default_rng(16)
+    cat = synthetic_catalogue(rng, 5, 100, m_true=M_TRUE)
+    a = bias(cat, b=0.8, n_boot=20, rng=np.random.default_rng(1))
+    b = bias(cat, b=np.full(len(cat), 0.8), n_boot=20, rng=np.random.default_rng(1))
+    assert a.c1 == pytest.approx(b.c1, rel=1e-12) and a.m_err == pytest.approx(b.m_err)
+    assert b.b == "per-row" and a.b == 0.8
+    assert "m1" in a.table() and "c_psf1" in a.table() and set(a.to_dict()) >= {
+        "m1", "m2", "m", "c1", "c2", "m1_err", "c1_err", "c_psf1", "N", "n_fields"}
+
+
+def test_bias_bad_input():
+    rng = np.random.default_rng(17)
+    cat = synthetic_catalogue(rng, 2, 30)
+    with pytest.raises(CatalogueError, match=r"\['field_id'\]"):
+        bias(cat.drop(columns="field_id"), n_boot=0, rng=rng)
+    with pytest.raises(CatalogueError, match="keeps no"):
+        bias(cat, selection=Selection(snr_min=1e9), n_boot=0, rng=rng)
