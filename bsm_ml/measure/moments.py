@@ -48,6 +48,15 @@ MEASURE_COLUMNS = ("x", "y", "chi1", "chi2", "T_pix2", "psm11", "psm22", "psm12"
 FLUX_W_MIN_DENOMINATOR = 0.05
 
 
+def _basis(d: np.ndarray, s: float, order: int) -> np.ndarray:
+    """exp(-d^2 / 2 s^2) d^i for i = 0..order: (N, n) offsets -> (N, order + 1, n)."""
+    out = np.empty((d.shape[0], order + 1, d.shape[1]))
+    out[:, 0] = np.exp(-d**2 / (2 * s**2))
+    for i in range(1, order + 1):                      # powers by products: ** is slow
+        out[:, i] = out[:, i - 1] * d
+    return out
+
+
 def weighted_moments(images: np.ndarray, xc: np.ndarray, yc: np.ndarray, s: float,
                      order: int) -> np.ndarray:
     """Weighted moments M[n, i, j] = S[W x^i y^j I] for i, j <= order, about (xc[n], yc[n]).
@@ -64,12 +73,9 @@ def weighted_moments(images: np.ndarray, xc: np.ndarray, yc: np.ndarray, s: floa
     (N, order + 1, order + 1) array; only i + j <= order is needed by the callers.
     """
     n, ny, nx = images.shape
-    powers = np.arange(order + 1)
-    dx = np.arange(nx)[None, :] - xc[:, None]          # (N, nx)
-    dy = np.arange(ny)[None, :] - yc[:, None]          # (N, ny)
     # The weight factorises: W = exp(-dx^2 / 2s^2) exp(-dy^2 / 2s^2).
-    px = np.exp(-dx**2 / (2 * s**2))[:, None, :] * dx[:, None, :] ** powers[None, :, None]
-    py = np.exp(-dy**2 / (2 * s**2))[:, None, :] * dy[:, None, :] ** powers[None, :, None]
+    px = _basis(np.arange(nx)[None, :] - xc[:, None], s, order)     # (N, i, nx)
+    py = _basis(np.arange(ny)[None, :] - yc[:, None], s, order)     # (N, j, ny)
     row_sums = images @ px.transpose(0, 2, 1)          # (N, ny, i): S_x[W_x x^i I] per row
     return (py @ row_sums).transpose(0, 2, 1)          # (N, i, j)
 
@@ -91,24 +97,28 @@ def find_centroids(images: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: float,
     y0 = np.asarray(y0, dtype=float)
     xc, yc = x0.copy(), y0.copy()
     flags = np.zeros(len(xc), dtype=np.int64)
-    active = np.arange(len(xc))
+    # Working set: the stamps still iterating plus frozen ones not yet dropped. Copying a stack
+    # costs as much as an iteration, so it is compacted only when half of it is frozen.
+    work, work_images = np.arange(len(xc)), images
+    active = np.ones(len(xc), dtype=bool)              # over the working set
     for _ in range(max_iter):
-        if active.size == 0:
+        if not active.any():
             break
-        m = weighted_moments(images[active], xc[active], yc[active], s, order=1)
+        if active.sum() < len(work) / 2:
+            work, work_images, active = work[active], work_images[active], active[active]
+        m = weighted_moments(work_images, xc[work], yc[work], s, order=1)
         s0 = m[:, 0, 0]
-        bad_flux = ~(s0 > 0)
+        bad_flux = active & ~(s0 > 0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            shift_x = np.where(bad_flux, 0.0, m[:, 1, 0] / s0)
-            shift_y = np.where(bad_flux, 0.0, m[:, 0, 1] / s0)
-        xc[active] += shift_x
-        yc[active] += shift_y
-        wandered = np.hypot(xc[active] - x0[active], yc[active] - y0[active]) > max_shift
-        flags[active[bad_flux]] |= FLAGS["NONPOSITIVE_T"]
-        flags[active[wandered & ~bad_flux]] |= FLAGS["CENTROID_SHIFT"]
-        moving = np.hypot(shift_x, shift_y) >= tol
-        active = active[moving & ~bad_flux & ~wandered]
-    flags[active] |= FLAGS["CENTROID_NOT_CONVERGED"]
+            shift_x = np.where(active & ~bad_flux, m[:, 1, 0] / s0, 0.0)
+            shift_y = np.where(active & ~bad_flux, m[:, 0, 1] / s0, 0.0)
+        xc[work] += shift_x
+        yc[work] += shift_y
+        wandered = active & (np.hypot(xc[work] - x0[work], yc[work] - y0[work]) > max_shift)
+        flags[work[bad_flux]] |= FLAGS["NONPOSITIVE_T"]
+        flags[work[wandered & ~bad_flux]] |= FLAGS["CENTROID_SHIFT"]
+        active &= (np.hypot(shift_x, shift_y) >= tol) & ~bad_flux & ~wandered
+    flags[work[active]] |= FLAGS["CENTROID_NOT_CONVERGED"]
     return xc, yc, flags
 
 
@@ -151,17 +161,24 @@ def ksb_tensors(m: np.ndarray, s: float) -> dict:
 
 
 def _as_stack(stamps, masks, centres):
-    """Validate the inputs of measure_stamps; return float stamps, bool bad-pixel masks, centres."""
+    """Validate the inputs of measure_stamps.
+
+    Returns the stamps with masked pixels set to 0 (float64), the bad-pixel mask (None if no
+    pixel is masked) and the (N, 2) starting centres.
+    """
     stamps = np.asarray(stamps, dtype=float)
     if stamps.ndim != 3:
         raise ValueError(f"stamps: expected an (N, ny, nx) stack, got shape {stamps.shape}")
     n, ny, nx = stamps.shape
-    if masks is None:
-        bad = np.zeros(stamps.shape, dtype=bool)
-    else:
+    bad = None
+    if masks is not None:
         bad = np.asarray(masks) != 0
         if bad.shape != stamps.shape:
             raise ValueError(f"masks: shape {bad.shape} differs from stamps {stamps.shape}")
+        if bad.any():
+            stamps = np.where(bad, 0.0, stamps)
+        else:
+            bad = None
     if centres is None:
         centres = np.tile([(nx - 1) / 2.0, (ny - 1) / 2.0], (n, 1))
     else:
@@ -171,9 +188,12 @@ def _as_stack(stamps, masks, centres):
         if not np.all(np.isfinite(centres)):
             raise ValueError(f"centres: non-finite starting position for stamp(s) "
                              f"{np.flatnonzero(~np.isfinite(centres).all(axis=1)).tolist()}")
-    nonfinite = ~np.isfinite(stamps) & ~bad
-    if nonfinite.any():
-        idx = np.flatnonzero(nonfinite.any(axis=(1, 2)))
+    # A stamp's sum is finite unless it holds a NaN or inf (one pass instead of isfinite's two);
+    # only suspect stamps are checked pixel by pixel.
+    with np.errstate(over="ignore", invalid="ignore"):
+        suspect = np.flatnonzero(~np.isfinite(stamps.sum(axis=(1, 2))))
+    idx = suspect[~np.isfinite(stamps[suspect]).all(axis=(1, 2))]
+    if idx.size:
         raise ValueError(f"stamps: non-finite unmasked pixel(s) in stamp index(es) "
                          f"{idx[:20].tolist()}{' ...' if idx.size > 20 else ''}; mask them")
     return stamps, bad, centres
@@ -231,10 +251,9 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
         raise ValueError(f"pixel_scale must be a positive number of arcsec, got {pixel_scale}")
     if not (np.isfinite(sigma_w_arcsec) and sigma_w_arcsec > 0):
         raise ValueError(f"sigma_w_arcsec must be positive, got {sigma_w_arcsec}")
-    stamps, bad, centres = _as_stack(stamps, masks, centres)
-    n, ny, nx = stamps.shape
+    images, bad, centres = _as_stack(stamps, masks, centres)
+    n, ny, nx = images.shape
     s = sigma_w_arcsec / pixel_scale
-    images = np.where(bad, 0.0, stamps)
 
     xc, yc, flags = find_centroids(images, centres[:, 0], centres[:, 1], s,
                                    tol=centroid_tol_pix, max_iter=max_iter,
@@ -242,7 +261,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
     reach = edge_nsigma * s
     off_edge = (xc - reach < 0) | (xc + reach > nx - 1) | (yc - reach < 0) | (yc + reach > ny - 1)
     flags[off_edge] |= FLAGS["STAMP_EDGE"]
-    if bad.any():
+    if bad is not None:
         r2 = ((np.arange(nx)[None, None, :] - xc[:, None, None]) ** 2
               + (np.arange(ny)[None, :, None] - yc[:, None, None]) ** 2)
         flags[(bad & (r2 < (core_nsigma * s) ** 2)).any(axis=(1, 2))] |= FLAGS["MASKED_CORE"]
