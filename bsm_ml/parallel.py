@@ -1,0 +1,84 @@
+"""One way to map a function over independent work units (fields, exposures, cells).
+
+Back-ends:
+
+- ``"local"`` (default): a pool of local processes (``jobs`` of them; ``jobs=1`` runs in this
+  process, which keeps tracebacks and profiling simple).
+- ``"dask"``: Dask distributed. ``scheduler`` is the address of a running scheduler
+  (``tcp://host:port``) or ``"local-dask"`` for a LocalCluster of ``jobs`` worker processes.
+
+Results do not depend on the back-end or the worker count: every unit carries its own seed (the
+caller derives it from the run seed and the unit's index), and nothing random is drawn here.
+Results are yielded as units finish (``ordered=False``, the default, for progress bars and
+incremental writing) or in input order.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+from typing import Callable, Iterable, Iterator
+
+__all__ = ["map_units", "BACKENDS"]
+
+BACKENDS = ("local", "dask")
+
+
+def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = "local",
+              scheduler: str | None = None, ordered: bool = False) -> Iterator[tuple[int, object]]:
+    """Apply ``func`` to every unit; yield ``(index, result)`` pairs.
+
+    ``func`` must be a picklable top-level function of one argument. An exception raised by any
+    unit propagates to the caller (outstanding units are cancelled); finished results were
+    already yielded, so a caller that writes each result as it arrives loses nothing.
+    """
+    units = list(units)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if backend == "dask" or scheduler is not None:
+        yield from _map_dask(func, units, jobs=jobs, scheduler=scheduler or "local-dask",
+                             ordered=ordered)
+        return
+    if jobs == 1 or len(units) <= 1:
+        for i, unit in enumerate(units):
+            yield i, func(unit)
+        return
+    with cf.ProcessPoolExecutor(max_workers=min(jobs, len(units))) as pool:
+        futures = {pool.submit(func, unit): i for i, unit in enumerate(units)}
+        try:
+            if ordered:
+                for fut, i in futures.items():
+                    yield i, fut.result()
+            else:
+                for fut in cf.as_completed(futures):
+                    yield futures[fut], fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _map_dask(func, units, *, jobs, scheduler, ordered):
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler == "local-dask":
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    try:
+        futures = client.map(func, units, pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
+        if ordered:
+            for i, fut in enumerate(futures):
+                yield i, fut.result()
+        else:
+            for fut in as_completed(futures):
+                yield index[fut.key], fut.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
