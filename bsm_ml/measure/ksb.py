@@ -24,7 +24,9 @@ def measure_psf(psf_image, *, psf_pixel_scale: float, image_pixel_scale: float,
     (lengths scale by f = psf_pixel_scale / image_pixel_scale): T scales by f^2, P^sm by f^-2,
     p by f^2; chi and P^sh are dimensionless. The result is that of the same effective PSF
     sampled at the image's pixel centres, up to the sampling error of replacing integrals by
-    pixel sums (which the finer sampling reduces).
+    pixel sums (which the finer sampling reduces). That error is ~1e-6 in p for the ground Moffat
+    (0.2"/px) but 5e-3 for the undersampled Euclid-like Airy at 0.1"/px with sigma_w = 0.2"
+    (tests/test_measure_ksb.py): give the oversampled PSF image where one exists.
 
     The centroid is iterated from the array centre exactly as for galaxies, so that galaxy and
     PSF polarisations refer to the same definition of the centre (for a centred symmetric PSF
@@ -98,6 +100,8 @@ def p_gamma(psh, psm, psf_psh, psf_psm):
     All arguments are (..., 2, 2) tensors ([a, b] = P_ab) in consistent pixel units (PSF ones
     from :func:`measure_psf`). The shear estimate of one galaxy is (P^gamma)^-1 chi_corr; in
     bsm-ml shear comes from MetaCalibration responses instead, so this serves the cross-check
-    against GalSim's KSB (tests) and users who want plain KSB shears.
+    against GalSim's KSB (tests) and users who want plain KSB shears. The factor order
+    P^sm (P^sm*)^-1 P^sh* is the one GalSim uses; the order P^sh* (P^sm*)^-1 P^sm differs only at
+    second order in the PSF anisotropy (< 4e-4 relative in the shears for PSF e = 0.06).
     """
     return np.asarray(psh) - np.asarray(psm) @ np.linalg.solve(psf_psm, psf_psh)
