@@ -6,9 +6,13 @@ true_g1, the sign of true_g2 and psf_sign. For a set C of classes, gamma_hat_a(C
 <chi_corr,a>_noshear(C) / R(C) with every mean a ratio of sums pooled over the exposures of C
 and R(C) the response of the same exposures, and g_a(C) is the row-weighted mean true shear.
 
-    1 + m_a = (gamma_hat_a(+) - gamma_hat_a(-)) / (g_a(+) - g_a(-))
+    1 + m_a = (gamma_hat_a(+) - gamma_hat_a(-)) / (g_a(+) - g_a(-)),
+    gamma_hat_a(+/-) = <chi_corr,a>_noshear(+/-) / R(+ and -)
         (+/-: classes with true_g_a > 0 / < 0; NaN when the catalogue has no such pair, e.g.
-        component 2 of fields sheared only along g1, or observed data)
+        component 2 of fields sheared only along g1, or observed data). Both signs share the
+        response of their union: an additive term (PSF leakage, c) then cancels exactly in
+        the difference instead of entering m through the noise of R(+) - R(-), so m does not
+        depend on b unless the correction itself responds to shear.
     c_a = gamma_hat_a(all) - (1 + m_a) g_a(all)
         (all exposures; m_a taken as 0 where it is NaN; for observed data g = 0, so
         c_a = <chi_corr,a> / R, the plain estimate)
@@ -30,7 +34,7 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.response import _std, reduce_catalogue, shear_from_sums
+from bsm_ml.calibrate.response import _NS, _std, reduce_catalogue, shear_from_sums
 from bsm_ml.calibrate.selection import Selection
 
 __all__ = ["BiasResult", "bias", "bias_from_sums"]
@@ -58,8 +62,9 @@ def bias_from_sums(sums: np.ndarray, classes: pd.DataFrame, step: float, b=None)
         if paired:
             plus = shear_from_sums(_pooled(sums, sign > 0), step, b)
             minus = shear_from_sums(_pooled(sums, sign < 0), step, b)
-            out[f"m{a + 1}"] = ((plus.gamma[..., a] - minus.gamma[..., a])
-                                / (plus.g_true[..., a] - minus.g_true[..., a]) - 1)
+            response = shear_from_sums(_pooled(sums, sign != 0), step, b).R
+            out[f"m{a + 1}"] = ((plus.mean[..., _NS, :, a] - minus.mean[..., _NS, :, a])
+                                / response / (plus.g_true[..., a] - minus.g_true[..., a]) - 1)
         else:
             out[f"m{a + 1}"] = nan
         out[f"paired{a + 1}"] = paired
