@@ -1,0 +1,528 @@
+"""MetaCalibration images: deconvolve, shear, reconvolve, and the correlated-noise fix.
+
+method.md section 4. For an image I with effective PSF P (optics x pixel, possibly oversampled)
+the five MetaCalibration images are
+
+    O_t = [ (I_int * P_int^-1) sheared by g_t ] * P_meta,      drawn with method='no_pixel',
+
+with ``I_int``, ``P_int`` the lanczos15 ``InterpolatedImage`` of the image and of the PSF,
+``g_t`` = (0, 0), (+-step, 0), (0, +-step) for noshear, 1p, 1m, 2p, 2m, and the reconvolution
+PSF ``P_meta`` the PSF dilated by (1 + 2 step) (the paper's choice; it stays anisotropic) or
+optionally a round Gaussian times the pixel (``target="gauss"``). The pixel enters once, via
+``P_meta``, which contains it.
+
+Two implementations of the same continuous model:
+
+``method="galsim"``
+    The literal GalSim construction (``Convolve(Deconvolve)...shear...drawImage(no_pixel)``),
+    the reference (:func:`metacal_galsim_reference`).
+
+``method="fourier"`` (default, about 3-4x faster)
+    Shearing commutes with convolution (area-preserving map), so with S the shear matrix
+
+        O_t(x) = Q_t(S^-1 x),    Q_t^(q) = I_int^(q) P_meta^(S^-1 q) / P_int^(q),
+
+    i.e. deconvolution and reconvolution with the *sheared-back* target are one exact
+    multiplication in k-space on the FFT grid of the (zero-padded) image, where I_int^ is the
+    image DFT times the lanczos15 transform (exactly GalSim's model). Q_t is band-limited by the
+    lanczos kernel (|k| < ~1.07 pi / pixel plus ripples), so it is computed on a 2x oversampled
+    grid and evaluated at the sheared positions S^-1 x with a quintic B-spline whose prefilter is
+    applied in k-space (the same FFT). The interpolation error of a quintic spline at 2x
+    oversampling is <= (w / (2 pi - w))^6 for a mode at w: 1e-5 at half the image Nyquist,
+    1.4e-3 at the Nyquist frequency itself, where the signal is weak. The PSF's k-values at
+    sheared arguments are interpolated (cubic spline) from an exact DFT table 16x oversampled
+    (error ~1e-6). Measured agreement with the analytic truth: see tests/test_metadetect_metacal.py
+    and benchmarks/metacal.md.
+
+Correlated-noise fix (method.md section 4.5): a pure-noise image with the same variance (scalar
+or map; zero on masked pixels, like the science image) is rotated by 90 degrees, run through the
+identical operator, rotated back and added. The post-fix noise variance is twice the (nearly
+unit) variance gain of the operator times the input variance (:attr:`MetacalResult.noise_variance`).
+
+Masks: masked (or non-finite) pixels are set to zero before the FFT, so they cannot poison it;
+every output pixel within the operator's impulse-response radius (plus the shear displacement)
+of a masked pixel is marked in :attr:`MetacalResult.mask`, so downstream stages flag objects that
+touch it.
+
+Conventions (method.md section 2): arrays ``I[row, col]``, x = column; shear about the array's
+true centre (GalSim's convention), so positions map with the shear matrix about that centre.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import scipy.fft as sfft
+from scipy import ndimage
+
+__all__ = [
+    "MCAL_TYPES", "MetacalError", "MetacalOperator", "MetacalResult", "metacal_images",
+    "metacalibrate", "metacal_galsim_reference", "mcal_shears",
+]
+
+MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
+
+_LANCZOS_ORDER = 15
+_PSF_TABLE_OVERSAMPLE = 16
+
+
+class MetacalError(ValueError):
+    """Raised for MetaCalibration input that would give silently wrong images."""
+
+
+def mcal_shears(step: float) -> dict:
+    """Shear (g1, g2) of each MetaCalibration type (method.md section 4.4)."""
+    return {"noshear": (0.0, 0.0), "1p": (step, 0.0), "1m": (-step, 0.0),
+            "2p": (0.0, step), "2m": (0.0, -step)}
+
+
+def _shear_matrix(g1: float, g2: float) -> np.ndarray:
+    """GalSim's shear matrix S (x, y order): a profile sheared by g is f(S^-1 x)."""
+    g2sq = g1 * g1 + g2 * g2
+    return np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g2sq)
+
+
+@functools.lru_cache(maxsize=4)
+def _lanczos():
+    import galsim
+    return galsim.Lanczos(_LANCZOS_ORDER)  # conserve_dc=True, as the 'lanczos15' string
+
+
+def _lanczos_k(u: np.ndarray) -> np.ndarray:
+    """Fourier transform of GalSim's lanczos15 interpolant; u in radians per sample."""
+    u = np.asarray(u, dtype=np.float64)
+    return _lanczos().kval(np.ascontiguousarray(u.ravel())).reshape(u.shape)
+
+
+def _bspline_k(w: np.ndarray, order: int) -> np.ndarray:
+    """DFT of the cubic or quintic B-spline sampled at integers (the prefilter's denominator)."""
+    if order == 3:
+        return (4.0 + 2.0 * np.cos(w)) / 6.0
+    return (66.0 + 52.0 * np.cos(w) + 2.0 * np.cos(2.0 * w)) / 120.0
+
+
+def _check_psf(psf_image, psf_pixel_scale, pixel_scale) -> np.ndarray:
+    p = np.asarray(psf_image)
+    if p.ndim != 2 or p.shape[0] % 2 == 0 or p.shape[1] % 2 == 0:
+        raise MetacalError(f"psf_image must be 2-d with odd sizes, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise MetacalError(f"psf_image has {int((~np.isfinite(p)).sum())} non-finite pixels")
+    if not (np.isfinite(psf_pixel_scale) and psf_pixel_scale > 0
+            and np.isfinite(pixel_scale) and pixel_scale > 0):
+        raise MetacalError(f"pixel scales must be positive, got psf_pixel_scale="
+                           f"{psf_pixel_scale}, pixel_scale={pixel_scale}")
+    if psf_pixel_scale > pixel_scale * (1 + 1e-9):
+        raise MetacalError(f"psf_pixel_scale {psf_pixel_scale} arcsec is coarser than the image "
+                           f"pixel_scale {pixel_scale} arcsec; the PSF must be sampled at least "
+                           f"as finely as the image")
+    total = p.sum()
+    if not abs(total - 1.0) < 1e-3:
+        raise MetacalError(f"psf_image must have unit sum, got {total:.6g}")
+    if min(p.shape) * psf_pixel_scale < 3 * pixel_scale:
+        raise MetacalError(f"psf_image {p.shape} at {psf_pixel_scale} arcsec spans fewer than 3 "
+                           f"image pixels of {pixel_scale} arcsec; wrong psf_pixel_scale?")
+    return np.asarray(p, dtype=np.float64)
+
+
+class MetacalOperator:
+    """The five MetaCalibration maps for one PSF, reusable over many images (cells).
+
+    Parameters
+    ----------
+    psf_image : (my, mx) array
+        Effective PSF (pixel included), odd sizes, centred on the central pixel, unit sum.
+    psf_pixel_scale, pixel_scale : float
+        Arcsec per pixel of the PSF image and of the images to be processed.
+    step : float
+        MetaCalibration shear gamma (method.md 4.4; Delta gamma = 2 step).
+    target : {"dilate", "gauss"}
+        Reconvolution PSF: the PSF dilated by (1 + 2 |step|) (default, method.md 4.3), or a round
+        Gaussian convolved with the image pixel, with the smallest sigma whose transform lies
+        below the dilated PSF's modulus |P^((1 + 2 step) k)| everywhere inside the image band
+        |k_x|, |k_y| <= pi / pixel_scale (so the reconvolution never amplifies noise).
+    pad : int
+        Zero padding (image pixels) on each side before the FFT; must exceed the impulse
+        response radius so that the cyclic convolution equals the linear one.
+    spline_order : {5, 3}
+        B-spline order of the sheared resampling on the 2x grid: 5 (error <= 1.4e-3 at the
+        image Nyquist frequency, 1e-5 at half of it) or 3 (1.2e-2 and 4e-4; ~2x faster).
+    k_cut : float
+        Largest |k_x|, |k_y| kept, in units of pi / pixel_scale (<= 2, the fine-grid Nyquist).
+        The lanczos15 transform is < 6e-4 beyond 1.5.
+    psf_kmin : float
+        Regularisation of the deconvolution: 1 / P^ becomes P^* / (|P^|^2 + psf_kmin^2), which
+        is exact to 1e-10 where |P^| > 1e-5 psf_kmin and smoothly drops k-modes that the PSF
+        has suppressed (0 / 0 beyond its band limit; the signal there is < psf_kmin).
+    mask_threshold : float
+        A masked input pixel marks every output pixel where the impulse response exceeds
+        ``mask_threshold`` times its peak (:attr:`mask_radius`).
+
+    The operator caches its k-space kernels per padded image shape: process cells of one shape.
+    """
+
+    def __init__(self, psf_image, psf_pixel_scale: float, pixel_scale: float, *,
+                 step: float = 0.01, target: str = "dilate", pad: int = 32,
+                 k_cut: float = 1.5, psf_kmin: float = 1e-5, mask_threshold: float = 1e-2,
+                 spline_order: int = 5):
+        self.psf_image = _check_psf(psf_image, psf_pixel_scale, pixel_scale)
+        if target not in ("dilate", "gauss"):
+            raise MetacalError(f"target must be 'dilate' or 'gauss', got {target!r}")
+        if not (np.isfinite(step) and 0 < step < 0.1):
+            raise MetacalError(f"step must be in (0, 0.1), got {step}")
+        if not 1.0 < k_cut <= 2.0:
+            raise MetacalError(f"k_cut must be in (1, 2], got {k_cut}")
+        self.psf_pixel_scale = float(psf_pixel_scale)
+        self.pixel_scale = float(pixel_scale)
+        self.step = float(step)
+        self.target = target
+        self.pad = int(pad)
+        self.oversample = 2
+        self.q_cut = k_cut * np.pi / self.pixel_scale
+        self.psf_kmin = float(psf_kmin)
+        self.mask_threshold = float(mask_threshold)
+        if spline_order not in (3, 5):
+            raise MetacalError(f"spline_order must be 3 or 5, got {spline_order}")
+        self.spline_order = int(spline_order)
+        self.shears = mcal_shears(self.step)
+        self.dilation = 1.0 + 2.0 * abs(self.step)
+        self._build_psf_table()
+        self.gauss_sigma = self._gauss_sigma() if target == "gauss" else None
+        self._kernels = {}
+        self._impulse = {}
+
+    # -- the PSF's Fourier transform (GalSim's InterpolatedImage model) ------------------
+    def _psf_dft(self, qy: np.ndarray, qx: np.ndarray) -> np.ndarray:
+        """Exact DFT sum_m P_m exp(-i q.x_m) on the tensor grid qy x qx (arcsec^-1)."""
+        my, mx = self.psf_image.shape
+        ys = (np.arange(my) - (my - 1) / 2) * self.psf_pixel_scale
+        xs = (np.arange(mx) - (mx - 1) / 2) * self.psf_pixel_scale
+        ey = np.exp(-1j * np.outer(qy, ys))
+        ex = np.exp(-1j * np.outer(xs, qx))
+        return ey @ self.psf_image @ ex
+
+    def _build_psf_table(self):
+        # Table of the PSF DFT for interpolation at sheared/dilated arguments; the DFT is
+        # band-limited in position to the stamp, so 16x the critical k-sampling makes cubic
+        # interpolation accurate to ~(1/31)^4 ~ 1e-6.
+        extent = max(self.psf_image.shape) * self.psf_pixel_scale
+        self._dq = 2 * np.pi / (_PSF_TABLE_OVERSAMPLE * extent)
+        qmax = self.q_cut * self.dilation * (1 + 3 * abs(self.step)) + 4 * self._dq
+        self._nq = int(np.ceil(qmax / self._dq))
+        q = self._dq * np.arange(-self._nq, self._nq + 1)
+        table = self._psf_dft(q, q)
+        self._table_re = ndimage.spline_filter(table.real, order=3, mode="nearest")
+        self._table_im = ndimage.spline_filter(table.imag, order=3, mode="nearest")
+
+    def psf_k(self, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+        """FT of the lanczos15-interpolated PSF at arbitrary (qx, qy), arcsec^-1 (interpolated)."""
+        cy = qy / self._dq + self._nq
+        cx = qx / self._dq + self._nq
+        if np.any(np.abs(qx) > self._dq * (self._nq - 2)) or np.any(
+                np.abs(qy) > self._dq * (self._nq - 2)):
+            raise AssertionError("PSF k-table too small")  # internal invariant
+        coords = np.stack([cy.ravel(), cx.ravel()])
+        re = ndimage.map_coordinates(self._table_re, coords, order=3, prefilter=False)
+        im = ndimage.map_coordinates(self._table_im, coords, order=3, prefilter=False)
+        lk = _lanczos_k(qx * self.psf_pixel_scale) * _lanczos_k(qy * self.psf_pixel_scale)
+        return (re + 1j * im).reshape(qx.shape) * lk
+
+    def _gauss_sigma(self) -> float:
+        # Smallest sigma with exp(-sigma^2 k^2 / 2) pix(k) <= |P^(dilation k)| in the image band.
+        band = np.pi / self.pixel_scale
+        kk = np.linspace(band / 64, band, 64)
+        phi = np.linspace(0, np.pi, 73)
+        qx = np.outer(np.cos(phi), kk)
+        qy = np.outer(np.sin(phi), kk)
+        inside = (np.abs(qx) <= band) & (np.abs(qy) <= band)
+        mod = np.abs(self.psf_k(self.dilation * qx, self.dilation * qy))
+        pix = np.abs(np.sinc(qx * self.pixel_scale / (2 * np.pi))
+                     * np.sinc(qy * self.pixel_scale / (2 * np.pi)))
+        if np.any(mod[inside] <= self.psf_kmin):
+            raise MetacalError("target='gauss' is impossible: the PSF transform vanishes inside "
+                               "the image band (use target='dilate')")
+        ratio = np.minimum(mod / pix, 1.0)
+        sig2 = -2 * np.log(ratio[inside]) / (qx[inside] ** 2 + qy[inside] ** 2)
+        return float(np.sqrt(max(sig2.max(), 0.0)))
+
+    def target_k(self, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+        """FT of the reconvolution PSF P_meta at (qx, qy)."""
+        if self.target == "dilate":
+            return self.psf_k(self.dilation * qx, self.dilation * qy)
+        s = self.gauss_sigma
+        pix = (np.sinc(qx * self.pixel_scale / (2 * np.pi))
+               * np.sinc(qy * self.pixel_scale / (2 * np.pi)))
+        return np.exp(-0.5 * s * s * (qx * qx + qy * qy)) * pix
+
+    def target_galsim(self):
+        """P_meta as a GalSim object (for drawing and for the reference implementation)."""
+        import galsim
+        if self.target == "dilate":
+            psf = galsim.InterpolatedImage(galsim.Image(self.psf_image, scale=self.psf_pixel_scale),
+                                           x_interpolant=f"lanczos{_LANCZOS_ORDER}")
+            return psf.dilate(self.dilation)
+        return galsim.Convolve(galsim.Gaussian(sigma=self.gauss_sigma),
+                               galsim.Pixel(self.pixel_scale))
+
+    @functools.cached_property
+    def psf_meta_image(self) -> np.ndarray:
+        """P_meta drawn (no_pixel: it contains the pixel) at psf_pixel_scale, the PSF's shape."""
+        my, mx = self.psf_image.shape
+        im = self.target_galsim().drawImage(nx=mx, ny=my, scale=self.psf_pixel_scale,
+                                            method="no_pixel")
+        return im.array.astype(np.float64)
+
+    # -- k-space kernels per padded shape --------------------------------------------------
+    def _padded_shape(self, shape) -> tuple[int, int]:
+        return tuple(sfft.next_fast_len(n + 2 * self.pad, real=True) for n in shape)
+
+    def _kernel(self, padded: tuple[int, int], mcal_type: str):
+        key = (padded, mcal_type)
+        if key in self._kernels:
+            return self._kernels[key]
+        ny, nx = padded
+        s = self.oversample
+        p = self.pixel_scale
+        # Frequencies kept: |q| <= q_cut on the oversampled grid (fft order in y, rfft in x).
+        ky_max = min(int(np.floor(self.q_cut * ny * p / (2 * np.pi))), s * ny // 2 - 1)
+        kx_max = min(int(np.floor(self.q_cut * nx * p / (2 * np.pi))), s * nx // 2 - 1)
+        ky = np.concatenate([np.arange(0, ky_max + 1), np.arange(-ky_max, 0)])
+        kx = np.arange(0, kx_max + 1)
+        qy = 2 * np.pi * ky / (ny * p)
+        qx = 2 * np.pi * kx / (nx * p)
+        QX, QY = np.meshgrid(qx, qy)
+        lk = _lanczos_k(qx * p)[None, :] * _lanczos_k(qy * p)[:, None]
+        den = self._psf_dft(qy, qx) * (_lanczos_k(qx * self.psf_pixel_scale)[None, :]
+                                       * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
+        sinv = np.linalg.inv(_shear_matrix(*self.shears[mcal_type]))
+        num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY, sinv[1, 0] * QX + sinv[1, 1] * QY)
+        # Regularised division: exact where |P^| >> psf_kmin, smoothly zero where the PSF
+        # carries no signal (a sharp cut there would ring in real space).
+        kern = lk * num * np.conj(den) / (np.abs(den) ** 2 + self.psf_kmin ** 2)
+        # The factor oversample^2 turns the fine inverse DFT into samples of Q (module
+        # docstring). Sheared types: B-spline prefilter applied here, in k-space. noshear
+        # needs no resampling (its output pixels are fine-grid nodes).
+        kern = kern * (s * s)
+        if mcal_type != "noshear":
+            w_y = 2 * np.pi * ky / (s * ny)
+            w_x = 2 * np.pi * kx / (s * nx)
+            kern = kern / (_bspline_k(w_y, self.spline_order)[:, None]
+                           * _bspline_k(w_x, self.spline_order)[None, :])
+        # Gather map from the rfft2 of the padded image (kx > nx/2 via Hermitian symmetry).
+        direct = kx <= nx // 2
+        gather = dict(ky=ky % ny, ky_neg=(-ky) % ny, kx_direct=kx[direct],
+                      kx_conj=(nx - kx[~direct]) % nx, n_direct=int(direct.sum()))
+        out = (kern, ky_max, gather)
+        self._kernels[key] = out
+        return out
+
+    def apply(self, image: np.ndarray, mcal_type: str) -> np.ndarray:
+        """MetaCalibration image of type ``mcal_type`` for a finite image (same shape, float64).
+
+        No noise fix, no mask handling: see :func:`metacalibrate`.
+        """
+        image = np.asarray(image, dtype=np.float64)
+        shape = image.shape
+        padded = self._padded_shape(shape)
+        kern, ky_max, gth = self._kernel(padded, mcal_type)
+        f = sfft.rfft2(image, s=padded)
+        spec = np.empty(kern.shape, dtype=np.complex128)
+        nd = gth["n_direct"]
+        spec[:, :nd] = f[gth["ky"][:, None], gth["kx_direct"][None, :]]
+        spec[:, nd:] = np.conj(f[gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
+        spec *= kern
+        s = self.oversample
+        fy, fx = s * padded[0], s * padded[1]
+        z = np.zeros((fy, fx // 2 + 1), dtype=np.complex128)
+        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
+        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
+        coeffs = sfft.irfft2(z, s=(fy, fx))
+        if mcal_type == "noshear":
+            return np.ascontiguousarray(coeffs[:shape[0] * s:s, :shape[1] * s:s])
+        # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
+        # fine-grid node m sits at m / s - c.
+        sinv = np.linalg.inv(_shear_matrix(*self.shears[mcal_type]))
+        m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
+        c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
+        offset = s * c - m_yx @ c
+        return ndimage.affine_transform(coeffs, m_yx, offset=offset, output_shape=shape,
+                                        order=self.spline_order, mode="grid-wrap",
+                                        prefilter=False)
+
+    def impulse_response(self, mcal_type: str) -> np.ndarray:
+        """Response to a unit pixel at the centre of a (4 pad + 1)^2 image (cached)."""
+        if mcal_type not in self._impulse:
+            n = 4 * self.pad + 1
+            delta = np.zeros((n, n))
+            delta[n // 2, n // 2] = 1.0
+            self._impulse[mcal_type] = self.apply(delta, mcal_type)
+        return self._impulse[mcal_type]
+
+    def noise_gain(self, mcal_type: str) -> float:
+        """Output/input variance ratio for white noise (sum of the squared impulse response)."""
+        return float(np.sum(self.impulse_response(mcal_type) ** 2))
+
+    @functools.cached_property
+    def mask_radius(self) -> float:
+        """Radius (pixels) beyond which a masked pixel's influence is < mask_threshold."""
+        h = np.abs(self.impulse_response("noshear"))
+        n = h.shape[0] // 2
+        y, x = np.indices(h.shape) - n
+        big = h > self.mask_threshold * h.max()
+        return float(np.sqrt(x[big] ** 2 + y[big] ** 2).max())
+
+
+@dataclasses.dataclass
+class MetacalResult:
+    """The five MetaCalibration images of one exposure (or cell) and their noise.
+
+    Attributes
+    ----------
+    images : dict str -> (ny, nx) float64 array
+        One image per type in ``MCAL_TYPES``, at the exposure's pixel scale and shape.
+    psf_image : (my, mx) float64 array
+        The reconvolution PSF P_meta drawn at ``psf_pixel_scale`` (same for all five types).
+    psf_pixel_scale : float
+        Arcsec per pixel of ``psf_image``.
+    noise_variance : dict str -> float or (ny, nx) array
+        Per-pixel noise variance of each image after the fix (2 x gain x input variance; the
+        gain is ~1 for the dilated target). Detection thresholds and S/N use it (method.md 4.5).
+    mask : (ny, nx) bool array
+        True where an output pixel is within reach of a masked input pixel (flag objects there).
+    step, target : the MetaCalibration settings used.
+    """
+
+    images: dict
+    psf_image: np.ndarray
+    psf_pixel_scale: float
+    noise_variance: dict
+    mask: np.ndarray
+    step: float
+    target: str
+
+    def as_dict(self) -> dict:
+        """{type: (image, psf_image)}, the :func:`metacal_images` return value."""
+        return {t: (self.images[t], self.psf_image) for t in MCAL_TYPES}
+
+
+def metacal_galsim_reference(image: np.ndarray, operator: MetacalOperator) -> dict:
+    """The literal GalSim construction of method.md section 4 (the reference): {type: image}."""
+    import galsim
+    p = operator.pixel_scale
+    img = galsim.InterpolatedImage(galsim.Image(np.asarray(image, np.float64), scale=p),
+                                   x_interpolant=f"lanczos{_LANCZOS_ORDER}")
+    psf = galsim.InterpolatedImage(galsim.Image(operator.psf_image,
+                                                scale=operator.psf_pixel_scale),
+                                   x_interpolant=f"lanczos{_LANCZOS_ORDER}")
+    deconvolved = galsim.Convolve(img, galsim.Deconvolve(psf))
+    target = operator.target_galsim()
+    ny, nx = np.shape(image)
+    out = {}
+    for t, (g1, g2) in operator.shears.items():
+        obj = galsim.Convolve(deconvolved.shear(g1=g1, g2=g2), target)
+        out[t] = obj.drawImage(nx=nx, ny=ny, scale=p, method="no_pixel").array.astype(np.float64)
+    return out
+
+
+def _check_exposure(exposure):
+    for name in ("image", "psf_image", "psf_pixel_scale", "pixel_scale", "variance"):
+        if not hasattr(exposure, name):
+            raise MetacalError(f"exposure has no attribute {name!r}; pass a bsm_ml Exposure")
+
+
+def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
+                  fixnoise: bool = True, rng: np.random.Generator | None = None,
+                  method: str = "fourier", operator: MetacalOperator | None = None
+                  ) -> MetacalResult:
+    """MetaCalibration images of an Exposure with the correlated-noise fix (method.md 4).
+
+    Parameters
+    ----------
+    exposure : Exposure
+        Image (sky-subtracted), effective PSF image (any oversampling), variance, mask.
+    step : float
+        Shear step gamma (0.01).
+    target : {"dilate", "gauss"}
+        Reconvolution PSF (see :class:`MetacalOperator`).
+    fixnoise : bool
+        Add the 90-degree-rotated, identically processed noise image (needs ``rng``).
+    rng : numpy.random.Generator
+        Source of the noise image; required when ``fixnoise``.
+    method : {"fourier", "galsim"}
+        Fast k-space implementation or the literal GalSim reference (same model).
+    operator : MetacalOperator, optional
+        Reuse precomputed kernels across cells of one exposure (must match PSF and settings).
+
+    Returns
+    -------
+    MetacalResult
+    """
+    _check_exposure(exposure)
+    if fixnoise and not isinstance(rng, np.random.Generator):
+        raise MetacalError("fixnoise=True needs rng, a numpy.random.Generator (the noise image "
+                           f"must be reproducible); got {type(rng).__name__}")
+    if method not in ("fourier", "galsim"):
+        raise MetacalError(f"method must be 'fourier' or 'galsim', got {method!r}")
+    if operator is None:
+        operator = MetacalOperator(exposure.psf_image, exposure.psf_pixel_scale,
+                                   exposure.pixel_scale, step=step, target=target)
+    elif (operator.step != step or operator.target != target
+          or operator.pixel_scale != exposure.pixel_scale
+          or operator.psf_image.shape != np.shape(exposure.psf_image)
+          or not np.array_equal(operator.psf_image, exposure.psf_image)):
+        raise MetacalError("operator was built for another PSF, pixel scale, step or target")
+
+    image = np.asarray(exposure.image, dtype=np.float64)
+    mask = getattr(exposure, "mask", None)
+    good = np.isfinite(image) if mask is None else (np.asarray(mask) == 0) & np.isfinite(image)
+    image = np.where(good, image, 0.0)
+    variance = exposure.variance
+    var_map = np.broadcast_to(np.asarray(variance, dtype=np.float64), image.shape)
+    if not np.all(np.isfinite(var_map[good]) & (var_map[good] > 0)):
+        raise MetacalError("variance must be positive and finite on unmasked pixels")
+
+    if method == "galsim":
+        def run(img):
+            return metacal_galsim_reference(img, operator)
+    else:
+        def run(img):
+            return {t: operator.apply(img, t) for t in MCAL_TYPES}
+
+    images = run(image)
+    if fixnoise:
+        noise = rng.standard_normal(image.shape) * np.sqrt(np.where(good, var_map, 0.0))
+        processed = run(np.ascontiguousarray(np.rot90(noise)))
+        for t in MCAL_TYPES:
+            images[t] = images[t] + np.rot90(processed[t], k=-1)
+
+    factor = 2.0 if fixnoise else 1.0
+    scalar = np.ndim(variance) == 0
+    noise_variance = {t: factor * operator.noise_gain(t) * (float(variance) if scalar
+                                                             else var_map.copy())
+                      for t in MCAL_TYPES}
+
+    if good.all():
+        out_mask = np.zeros(image.shape, dtype=bool)
+    else:
+        # Footprint of masked pixels: impulse-response radius plus the largest shear move.
+        shift = abs(step) * 0.5 * np.hypot(*image.shape) * 1.01 + 1.0
+        dist = ndimage.distance_transform_edt(good)
+        out_mask = dist <= operator.mask_radius + shift
+    return MetacalResult(images=images, psf_image=operator.psf_meta_image,
+                         psf_pixel_scale=operator.psf_pixel_scale,
+                         noise_variance=noise_variance, mask=out_mask, step=step, target=target)
+
+
+def metacal_images(exposure, *, step: float = 0.01, target: str = "dilate",
+                   fixnoise: bool = True, rng: np.random.Generator | None = None) -> dict:
+    """MetaCalibration images of an Exposure (method.md section 4).
+
+    Returns ``{type: (image, psf_image)}`` for type in noshear, 1p, 1m, 2p, 2m: the image at the
+    exposure's pixel scale and shape, and the reconvolution PSF P_meta drawn at
+    ``exposure.psf_pixel_scale`` with the input PSF's shape (both float64). The post-fix noise
+    variance and the mask of pixels touched by masked input are in :func:`metacalibrate`'s
+    :class:`MetacalResult`, which this wraps.
+    """
+    return metacalibrate(exposure, step=step, target=target, fixnoise=fixnoise,
+                         rng=rng).as_dict()
