@@ -1,0 +1,148 @@
+"""``bsm-ml simulate``: FITS exposures, their truth and the resolved config from a YAML config.
+
+    bsm-ml simulate CONFIG.yaml -o DIR [--jobs N]
+    bsm-ml simulate --default -o DIR          (bsm_ml/configs/default.yaml)
+
+Writes into DIR:
+
+- ``{exposure_id}.fits``, one per exposure (``Exposure.write``: atomic, so an existing file is a
+  finished exposure and a re-run skips it);
+- ``truth.parquet``: the truth tables of all exposures with ``exposure_id`` and ``field_id``,
+  rebuilt from the FITS files at the end (atomically);
+- ``config_resolved.yaml``: the config and every field's resolved values. A re-run into a DIR
+  whose resolved config differs is refused rather than mixing two runs.
+
+Fields run in parallel over ``--jobs`` local processes; every field has its own seed
+(``config.field_seed``), so the files do not depend on ``--jobs``.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from .config import SimConfig
+from .scene import exposure_id, simulate_field, variant_list
+
+__all__ = ["add_arguments", "run", "run_simulation", "default_config_path"]
+
+
+def default_config_path() -> Path:
+    return Path(str(resources.files("bsm_ml") / "configs" / "default.yaml"))
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("config", nargs="?", help="YAML config (see bsm_ml/sim/config.py)")
+    parser.add_argument("--default", action="store_true",
+                        help="use the built-in default config (a small Euclid-like run)")
+    parser.add_argument("-o", "--output", required=True, help="output directory")
+    parser.add_argument("--jobs", type=int, default=1, help="local worker processes (1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    if bool(args.config) == bool(args.default):
+        raise ValueError("give either a CONFIG.yaml or --default (not both)")
+    path = default_config_path() if args.default else Path(args.config)
+    cfg = SimConfig.from_yaml(path)
+    done = run_simulation(cfg, args.output, jobs=args.jobs, progress=not args.no_progress)
+    print(f"{done} exposures in {args.output}")
+    return 0
+
+
+def _field_exposure_ids(field_id, cfg) -> list[str]:
+    return [exposure_id(field_id, *v) for v in variant_list(cfg.variants)]
+
+
+def _simulate_and_write(field_id, seed, cfg, out_dir) -> list[str]:
+    """Worker: simulate one field, write the exposures not yet on disk."""
+    out_dir = Path(out_dir)
+    written = []
+    for exp in simulate_field(cfg, np.random.default_rng(seed), field_id, seed=seed):
+        path = out_dir / f"{exp.exposure_id}.fits"
+        if not path.exists():
+            exp.write(path)
+            written.append(exp.exposure_id)
+    return written
+
+
+def run_simulation(cfg: SimConfig, out_dir, jobs: int = 1, progress: bool = True) -> int:
+    """Simulate every field of ``cfg`` into ``out_dir``; returns the number of exposures there.
+
+    Exposures already in ``out_dir`` are kept (resumption); see the module doc.
+    """
+    from tqdm import tqdm
+
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    resolved = cfg.resolved_dict()
+    text = yaml.safe_dump(resolved, sort_keys=False)
+    cfg_path = out_dir / "config_resolved.yaml"
+    if cfg_path.exists():
+        if yaml.safe_load(cfg_path.read_text()) != yaml.safe_load(text):
+            raise ValueError(f"{out_dir}: holds a run with a different config "
+                             f"({cfg_path}); use a new output directory")
+    else:
+        _atomic_write_text(cfg_path, text)
+
+    fields = cfg.field_configs()
+    todo = [(fid, seed, fcfg) for fid, seed, fcfg in fields
+            if not all((out_dir / f"{e}.fits").exists() for e in _field_exposure_ids(fid, fcfg))]
+    bar = tqdm(total=len(fields), initial=len(fields) - len(todo), unit="field",
+               desc="simulate", disable=not progress)
+    if jobs == 1:
+        for item in todo:
+            _simulate_and_write(*item, out_dir)
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(_simulate_and_write, *item, out_dir) for item in todo]
+            for fut in as_completed(futures):
+                fut.result()
+                bar.update()
+    bar.close()
+
+    ids = [(fid, e) for fid, _, fcfg in fields for e in _field_exposure_ids(fid, fcfg)]
+    write_truth_table(out_dir, ids)
+    return len(ids)
+
+
+def write_truth_table(out_dir, ids) -> Path:
+    """Concatenate the TRUTH HDUs of the exposures ``ids`` [(field_id, exposure_id)] into
+    ``out_dir/truth.parquet`` (atomically)."""
+    from astropy.io import fits
+    from astropy.table import Table
+
+    from ..exposure import ExposureError
+
+    parts = []
+    for fid, eid in ids:
+        path = Path(out_dir) / f"{eid}.fits"
+        try:
+            with fits.open(path, memmap=False) as hdul:
+                table = Table.read(hdul["TRUTH"]).to_pandas()
+        except (OSError, KeyError, ValueError) as err:
+            raise ExposureError(f"{path}: cannot read its TRUTH table ({err})") from err
+        table.insert(0, "field_id", fid)
+        table.insert(0, "exposure_id", eid)
+        parts.append(table)
+    truth = pd.concat(parts, ignore_index=True)
+    path = Path(out_dir) / "truth.parquet"
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    truth.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+    return path
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

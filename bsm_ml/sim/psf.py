@@ -1,0 +1,192 @@
+"""Simulated PSFs (method.md section 6) and the effective-PSF image stored with an exposure.
+
+Profiles (all in arcsec, before the pixel):
+
+- ``airy``: Euclid-like, wavelength 800 nm, diameter 1.2 m, obscuration 0.3;
+- ``moffat``: ground-based, beta = 2, FWHM 0.7";
+- ``double_moffat``: an ellipticity gradient: a core Moffat with 0.8 x the FWHM and 70% of the flux,
+  sheared by g = eps, plus a wing Moffat with 1.4 x the FWHM and 30% of the flux, sheared by
+  g = -eps (the same |eps| rotated by 90 degrees);
+- ``gaussian``: FWHM 0.2" (the case where KSB is nearly exact).
+
+Anisotropy: a PSF "with ellipticity eps" is the round profile sheared by g = (e1, e2) (method.md
+section 2); ``size_scale`` dilates it (R^2 scales by size_scale^2).
+
+The stored PSF image is the EFFECTIVE PSF (optics convolved with the image pixel, the pixel
+entering exactly once; method.md section 10): ``Convolve(psf, Pixel(pixel_scale))`` drawn with
+``method='no_pixel'`` at ``pixel_scale / oversampling``, odd size, centred on the central pixel,
+normalised to unit sum. Sampled at every ``oversampling``-th pixel from the centre it equals the
+image-scale drawing ``psf.drawImage(scale=pixel_scale)`` (up to the normalisation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import galsim
+import numpy as np
+
+__all__ = ["PSF_KINDS", "PSFSpec", "effective_psf_image", "psf_wing_bound", "PSF_GSPARAMS"]
+
+PSF_KINDS = ("airy", "moffat", "double_moffat", "gaussian")
+
+#: Accurate settings for drawing the stored PSF image (done once per exposure).
+#: folding_threshold 2e-3 gives pixel errors of 6e-6 of the peak for the Euclid Airy against a
+#: 4x tighter reference, in 0.2 s (1e-3: 7e-7 in 1 s).
+PSF_GSPARAMS = galsim.GSParams(folding_threshold=2e-3, maxk_threshold=1e-5,
+                               kvalue_accuracy=1e-6, maximum_fft_size=16384)
+
+
+@dataclasses.dataclass(frozen=True)
+class PSFSpec:
+    """Parameters of one simulated PSF.
+
+    Parameters
+    ----------
+    kind : str
+        One of ``PSF_KINDS``.
+    e1, e2 : float
+        Ellipticity (shear-like; the profile is the round one sheared by g = (e1, e2)). For
+        ``double_moffat`` this is the core's; the wing has (-e1, -e2).
+    size_scale : float
+        Dilation of the profile (1 = the nominal size).
+    fwhm_arcsec : float
+        FWHM of the Moffat (and, scaled by 0.8 / 1.4, of the double Moffat's components) or of the
+        Gaussian; unused for the Airy.
+    beta : float
+        Moffat index.
+    lam_nm, diam_m, obscuration : float
+        Airy parameters.
+    """
+
+    kind: str
+    e1: float = 0.0
+    e2: float = 0.0
+    size_scale: float = 1.0
+    fwhm_arcsec: float = 0.7
+    beta: float = 2.0
+    lam_nm: float = 800.0
+    diam_m: float = 1.2
+    obscuration: float = 0.3
+
+    def __post_init__(self):
+        if self.kind not in PSF_KINDS:
+            raise ValueError(f"unknown PSF kind {self.kind!r}; choose one of {PSF_KINDS}")
+        if not (np.isfinite(self.size_scale) and self.size_scale > 0):
+            raise ValueError(f"psf_size_scale must be positive, got {self.size_scale}")
+        if not np.hypot(self.e1, self.e2) < 1:
+            raise ValueError(f"PSF ellipticity |(e1, e2)| = |({self.e1}, {self.e2})| must be < 1")
+
+    def with_sign(self, sign: int) -> "PSFSpec":
+        """The psf_sign variant: ellipticity multiplied by ``sign`` (+1 or -1)."""
+        return dataclasses.replace(self, e1=sign * self.e1, e2=sign * self.e2)
+
+    def with_model_error(self, delta_e1=0.0, delta_e2=0.0, delta_r2=0.0) -> "PSFSpec":
+        """A wrong PSF model: ellipticity + (delta_e1, delta_e2) and R^2 -> R^2 (1 + delta_r2).
+
+        R^2 = P11 + P22 scales with the square of the dilation, so the size error is a dilation
+        by sqrt(1 + delta_r2) of the profile before the pixel.
+        """
+        if not 1 + delta_r2 > 0:
+            raise ValueError(f"psf_model_delta_r2 must be > -1, got {delta_r2}")
+        return dataclasses.replace(self, e1=self.e1 + delta_e1, e2=self.e2 + delta_e2,
+                                   size_scale=self.size_scale * np.sqrt(1 + delta_r2))
+
+    def round_profile(self, gsparams=None) -> galsim.GSObject:
+        """The profile before shear and dilation (for double_moffat: the sum, unsheared)."""
+        return self._build(0.0, 0.0, gsparams)
+
+    def galsim(self, gsparams=None) -> galsim.GSObject:
+        """The (anisotropic, dilated) optical PSF as a GalSim object, unit flux, no pixel."""
+        return self._build(self.e1, self.e2, gsparams).dilate(self.size_scale)
+
+    def components(self, gsparams=None):
+        """The double Moffat's (core, wing) sheared components (one item for other kinds)."""
+        if self.kind != "double_moffat":
+            return [self.galsim(gsparams)]
+        core, wing = self._double_moffat_parts(gsparams)
+        return [core.shear(g1=self.e1, g2=self.e2).dilate(self.size_scale),
+                wing.shear(g1=-self.e1, g2=-self.e2).dilate(self.size_scale)]
+
+    def _double_moffat_parts(self, gsparams):
+        core = galsim.Moffat(beta=self.beta, fwhm=0.8 * self.fwhm_arcsec, flux=0.7,
+                             gsparams=gsparams)
+        wing = galsim.Moffat(beta=self.beta, fwhm=1.4 * self.fwhm_arcsec, flux=0.3,
+                             gsparams=gsparams)
+        return core, wing
+
+    def _build(self, e1, e2, gsparams):
+        if self.kind == "airy":
+            base = galsim.Airy(lam=self.lam_nm, diam=self.diam_m, obscuration=self.obscuration,
+                               scale_unit=galsim.arcsec, gsparams=gsparams)
+        elif self.kind == "moffat":
+            base = galsim.Moffat(beta=self.beta, fwhm=self.fwhm_arcsec, gsparams=gsparams)
+        elif self.kind == "gaussian":
+            base = galsim.Gaussian(fwhm=self.fwhm_arcsec, gsparams=gsparams)
+        else:
+            core, wing = self._double_moffat_parts(gsparams)
+            return galsim.Sum(core.shear(g1=e1, g2=e2), wing.shear(g1=-e1, g2=-e2))
+        return base.shear(g1=e1, g2=e2)
+
+    def meta(self, prefix: str = "psf_") -> dict:
+        """Scalar parameters for the exposure metadata (the ellipticity has its own keys)."""
+        return {f"{prefix}{k}": v for k, v in dataclasses.asdict(self).items()
+                if k not in ("e1", "e2")}
+
+
+def effective_psf_image(psf: galsim.GSObject, pixel_scale: float, oversampling: int,
+                        stamp_size: int) -> np.ndarray:
+    """The effective PSF (pixel included once) as an odd, centred, unit-sum array.
+
+    Parameters
+    ----------
+    psf : GSObject
+        Optical PSF, no pixel.
+    pixel_scale : float
+        Image pixel scale in arcsec (the pixel that is convolved in).
+    oversampling : int
+        The PSF image is sampled at ``pixel_scale / oversampling``.
+    stamp_size : int
+        Width in image pixels; the array has ``stamp_size * oversampling`` pixels, plus one if
+        that is even, so that the PSF centre falls on the central pixel.
+    """
+    if int(oversampling) != oversampling or oversampling < 1:
+        raise ValueError(f"oversampling must be a positive integer, got {oversampling}")
+    if int(stamp_size) != stamp_size or stamp_size < 3:
+        raise ValueError(f"psf_stamp_size must be an integer >= 3, got {stamp_size}")
+    n = int(stamp_size) * int(oversampling)
+    n += 1 - n % 2
+    eff = galsim.Convolve(psf, galsim.Pixel(pixel_scale, gsparams=PSF_GSPARAMS),
+                          gsparams=PSF_GSPARAMS)
+    img = eff.drawImage(nx=n, ny=n, scale=pixel_scale / oversampling, method="no_pixel",
+                        dtype=np.float64).array
+    return img / img.sum()
+
+
+def psf_wing_bound(spec: PSFSpec, pixel_scale: float, r_max_arcsec: float):
+    """Upper bound on the PSF light one image pixel receives at distance >= rho.
+
+    Returns ``(rho, frac)``: increasing radii in arcsec and the largest fraction of the PSF flux
+    that any image pixel whose centre lies at least ``rho`` from the PSF centre can receive,
+    non-increasing. A source of flux F truncated at radius t then puts less than F * frac(rho)
+    into any pixel beyond t + rho, which sizes the drawing stamps (scene.py).
+
+    The bound is built from each round component's radial profile: a shear g shrinks no radius
+    by more than sqrt((1 - |g|) / (1 + |g|)) and a dilation s scales radii by s and surface
+    brightness by 1 / s^2; a pixel reaches half a diagonal closer to the centre than its own
+    centre; the components' bounds add.
+    """
+    fine = pixel_scale / 20.0                       # resolves the Airy rings (period ~1.4 px)
+    r = np.arange(0.0, r_max_arcsec + fine, fine)
+    total = np.zeros_like(r)
+    if spec.kind == "double_moffat":
+        parts = spec._double_moffat_parts(None)
+    else:
+        parts = [spec.round_profile()]
+    e = np.hypot(spec.e1, spec.e2)
+    shrink = np.sqrt((1 - e) / (1 + e)) / spec.size_scale
+    for prof in parts:
+        sb = np.array([prof.xValue(galsim.PositionD(ri, 0.0)) for ri in r * shrink])
+        total += np.maximum.accumulate(sb[::-1])[::-1] / spec.size_scale**2
+    # 1.05: margin for ring peaks between the radial samples.
+    return r + pixel_scale / np.sqrt(2), 1.05 * total * pixel_scale**2

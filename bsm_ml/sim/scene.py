@@ -1,0 +1,324 @@
+"""Simulated fields: layouts, noise, shear, matched variants (method.md sections 6, 10, 11).
+
+One *field* is a set of galaxies at fixed positions with one pixel-noise realisation. It is drawn
+in matched *variants* that share galaxies, positions and noise (method.md section 6):
+
+- ``shear_sign``: applied shear +g and -g (m from the difference, c from the sum);
+- ``rotation``: every galaxy rotated by 90 degrees in place (its intrinsic polarisation flips
+  sign, positions stay), so intrinsic shapes cancel;
+- ``psf_sign``: PSF ellipticity +eps and -eps (the PSF-induced additive bias from the difference).
+
+The variants present form a product: [shear_sign, rotation] gives 2 x 2 = 4 exposures, all three
+give 8.
+
+Geometry (method.md section 2): pixel (i, j) is ``image[j, i]`` and its centre has coordinates
+x = i, y = j (0-based, x = column). The image centre is ((nx - 1)/2, (ny - 1)/2); the shear acts
+about it. The shear g = |g| (cos 2 phi, sin 2 phi) with phi = ``shear_angle_deg``; it always
+shears the galaxies and, with ``lens_positions``, also maps their positions x -> A(g) x with
+GalSim's shear matrix (off by default: in +g/-g pairs lensed positions move against the shared
+noise and break the noise pairing, method.md section 11).
+
+Noise: sigma_pixel = pixel_scale * 10**(-0.4 (mu - ZP)) * noise_factor (method.md section 2).
+
+Drawing (the speed-critical part): each galaxy is a truncated Sersic (``SERSIC_TRUNC`` half-light
+radii) convolved with the PSF and drawn by FFT on its own stamp, then added into the image. The
+stamp half-width is the galaxy's extent plus the radius beyond which the PSF puts less than
+``STAMP_TOLERANCE`` noise sigma into any pixel for the galaxy's flux (``psf.psf_wing_bound``), so
+the light left out is below that level everywhere; see benchmarks/sim.md for the measured error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import galsim
+import numpy as np
+import pandas as pd
+
+from ..exposure import Exposure
+from .population import Population
+from .psf import PSFSpec, effective_psf_image, psf_wing_bound
+
+__all__ = ["Setup", "SETUPS", "VARIANTS", "GALAXY_GSPARAMS", "SERSIC_TRUNC", "STAMP_TOLERANCE",
+           "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
+           "variant_list", "exposure_id"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """An instrument: PSF family, pixel, noise and the default analysis choices.
+
+    Parameters
+    ----------
+    name : str
+    psf : PSFSpec
+        The round nominal PSF (ellipticity and size scale are set per field).
+    pixel_scale : float
+        Arcsec per pixel.
+    noise_mu : float
+        Sky noise as a surface brightness, mag/arcsec^2 (1 sigma in 1 arcsec^2).
+    sigma_w_arcsec : float
+        Default weight width of the shape measurement (stored in the exposure metadata).
+    oversampling : int
+        Default sampling of the stored PSF image relative to the image pixels.
+    psf_stamp_size : int
+        Default width of the stored PSF image, image pixels.
+    max_stamp_radius_arcsec : float
+        Largest galaxy stamp half-width (bright galaxies' PSF wings are cut there).
+    zero_point : float
+        Magnitude zero point.
+    """
+
+    name: str
+    psf: PSFSpec
+    pixel_scale: float
+    noise_mu: float
+    sigma_w_arcsec: float
+    oversampling: int
+    psf_stamp_size: int
+    max_stamp_radius_arcsec: float
+    zero_point: float = 30.0
+
+    def noise_sigma(self, noise_factor: float = 1.0) -> float:
+        """Per-pixel noise sigma in counts: pixel_scale * 10**(-0.4 (mu - ZP)) * noise_factor."""
+        return self.pixel_scale * 10 ** (-0.4 * (self.noise_mu - self.zero_point)) * noise_factor
+
+
+#: The set-ups of method.md section 6.
+SETUPS = {
+    "euclid": Setup("euclid", PSFSpec("airy"), pixel_scale=0.1, noise_mu=27.7,
+                    sigma_w_arcsec=0.2, oversampling=5, psf_stamp_size=51,
+                    max_stamp_radius_arcsec=12.8),
+    "ground": Setup("ground", PSFSpec("moffat", fwhm_arcsec=0.7, beta=2.0), pixel_scale=0.2,
+                    noise_mu=28.1, sigma_w_arcsec=0.6, oversampling=1, psf_stamp_size=41,
+                    max_stamp_radius_arcsec=12.8),
+    "ground_gradient": Setup("ground_gradient", PSFSpec("double_moffat", fwhm_arcsec=0.7,
+                                                        beta=2.0),
+                             pixel_scale=0.2, noise_mu=28.1, sigma_w_arcsec=0.6, oversampling=1,
+                             psf_stamp_size=41, max_stamp_radius_arcsec=12.8),
+    "gaussian": Setup("gaussian", PSFSpec("gaussian", fwhm_arcsec=0.2), pixel_scale=0.1,
+                      noise_mu=27.7, sigma_w_arcsec=0.2, oversampling=5, psf_stamp_size=51,
+                      max_stamp_radius_arcsec=6.4),
+}
+
+VARIANTS = ("shear_sign", "rotation", "psf_sign")
+
+#: Galaxy drawing settings. The stamp (sized by STAMP_TOLERANCE) bounds the FFT box, so GalSim's
+#: own box-size criterion (folding_threshold) may be loose; maxk_threshold sets the k-space
+#: truncation. Tuned in benchmarks/bench_sim.py against a tight reference.
+GALAXY_GSPARAMS = galsim.GSParams(folding_threshold=2e-2, maxk_threshold=1e-4,
+                                  kvalue_accuracy=1e-5, maximum_fft_size=16384)
+
+#: Sersic profiles are truncated at this many half-light radii (the half-light radius is that of
+#: the truncated profile). A fixed ratio lets every galaxy of one index share one GalSim table.
+SERSIC_TRUNC = 4.5
+
+#: Light a stamp may leave out, per pixel, in units of the noise sigma.
+STAMP_TOLERANCE = 2e-4
+
+_SERSIC_CACHE: dict = {}
+
+
+def _unit_sersic(n: float, gsparams: galsim.GSParams) -> galsim.Sersic:
+    """Unit-flux, unit-half-light-radius truncated Sersic, one object per index (GalSim caches
+    its lookup table on the object, so dilating this one is much cheaper than a new Sersic)."""
+    key = (float(n), gsparams)
+    if key not in _SERSIC_CACHE:
+        _SERSIC_CACHE[key] = galsim.Sersic(n, half_light_radius=1.0, trunc=SERSIC_TRUNC,
+                                           gsparams=gsparams)
+    return _SERSIC_CACHE[key]
+
+
+def variant_list(variants) -> list[tuple[int, bool, int]]:
+    """(shear_sign, rotated, psf_sign) for every matched variant of a field, in file order."""
+    unknown = set(variants) - set(VARIANTS)
+    if unknown:
+        raise ValueError(f"variants: unknown {sorted(unknown)}; choose from {VARIANTS}")
+    shear = (1, -1) if "shear_sign" in variants else (1,)
+    rot = (False, True) if "rotation" in variants else (False,)
+    psf = (1, -1) if "psf_sign" in variants else (1,)
+    return list(itertools.product(shear, rot, psf))
+
+
+def exposure_id(field_id: str, shear_sign: int, rotated: bool, psf_sign: int) -> str:
+    """e.g. ``f000003_gp_r1_pm``: shear +g, rotated, PSF ellipticity -eps."""
+    pm = {1: "p", -1: "m"}
+    return f"{field_id}_g{pm[shear_sign]}_r{int(rotated)}_p{pm[psf_sign]}"
+
+
+def field_layout(cfg, setup: Setup, population: Population, rng: np.random.Generator):
+    """Galaxy positions (source plane, pixels) and intrinsic properties of one field.
+
+    Grid (``layout == 'grid'`` or ``density_factor == 0``): one galaxy per grid cell of
+    ``grid_spacing_arcsec`` centred on the image, random sub-pixel offsets uniform in
+    [-0.5, 0.5) pixel, magnitudes down to ``grid_faint_mag_limit``. Random: a Poisson number
+    of galaxies (mean density_factor x population density x area) uniform over the image widened
+    by ``edge_margin_arcsec`` on each side (galaxies just outside put light in), magnitudes down
+    to ``faint_mag_limit``.
+
+    Returns a DataFrame with x, y (pixels, source plane) and the population columns.
+    """
+    n_pix = cfg.image_size
+    p = setup.pixel_scale
+    centre = (n_pix - 1) / 2.0
+    if cfg.layout == "grid" or cfg.density_factor == 0:
+        spacing = cfg.grid_spacing_arcsec / p
+        n_side = max(int(n_pix // spacing), 1)
+        ticks = centre + (np.arange(n_side) - (n_side - 1) / 2.0) * spacing
+        gx, gy = np.meshgrid(ticks, ticks)
+        n = gx.size
+        x = gx.ravel() + rng.uniform(-0.5, 0.5, n)
+        y = gy.ravel() + rng.uniform(-0.5, 0.5, n)
+        faint = cfg.grid_faint_mag_limit
+    else:
+        margin = cfg.edge_margin_arcsec / p
+        side = n_pix + 2 * margin
+        area_arcmin2 = (side * p / 60.0) ** 2
+        n = int(rng.poisson(cfg.density_factor * population.density() * area_arcmin2))
+        x = rng.uniform(-margin, n_pix - 1 + margin, n)
+        y = rng.uniform(-margin, n_pix - 1 + margin, n)
+        faint = None
+    gals = population.draw(n, rng, zero_point=setup.zero_point, faint_mag_limit=faint)
+    gals.insert(0, "y", y)
+    gals.insert(0, "x", x)
+    return gals
+
+
+def stamp_half_widths(gals: pd.DataFrame, psf: PSFSpec, pixel_scale: float,
+                      noise_sigma: float, max_radius_arcsec: float, max_shear: float = 0.0,
+                      tolerance: float = STAMP_TOLERANCE) -> np.ndarray:
+    """Half-width in pixels of each galaxy's square stamp (see the module doc).
+
+    The galaxy's extent is its truncation radius stretched by its intrinsic ellipticity and by
+    the largest applied shear; beyond it the PSF wings must fall below ``tolerance`` x
+    ``noise_sigma`` per pixel for the galaxy's flux.
+    """
+    rho, frac = psf_wing_bound(psf, pixel_scale, max_radius_arcsec)
+    e = np.hypot(gals["e1_int"], gals["e2_int"]).to_numpy()
+    stretch = np.sqrt((1 + e) / (1 - e)) * np.sqrt((1 + max_shear) / (1 - max_shear))
+    extent = SERSIC_TRUNC * gals["r_half_arcsec"].to_numpy() * stretch
+    need = tolerance * noise_sigma / gals["flux"].to_numpy()
+    idx = np.searchsorted(-frac, -need, side="left")
+    wing = np.where(idx < rho.size, rho[np.minimum(idx, rho.size - 1)], max_radius_arcsec)
+    half = np.ceil(np.minimum(extent + wing, max_radius_arcsec) / pixel_scale).astype(int) + 1
+    return half
+
+
+def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
+                  pixel_scale: float, shear=(0.0, 0.0),
+                  gsparams: galsim.GSParams = GALAXY_GSPARAMS) -> np.ndarray:
+    """Noiseless image of the galaxies ``gals`` convolved with ``psf``, one stamp each.
+
+    Each galaxy is the unit truncated Sersic of index ``sersic_n`` dilated to ``r_half_arcsec``,
+    given ``flux``, sheared by its intrinsic (``e1_int``, ``e2_int``) and then by ``shear`` (the
+    lensing shear), centred at image position (``x``, ``y``) in pixels (0-based). Stamps are
+    squares of half-width ``half_widths`` pixels around the nearest pixel. Returns a (ny, nx)
+    float64 array.
+    """
+    ny, nx = shape
+    image = galsim.ImageD(galsim.BoundsI(0, nx - 1, 0, ny - 1), scale=pixel_scale)
+    cols = [gals[c].to_numpy() for c in
+            ("x", "y", "flux", "r_half_arcsec", "sersic_n", "e1_int", "e2_int")]
+    g1, g2 = shear
+    for x, y, flux, r_h, n, e1, e2, h in zip(*cols, half_widths):
+        ix, iy = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
+        bounds = galsim.BoundsI(ix - h, ix + h, iy - h, iy + h)
+        overlap = bounds & image.bounds
+        if not overlap.isDefined():
+            continue
+        gal = _unit_sersic(n, gsparams).dilate(r_h).withFlux(flux)
+        gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
+        stamp = galsim.ImageD(bounds, scale=pixel_scale)
+        galsim.Convolve(gal, psf, gsparams=gsparams).drawImage(
+            image=stamp, center=galsim.PositionD(x, y), method="auto")
+        image[overlap] += stamp[overlap]
+    return image.array
+
+
+def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
+                   seed: int | None = None) -> list[Exposure]:
+    """Simulate every matched variant of one field.
+
+    Parameters
+    ----------
+    cfg : SimConfig
+        A resolved per-field config (every value a scalar; ``SimConfig.field_configs``).
+    rng : np.random.Generator
+        The only source of randomness: galaxies, positions, offsets and pixel noise, all shared
+        by the variants.
+    field_id : str
+    seed : int, optional
+        Recorded in the metadata (the seed ``rng`` was made from), for reproducing the field.
+
+    Returns
+    -------
+    list of Exposure, in ``variant_list(cfg.variants)`` order, each with its truth table.
+    """
+    setup = SETUPS[cfg.setup]
+    p = setup.pixel_scale
+    shape = (cfg.image_size, cfg.image_size)
+    sigma = setup.noise_sigma(cfg.noise_factor)
+    oversampling = cfg.oversampling or setup.oversampling
+    psf_stamp = cfg.psf_stamp_size or setup.psf_stamp_size
+    sigma_w = cfg.sigma_w_arcsec or setup.sigma_w_arcsec
+    population = Population(bright_mag_limit=cfg.bright_mag_limit,
+                            faint_mag_limit=cfg.faint_mag_limit, faint_slope=cfg.faint_slope)
+    gals = field_layout(cfg, setup, population, rng)
+    noise = rng.standard_normal(shape) * sigma
+    base_psf = dataclasses.replace(setup.psf, e1=cfg.psf_e1, e2=cfg.psf_e2,
+                                   size_scale=cfg.psf_size_scale)
+    # The +eps and -eps PSFs are rotations of each other (round base profile), so one wing
+    # bound serves both, and every variant uses the same stamps.
+    half = stamp_half_widths(gals, base_psf, p, sigma,
+                             setup.max_stamp_radius_arcsec, max_shear=abs(cfg.shear))
+    centre = (np.array(shape[::-1]) - 1) / 2.0
+    phi = np.deg2rad(cfg.shear_angle_deg)
+    g_unit = np.array([np.cos(2 * phi), np.sin(2 * phi)])
+
+    exposures = []
+    psf_images = {}
+    for shear_sign, rotated, psf_sign in variant_list(cfg.variants):
+        g1, g2 = shear_sign * cfg.shear * g_unit
+        # A round profile sheared by eps and rotated by 90 degrees is the profile sheared by -eps.
+        rot = -1.0 if rotated else 1.0
+        e1, e2 = rot * gals["e1_int"].to_numpy(), rot * gals["e2_int"].to_numpy()
+        xy = np.stack([gals["x"].to_numpy(), gals["y"].to_numpy()]) - centre[:, None]
+        if cfg.lens_positions:
+            xy = galsim.Shear(g1=g1, g2=g2).getMatrix() @ xy
+        xy = xy + centre[:, None]
+        drawn = gals.assign(x=xy[0], y=xy[1], e1_int=e1, e2_int=e2)
+        true_psf = base_psf.with_sign(psf_sign)
+        model_psf = true_psf.with_model_error(cfg.psf_model_delta_e1, cfg.psf_model_delta_e2,
+                                              cfg.psf_model_delta_r2)
+        image = draw_galaxies(shape, drawn, half, true_psf.galsim(GALAXY_GSPARAMS), p,
+                              shear=(g1, g2)) + noise
+        if model_psf not in psf_images:
+            psf_images[model_psf] = effective_psf_image(model_psf.galsim(), p, oversampling,
+                                                        psf_stamp)
+        psf_image = psf_images[model_psf]
+        eid = exposure_id(field_id, shear_sign, rotated, psf_sign)
+        meta = {
+            "exposure_id": eid, "field_id": field_id, "setup": cfg.setup, "seed": seed,
+            "true_g1": float(g1), "true_g2": float(g2), "rotated": bool(rotated),
+            "psf_sign": int(psf_sign), "true_psf_e1": true_psf.e1, "true_psf_e2": true_psf.e2,
+            "shear_sign": int(shear_sign), "sigma_w_arcsec": float(sigma_w),
+            **true_psf.meta("psf_"),
+            "model_psf_e1": model_psf.e1, "model_psf_e2": model_psf.e2,
+            "model_psf_size_scale": float(model_psf.size_scale),
+            "psf_model_delta_e1": cfg.psf_model_delta_e1,
+            "psf_model_delta_e2": cfg.psf_model_delta_e2,
+            "psf_model_delta_r2": cfg.psf_model_delta_r2,
+            "noise_mu": setup.noise_mu, "noise_factor": cfg.noise_factor,
+            "layout": "grid" if cfg.layout == "grid" or cfg.density_factor == 0 else "random",
+            "density_factor": cfg.density_factor, "shear": cfg.shear,
+            "shear_angle_deg": cfg.shear_angle_deg, "lens_positions": bool(cfg.lens_positions),
+            "n_galaxies": int(len(gals)),
+        }
+        truth = drawn.copy()
+        truth.insert(0, "gal_id", np.arange(len(truth), dtype=np.int64))
+        exposures.append(Exposure(image=image, psf_image=psf_image,
+                                  psf_pixel_scale=p / oversampling, pixel_scale=p,
+                                  variance=sigma**2, zero_point=setup.zero_point, meta=meta,
+                                  truth=truth.reset_index(drop=True)))
+    return exposures
