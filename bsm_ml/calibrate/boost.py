@@ -70,8 +70,11 @@ def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
 
 
 def _estimates(sums: np.ndarray, classes: pd.DataFrame, step: float,
-               b_scalar: np.ndarray | None = None) -> dict:
-    """Boost, and m, c, c_psf at b = 0, 1, b_sm (and at ``b_scalar`` if given), per replicate."""
+               b_scalar: np.ndarray | None = None) -> tuple[dict, str]:
+    """Boost, and m, c, c_psf at b = 0, 1, b_sm (and ``b_scalar`` if given), per replicate.
+
+    Returns ({name: array (..., n_bins)}, method of the boost).
+    """
     bst = boost_from_sums(sums, classes)
     out = {"b_sm": bst["b"], "b_sm_1": bst["b1"], "b_sm_2": bst["b2"]}
     bs = {"b0": 0.0, "b1": 1.0, "bsm": bst["b"]}
@@ -156,8 +159,7 @@ def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int 
     for label in ("b0", "b1", "bsm"):
         for prefix in ("c", "c_psf"):
             key = f"{prefix}_{label}"
-            pair = [val[f"{prefix}{a}_{label}"] for a in "12"] if prefix == "c" else \
-                [val[f"c_psf{a}_{label}"] for a in "12"]
+            pair = [val[f"{prefix}{a}_{label}"] for a in "12"]
             out[key], out[key + "_err"] = [p[0] for p in pair], [p[1] for p in pair]
     return BoostResult(**out, method=method, n=int(sums.data[..., _NS, :, N].sum()),
                        n_fields=sums.n_fields, n_boot=n_boot)
