@@ -141,7 +141,8 @@ class MetacalOperator:
         Reconvolution PSF: the PSF dilated by (1 + 2 |step|) (default, method.md 4.3), or a round
         Gaussian convolved with the image pixel, with the smallest sigma whose transform lies
         below the dilated PSF's modulus |P^((1 + 2 step) k)| everywhere inside the image band
-        |k_x|, |k_y| <= pi / pixel_scale (so the reconvolution never amplifies noise).
+        |k_x|, |k_y| <= pi / pixel_scale where that modulus exceeds 1e-3 (so the reconvolution
+        does not amplify noise where the PSF carries signal).
     pad : int
         Zero padding (image pixels) on each side before the FFT; must exceed the impulse
         response radius so that the cyclic convolution equals the linear one.
@@ -239,11 +240,10 @@ class MetacalOperator:
         mod = np.abs(self.psf_k(self.dilation * qx, self.dilation * qy))
         pix = np.abs(np.sinc(qx * self.pixel_scale / (2 * np.pi))
                      * np.sinc(qy * self.pixel_scale / (2 * np.pi)))
-        if np.any(mod[inside] <= self.psf_kmin):
-            raise MetacalError("target='gauss' is impossible: the PSF transform vanishes inside "
-                               "the image band (use target='dilate')")
+        # Where the PSF has (almost) no power the condition is moot: the signal is gone.
+        use = inside & (mod > 1e-3)
         ratio = np.minimum(mod / pix, 1.0)
-        sig2 = -2 * np.log(ratio[inside]) / (qx[inside] ** 2 + qy[inside] ** 2)
+        sig2 = -2 * np.log(ratio[use]) / (qx[use] ** 2 + qy[use] ** 2)
         return float(np.sqrt(max(sig2.max(), 0.0)))
 
     def target_k(self, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
@@ -365,12 +365,24 @@ class MetacalOperator:
 
     @functools.cached_property
     def mask_radius(self) -> float:
-        """Radius (pixels) beyond which a masked pixel's influence is < mask_threshold."""
-        h = np.abs(self.impulse_response("noshear"))
-        n = h.shape[0] // 2
-        y, x = np.indices(h.shape) - n
-        big = h > self.mask_threshold * h.max()
-        return float(np.sqrt(x[big] ** 2 + y[big] ** 2).max())
+        """Radius (pixels) beyond which a masked pixel's influence is < mask_threshold.
+
+        Measured on the impulse responses of all five types, with the unit pixel placed where
+        the shear moves it by half a pixel (the resampled band-edge ringing is widest there).
+        """
+        off = int(round(0.5 / self.step))
+        n = 2 * (off + 2 * self.pad) + 1
+        c = n // 2
+        y, x = np.indices((n, n)) - c
+        radius = 0.0
+        for t in MCAL_TYPES:
+            delta = np.zeros((n, n))
+            delta[c, c + off] = 1.0
+            h = np.abs(self.apply(delta, t))
+            sx, sy = _shear_matrix(*self.shears[t]) @ np.array([off, 0.0])
+            big = h > self.mask_threshold * h.max()
+            radius = max(radius, float(np.hypot(x[big] - sx, y[big] - sy).max()))
+        return radius
 
 
 @dataclasses.dataclass

@@ -1,0 +1,195 @@
+"""MetaCalibration images (method.md section 4) against independent GalSim constructions."""
+
+import types
+
+import galsim
+import numpy as np
+import pytest
+
+from bsm_ml.exposure import Exposure
+from bsm_ml.metadetect.metacal import (MCAL_TYPES, MetacalError, MetacalOperator, mcal_shears,
+                                       metacal_images, metacalibrate)
+
+PIX = 0.1
+STEP = 0.01
+
+
+def _psf_image(profile, scale, n):
+    arr = galsim.Convolve(profile, galsim.Pixel(PIX)).drawImage(
+        nx=n, ny=n, scale=scale, method="no_pixel").array
+    return arr / arr.sum()
+
+
+def _exposure(image, psf, psf_scale, variance=1.0, mask=None):
+    return Exposure(image=image, psf_image=psf, psf_pixel_scale=psf_scale, pixel_scale=PIX,
+                    variance=variance, mask=mask)
+
+
+# Well-sampled anisotropic PSF (Gaussian FWHM 0.5" x pixel) and a sheared exponential galaxy.
+OPTICS = galsim.Gaussian(fwhm=0.5).shear(g1=0.05, g2=-0.03)
+GAL = galsim.Exponential(half_light_radius=0.4).shear(g1=0.2, g2=0.1)
+
+
+@pytest.mark.parametrize("psf_scale,npsf,method,tol", [
+    (PIX / 5, 101, "fourier", 2e-4),   # 5x oversampled PSF; measured 4.7e-5
+    (PIX / 5, 101, "galsim", 2e-4),    # the literal GalSim reference; measured 5.2e-5
+    (PIX, 31, "fourier", 5e-4),        # PSF at native sampling
+])
+def test_sheared_images_match_analytic_truth(psf_scale, npsf, method, tol):
+    psf = _psf_image(OPTICS, psf_scale, npsf)
+    op = MetacalOperator(psf, psf_scale, PIX, step=STEP)
+    psf_int = galsim.InterpolatedImage(galsim.Image(psf, scale=psf_scale),
+                                       x_interpolant="lanczos15")
+    ny, nx = 66, 64  # non-square: catches x/y swaps
+    # The observed image: the galaxy seen through the same (interpolated) effective PSF.
+    image = galsim.Convolve(GAL, psf_int).drawImage(nx=nx, ny=ny, scale=PIX,
+                                                    method="no_pixel").array
+    res = metacalibrate(_exposure(image, psf, psf_scale), step=STEP, fixnoise=False,
+                        method=method, operator=op)
+    target = psf_int.dilate(1 + 2 * STEP)
+    truths = {}
+    for t, (g1, g2) in mcal_shears(STEP).items():
+        truth = galsim.Convolve(GAL.shear(g1=g1, g2=g2), target).drawImage(
+            nx=nx, ny=ny, scale=PIX, method="no_pixel").array
+        truths[t] = truth
+        err = np.abs(res.images[t] - truth).max() / truth.max()
+        assert err < tol, (t, err)
+    # The finite-difference response image (what calibrates m) to 1% of its peak.
+    for a, b in (("1p", "1m"), ("2p", "2m")):
+        r = res.images[a] - res.images[b]
+        rt = truths[a] - truths[b]
+        assert np.abs(r - rt).max() < 1e-2 * np.abs(rt).max()
+
+
+def test_reconvolution_psf_is_the_dilated_psf():
+    psf = _psf_image(OPTICS, PIX / 5, 101)
+    res = metacalibrate(_exposure(np.zeros((32, 32)), psf, PIX / 5), fixnoise=False)
+    # Independent: the analytic effective PSF dilated by 1 + 2 step, drawn at the PSF scale.
+    eff = galsim.Convolve(OPTICS, galsim.Pixel(PIX))
+    draw = dict(nx=101, ny=101, scale=PIX / 5, method="no_pixel", dtype=np.float64)
+    # The input PSF was normalised to unit sum inside its box: apply the same factor.
+    norm = eff.drawImage(**draw).array.sum()
+    expected = eff.dilate(1 + 2 * STEP).drawImage(**draw).array / norm
+    assert res.psf_image.shape == psf.shape and res.psf_pixel_scale == PIX / 5
+    # lanczos15 interpolation of the 5x oversampled PSF: measured 1.4e-4 of the peak.
+    assert np.abs(res.psf_image - expected).max() < 3e-4 * expected.max()
+    out = metacal_images(_exposure(np.zeros((32, 32)), psf, PIX / 5), fixnoise=False)
+    assert set(out) == set(MCAL_TYPES)
+    for img, p in out.values():
+        assert img.shape == (32, 32) and img.dtype == np.float64
+        assert p is res.psf_image or np.array_equal(p, res.psf_image)
+
+
+def test_gauss_target_is_round_and_wider_than_the_dilated_psf():
+    psf = _psf_image(OPTICS, PIX / 5, 101)
+    op = MetacalOperator(psf, PIX / 5, PIX, target="gauss")
+    k = np.linspace(0, np.pi / PIX, 50)
+    for phi in np.linspace(0, np.pi, 7):
+        qx, qy = k * np.cos(phi), k * np.sin(phi)
+        mod = np.abs(op.psf_k(1.02 * qx, 1.02 * qy))
+        use = mod > 1e-3
+        assert np.all(np.abs(op.target_k(qx, qy))[use] <= mod[use] * (1 + 1e-6))
+    img = op.psf_meta_image
+    q = galsim.Image(img, scale=PIX / 5).FindAdaptiveMom()
+    assert abs(q.observed_shape.g1) < 1e-3 and abs(q.observed_shape.g2) < 1e-3
+
+
+def _euclid_psf(e1=0.05):
+    airy = galsim.Airy(lam=800, diam=1.2, obscuration=0.3, scale_unit=galsim.arcsec)
+    return _psf_image(airy.shear(g1=e1, g2=0.0), PIX / 5, 129)
+
+
+def _lag_corr(img, dx, dy):
+    """Normalised 2-pt correlation at lag (dx, dy) (x = column) and its error from 4x4 blocks."""
+    def corr(a):
+        ny, nx = a.shape
+        a0 = a[max(0, -dy):ny - max(0, dy), max(0, -dx):nx - max(0, dx)]
+        a1 = a[max(0, dy):ny - max(0, -dy) or None, max(0, dx):nx - max(0, -dx) or None]
+        return np.mean(a0 * a1) / np.mean(a * a)
+    ny, nx = img.shape
+    blocks = [corr(img[i * ny // 4:(i + 1) * ny // 4, j * nx // 4:(j + 1) * nx // 4])
+              for i in range(4) for j in range(4)]
+    return corr(img), np.std(blocks) / 4
+
+
+@pytest.fixture(scope="module")
+def euclid_noise():
+    psf = _euclid_psf(e1=0.2)
+    rng = np.random.default_rng(11)
+    sigma = 2.0
+    image = rng.normal(0, sigma, size=(320, 320))
+    exp = _exposure(image, psf, PIX / 5, variance=sigma**2)
+    op = MetacalOperator(psf, PIX / 5, PIX)
+    fixed = metacalibrate(exp, rng=rng, operator=op)
+    raw = metacalibrate(exp, fixnoise=False, operator=op)
+    return sigma, fixed, raw
+
+
+def test_noise_fix_makes_correlations_symmetric_under_rotation(euclid_noise):
+    sigma, fixed, raw = euclid_noise
+    cut = slice(40, -40)
+    asym_raw = []
+    for t in MCAL_TYPES:
+        for (l1, l2) in (((1, 0), (0, 1)), ((1, 1), (1, -1)), ((2, 0), (0, 2))):
+            c1, e1 = _lag_corr(fixed.images[t][cut, cut], *l1)
+            c2, e2 = _lag_corr(fixed.images[t][cut, cut], *l2)
+            assert abs(c1 - c2) < 4 * np.hypot(e1, e2), (t, l1, c1, c2)
+            r1, f1 = _lag_corr(raw.images[t][cut, cut], *l1)
+            r2, f2 = _lag_corr(raw.images[t][cut, cut], *l2)
+            asym_raw.append(abs(r1 - r2) / np.hypot(f1, f2))
+    # Without the fix the elliptical PSF's imprint is detected: the measurement can fail.
+    assert max(asym_raw) > 5   # measured 8.3
+
+
+def test_post_fix_noise_variance_about_twice_the_input(euclid_noise):
+    sigma, fixed, _ = euclid_noise
+    cut = slice(40, -40)
+    for t in MCAL_TYPES:
+        rms = fixed.images[t][cut, cut].std()
+        predicted = np.sqrt(fixed.noise_variance[t])
+        # 240^2 correlated pixels: the rms is known to well under 1 %.
+        assert abs(rms / predicted - 1) < 0.02, (t, rms, predicted)
+        ratio = rms / sigma
+        assert 1.2 < ratio < 1.6, (t, ratio)   # close to sqrt(2) (method.md 10); ~1.34 measured
+
+
+def test_masked_and_nan_pixels_are_contained():
+    psf = _euclid_psf()
+    rng = np.random.default_rng(3)
+    image = rng.normal(size=(96, 96))
+    mask = np.zeros(image.shape, np.int32)
+    mask[40, 50] = 1
+    bad = image.copy()
+    bad[40, 50] = np.nan
+    op = MetacalOperator(psf, PIX / 5, PIX)
+    clean = metacalibrate(_exposure(image, psf, PIX / 5), fixnoise=False, operator=op)
+    masked = metacalibrate(_exposure(bad, psf, PIX / 5, mask=mask), fixnoise=False, operator=op)
+    assert masked.mask[40, 50] and masked.mask.sum() < 0.2 * image.size
+    assert not masked.mask[10, 10]
+    for t in MCAL_TYPES:
+        assert np.all(np.isfinite(masked.images[t]))
+        far = ~masked.mask
+        # Outside the flagged footprint the masked pixel's influence is < 1 % of its value.
+        assert np.abs(masked.images[t] - clean.images[t])[far].max() < 1e-2 * abs(image[40, 50])\
+            + 1e-2
+
+
+def test_bad_input_gives_clear_errors():
+    psf = _euclid_psf()
+    exp = _exposure(np.zeros((32, 32)), psf, PIX / 5)
+    with pytest.raises(MetacalError, match="rng"):
+        metacal_images(exp)                                    # fixnoise without rng
+    with pytest.raises(MetacalError, match="non-finite"):
+        bad = psf.copy()
+        bad[0, 0] = np.nan
+        MetacalOperator(bad, PIX / 5, PIX)
+    with pytest.raises(MetacalError, match="coarser"):
+        MetacalOperator(psf, 2 * PIX, PIX)
+    with pytest.raises(MetacalError, match="odd"):
+        MetacalOperator(psf[:-1, :-1] / psf[:-1, :-1].sum(), PIX / 5, PIX)
+    with pytest.raises(MetacalError, match="spans fewer"):
+        MetacalOperator(np.pad([[1.0]], 2), PIX / 50, PIX)    # scale 10x too small
+    fake = types.SimpleNamespace(image=np.zeros((8, 8)), psf_image=psf, psf_pixel_scale=PIX / 5,
+                                 pixel_scale=PIX, variance=-1.0, mask=None)
+    with pytest.raises(MetacalError, match="variance"):
+        metacalibrate(fake, fixnoise=False)
