@@ -14,6 +14,10 @@ import sys
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
     "simulate": ("bsm_ml.sim.command", "simulate exposures (FITS) and their truth from a YAML config"),
+    "metadetect": ("bsm_ml.metadetect.command",
+                   "MetaDetection + KSB catalogues (five mcal types) from exposure FITS files"),
+    "train": ("bsm_ml.surrogate.command", "train a b_sm(x) model (trees or network) on a catalogue"),
+    "predict": ("bsm_ml.surrogate.command", "apply a b_sm(x) model: per-row b_sm, corrected chi"),
     "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
     "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),
 }

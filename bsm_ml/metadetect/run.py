@@ -1,0 +1,237 @@
+"""MetaDetection on one exposure: cells, the five catalogues, KSB measurement, boosted correction.
+
+method.md section 5. The exposure is split into overlapping cells (a core plus a buffer); each
+cell is MetaCalibrated (five images and the correlated-noise fix), detection and the
+fixed-weight KSB measurement are redone independently on each of the five images, and a
+detection is kept by the cell whose core contains it. Positions for that test are mapped back
+through the MetaCalibration shear (which acts about the cell centre, method.md section 10), so a
+galaxy near a core boundary is kept by the same cell in all five catalogues. The five catalogues
+are never matched.
+
+Selection (magnitude, S/N, flags) is not applied here: every detection is written with its flags,
+and ``bsm_ml.calibrate.selection`` selects each catalogue on its own rows, so the response
+includes the selection.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+
+import numpy as np
+import pandas as pd
+
+from bsm_ml.catalog import COLUMNS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
+from bsm_ml.exposure import Exposure
+from bsm_ml.measure import correct, measure_psf, measure_stamps
+from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect, stamp_size
+from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
+
+__all__ = ["MetadetectConfig", "run", "cells", "exposure_rng"]
+
+
+@dataclasses.dataclass
+class MetadetectConfig:
+    """Settings of one MetaDetection run.
+
+    Attributes
+    ----------
+    step : MetaCalibration shear step gamma (Delta gamma = 2 step).
+    target : reconvolution PSF, ``"dilate"`` (the paper's) or ``"gauss"`` (comparison only).
+    fixnoise : apply the 90-degree-rotated correlated-noise fix (method.md section 4.5).
+    sigma_w_arcsec : weight width; None takes the exposure's ``meta['sigma_w_arcsec']`` (set by
+        the simulation set-up), else 0.2 arcsec, the Euclid-like baseline.
+    cell_size : core size of a cell in pixels (method.md 11: metacal in small cells keeps the
+        rotated noise image aligned with each galaxy between 1p and 1m).
+    cell_buffer : buffer in pixels around a core; must exceed a stamp half-width plus the
+        deconvolution edge ringing.
+    stamp_sigmas : stamp half-width in units of the weight width (method.md 3: >= 4-5 s).
+    detect : sep detection settings.
+    """
+
+    step: float = 0.01
+    target: str = "dilate"
+    fixnoise: bool = True
+    sigma_w_arcsec: float | None = None
+    cell_size: int = 200
+    cell_buffer: int = 40
+    stamp_sigmas: float = 5.0
+    detect: DetectConfig = dataclasses.field(default_factory=DetectConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "MetadetectConfig":
+        d = dict(d or {})
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"metadetect config: unknown key(s) {sorted(unknown)}")
+        if "detect" in d and isinstance(d["detect"], dict):
+            d["detect"] = DetectConfig(**d["detect"])
+        cfg = cls(**d)
+        if cfg.cell_size < 16 or cfg.cell_buffer < 0:
+            raise ValueError("metadetect config: cell_size must be >= 16 and cell_buffer >= 0")
+        if not 0 < cfg.step < 0.1:
+            raise ValueError(f"metadetect config: step must be in (0, 0.1), got {cfg.step}")
+        return cfg
+
+
+def _unshear(x, y, g1, g2, xc, yc):
+    """Map positions in a sheared image back through the shear about (xc, yc).
+
+    A GalSim shear g maps x -> A x with A = (1 - |g|^2)^(-1/2) [[1 + g1, g2], [g2, 1 - g1]];
+    its inverse is the same with -g.
+    """
+    norm = 1.0 / np.sqrt(1.0 - g1 * g1 - g2 * g2)
+    dx, dy = x - xc, y - yc
+    return (xc + norm * ((1 - g1) * dx - g2 * dy), yc + norm * (-g2 * dx + (1 + g1) * dy))
+
+
+def cells(shape, cell_size: int, buffer: int):
+    """Split an image of ``shape`` into cells: list of (core, extent) slices as (y0, y1, x0, x1).
+
+    Cores tile the image without overlap; extents add ``buffer`` pixels on each side, clipped to
+    the image.
+    """
+    ny, nx = shape
+    out = []
+    for y0 in range(0, ny, cell_size):
+        for x0 in range(0, nx, cell_size):
+            core = (y0, min(y0 + cell_size, ny), x0, min(x0 + cell_size, nx))
+            ext = (max(core[0] - buffer, 0), min(core[1] + buffer, ny),
+                   max(core[2] - buffer, 0), min(core[3] + buffer, nx))
+            out.append((core, ext))
+    return out
+
+
+def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
+    """A Generator for the noise fix of one exposure, from a run seed and the exposure id.
+
+    The same exposure gets the same draws whatever order or worker processes it.
+    """
+    key = zlib.crc32(exposure.exposure_id.encode())
+    return np.random.default_rng(np.random.SeedSequence([int(seed), key]))
+
+
+def _sub_exposure(exposure: Exposure, ext) -> Exposure:
+    y0, y1, x0, x1 = ext
+    var = exposure.variance
+    return Exposure(
+        image=exposure.image[y0:y1, x0:x1], psf_image=exposure.psf_image,
+        psf_pixel_scale=exposure.psf_pixel_scale, pixel_scale=exposure.pixel_scale,
+        variance=var if np.ndim(var) == 0 else var[y0:y1, x0:x1],
+        zero_point=exposure.zero_point,
+        mask=None if exposure.mask is None else exposure.mask[y0:y1, x0:x1],
+        meta=exposure.meta)
+
+
+def _measure_cell(cell_exp: Exposure, core, ext, cfg: MetadetectConfig, sigma_w: float,
+                  operator: MetacalOperator, rng: np.random.Generator) -> list[pd.DataFrame]:
+    """The catalogues of one cell's five images (positions in exposure pixels), core only."""
+    mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
+                       rng=rng, operator=operator)
+    h, w = cell_exp.image.shape
+    xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
+    size = stamp_size(sigma_w, cell_exp.pixel_scale, cfg.stamp_sigmas)
+    out = []
+    for mcal_type in MCAL_TYPES:
+        image = mc.images[mcal_type]
+        det = detect(image, np.sqrt(mc.noise_variance[mcal_type]),
+                     pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
+                     mask=mc.mask, config=cfg.detect)
+        if len(det) == 0:
+            continue
+        g1, g2 = operator.shears[mcal_type]
+        ux, uy = _unshear(det["x"].to_numpy(), det["y"].to_numpy(), g1, g2, xc, yc)
+        ux, uy = ux + ext[2], uy + ext[0]
+        in_core = (uy >= core[0] - 0.5) & (uy < core[1] - 0.5) & \
+                  (ux >= core[2] - 0.5) & (ux < core[3] - 0.5)
+        det = det[in_core].reset_index(drop=True)
+        if len(det) == 0:
+            continue
+        positions = det[["x", "y"]].to_numpy()
+        stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
+        shapes = measure_stamps(stamps, pixel_scale=cell_exp.pixel_scale,
+                                sigma_w_arcsec=sigma_w, centres=positions - origins,
+                                masks=stamp_masks)
+        cat = det.drop(columns=["x", "y"]).copy()
+        cat["x"] = shapes["x"].to_numpy() + origins[:, 0] + ext[2]
+        cat["y"] = shapes["y"].to_numpy() + origins[:, 1] + ext[0]
+        for col in shapes.columns:
+            if col not in ("x", "y", "flags"):
+                cat[col] = shapes[col].to_numpy()
+        cat["flags"] = det["flags"].to_numpy() | shapes["flags"].to_numpy()
+        cat["mcal_type"] = mcal_type
+        out.append(cat)
+    return out
+
+
+def _apply_boost(cat: pd.DataFrame, boost) -> np.ndarray:
+    """b per row: a number, an object with ``predict(catalogue)``, or a callable."""
+    if hasattr(boost, "predict"):
+        b = boost.predict(cat)
+    elif callable(boost):
+        b = boost(cat)
+    else:
+        return np.full(len(cat), float(boost))
+    b = np.asarray(b, dtype=float)
+    if b.shape != (len(cat),):
+        raise ValueError(f"boost model returned shape {b.shape}, expected ({len(cat)},)")
+    return b
+
+
+def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame:
+    """MetaDetection catalogue (all five types) of one exposure, in the catalogue schema.
+
+    Parameters
+    ----------
+    exposure : the image, its effective PSF and noise.
+    boost : b of the correction chi_corr = chi - b P^sm p (method.md 3): a number (1 = KSB,
+        0 = none), or a model with ``predict(catalogue) -> b per row`` (e.g. a trained
+        ``bsm_ml.surrogate`` model), or a callable of the catalogue. A model is evaluated on
+        each catalogue's own rows, in all five catalogues, so the response includes it.
+    config : MetadetectConfig or dict.
+    rng : np.random.Generator for the correlated-noise fix; default ``exposure_rng(exposure)``.
+    """
+    cfg = config if isinstance(config, MetadetectConfig) else MetadetectConfig.from_dict(config)
+    rng = exposure_rng(exposure) if rng is None else rng
+    sigma_w = cfg.sigma_w_arcsec or float(exposure.meta.get("sigma_w_arcsec", 0.2))
+    # One seed per cell, drawn up front: a cell's noise does not depend on which cells ran.
+    cell_list = cells(exposure.shape, cfg.cell_size, cfg.cell_buffer)
+    cell_seeds = rng.integers(0, 2**63 - 1, size=len(cell_list))
+    # The reconvolution PSF and its kernels are the same for every cell and type: build once.
+    operator = MetacalOperator(exposure.psf_image, exposure.psf_pixel_scale,
+                               exposure.pixel_scale, step=cfg.step, target=cfg.target)
+    parts = []
+    for (core, ext), seed in zip(cell_list, cell_seeds):
+        parts.extend(_measure_cell(_sub_exposure(exposure, ext), core, ext, cfg, sigma_w,
+                                   operator, np.random.default_rng(seed)))
+    if not parts:
+        return empty_catalogue()
+    cat = pd.concat(parts, ignore_index=True)
+    psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
+                      image_pixel_scale=exposure.pixel_scale, sigma_w_arcsec=sigma_w)
+    for key in ("psf_chi1", "psf_chi2", "psf_psm11", "psf_psm22", "psf_T_pix2",
+                "psf_r2_arcsec2", "p1", "p2"):
+        cat[key] = psf[key]
+    meta = exposure.meta
+    cat["exposure_id"] = exposure.exposure_id
+    cat["field_id"] = str(meta.get("field_id", exposure.exposure_id))
+    cat["noise_sigma"] = exposure.noise_sigma
+    cat["pixel_scale"] = exposure.pixel_scale
+    cat["sigma_w_arcsec"] = sigma_w
+    cat["zero_point"] = exposure.zero_point
+    cat["mcal_step"] = cfg.step
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cat["mag_w"] = exposure.zero_point - 2.5 * np.log10(cat["flux_w"])
+    for name in TRUTH_COLUMNS:
+        if name in meta:
+            cat[name] = meta[name]
+    cat["b_sm"] = _apply_boost(cat, boost)
+    cat["chi_corr1"], cat["chi_corr2"] = correct(cat["chi1"], cat["chi2"], cat["psm11"],
+                                                 cat["psm22"], cat["p1"], cat["p2"],
+                                                 cat["b_sm"].to_numpy())
+    template = empty_catalogue()
+    for name in template.columns:
+        if name not in cat.columns:
+            cat[name] = template[name].reindex(cat.index)
+    return cat[list(COLUMNS) + list(TRUTH_COLUMNS)
+               + [c for c in cat.columns if c not in COLUMNS and c not in TRUTH_COLUMNS]]

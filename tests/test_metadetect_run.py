@@ -1,0 +1,142 @@
+"""MetaDetection on whole exposures: the ring test, cells, empty and masked images."""
+
+import galsim
+import numpy as np
+import pytest
+
+from bsm_ml.catalog import COLUMNS, MCAL_TYPES, TRUTH_COLUMNS
+from bsm_ml.exposure import Exposure
+from bsm_ml.measure import measure_stamps
+from bsm_ml.metadetect.metacal import metacalibrate
+from bsm_ml.metadetect.run import MetadetectConfig, cells, run
+
+SCALE = 0.1
+
+
+def _psf_image(psf, n=125, oversampling=5):
+    p = galsim.Convolve(psf, galsim.Pixel(SCALE)).drawImage(
+        nx=n, ny=n, scale=SCALE / oversampling, method="no_pixel").array
+    return p / p.sum()
+
+
+def _draw(objects, shape, psf):
+    """Sum of PSF-convolved objects [(gsobject, x, y)] on an image of ``shape``."""
+    img = galsim.ImageD(shape[1], shape[0], scale=SCALE)
+    for obj, x, y in objects:
+        stamp = galsim.Convolve(obj, psf).drawImage(
+            nx=64, ny=64, scale=SCALE, center=galsim.PositionD(x + 1, y + 1))
+        b = stamp.bounds & img.bounds
+        img[b] += stamp[b]
+    return img.array
+
+
+def test_noise_free_ring_test_m_below_1e3():
+    """Exponential galaxy, round Gaussian PSF, four orientations, g = 0.02 (issue 4)."""
+    psf = galsim.Gaussian(fwhm=0.2)
+    g_true = 0.02
+    gammas = []
+    for angle in (0, 45, 90, 135):
+        gal = (galsim.Exponential(half_light_radius=0.3).shear(e=0.3, beta=angle * galsim.degrees)
+               .shear(g1=g_true))
+        n = 64
+        img = _draw([(gal, (n - 1) / 2, (n - 1) / 2)], (n, n), psf)
+        exp = Exposure(image=img, psf_image=_psf_image(psf), psf_pixel_scale=SCALE / 5,
+                       pixel_scale=SCALE, variance=1e-12)
+        mc = metacalibrate(exp, fixnoise=False)
+        stamps = np.stack([mc.images[t] for t in MCAL_TYPES])
+        shapes = measure_stamps(stamps, pixel_scale=SCALE, sigma_w_arcsec=0.2)
+        chi = dict(zip(MCAL_TYPES, shapes[["chi1", "chi2"]].to_numpy()))
+        r11 = (chi["1p"][0] - chi["1m"][0]) / 0.02
+        gammas.append((chi["noshear"][0], r11))
+    e = np.array(gammas)
+    m = e[:, 0].mean() / e[:, 1].mean() / g_true - 1
+    assert abs(m) < 1e-3, m
+
+
+def _field(rng, n=300, n_gal=30, positions=None):
+    psf = galsim.Airy(lam_over_diam=800e-9 * 206265 / 1.2, obscuration=0.3).shear(g1=0.05)
+    if positions is None:
+        positions = rng.uniform(25, n - 25, size=(n_gal, 2))
+    objects = [(galsim.Exponential(half_light_radius=0.25, flux=3000), x, y) for x, y in positions]
+    img = _draw(objects, (n, n), psf)
+    return img, _psf_image(psf)
+
+
+def test_detection_on_cell_boundary_is_kept_exactly_once():
+    rng = np.random.default_rng(4)
+    # Galaxies straddling the core boundaries at 100 and 200 pixels (cell_size 100).
+    positions = np.array([[100.0, 50.0], [50.0, 199.7], [200.2, 200.4], [150.0, 150.0]])
+    img, psf = _field(rng, positions=positions)
+    img += rng.normal(0, 1.0, img.shape)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "b", "sigma_w_arcsec": 0.2})
+    cat = run(exp, config={"cell_size": 100, "cell_buffer": 40}, rng=np.random.default_rng(1))
+    for t in MCAL_TYPES:
+        sub = cat[(cat.mcal_type == t) & (cat.snr > 20)]
+        d = np.hypot(sub.x.to_numpy()[:, None] - positions[:, 0],
+                     sub.y.to_numpy()[:, None] - positions[:, 1])
+        counts = (d < 3).sum(axis=0)
+        np.testing.assert_array_equal(counts, 1, err_msg=t)
+
+
+def test_cells_tile_the_image():
+    cover = np.zeros((250, 310), int)
+    for (y0, y1, x0, x1), (ey0, ey1, ex0, ex1) in cells(cover.shape, 100, 20):
+        cover[y0:y1, x0:x1] += 1
+        assert ey0 <= y0 and ey1 >= y1 and ex0 <= x0 and ex1 >= x1
+    assert (cover == 1).all()
+
+
+def test_empty_image_gives_empty_catalogue_with_full_schema():
+    rng = np.random.default_rng(0)
+    img = rng.normal(0, 1e-3, (120, 120)) * 0
+    psf = _psf_image(galsim.Gaussian(fwhm=0.2))
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "empty"})
+    cat = run(exp, rng=np.random.default_rng(1), config={"fixnoise": False})
+    assert len(cat) == 0
+    assert set(COLUMNS) | set(TRUTH_COLUMNS) <= set(cat.columns)
+
+
+def test_masked_nan_pixels_flag_nearby_objects_and_keep_others():
+    rng = np.random.default_rng(5)
+    positions = np.array([[60.0, 60.0], [150.0, 150.0]])
+    img, psf = _field(rng, n=200, positions=positions)
+    img += rng.normal(0, 1.0, img.shape)
+    mask = np.zeros(img.shape, int)
+    img[58:62, 63:66] = np.nan
+    mask[58:62, 63:66] = 1
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, mask=mask, meta={"exposure_id": "m"})
+    cat = run(exp, rng=np.random.default_rng(1))
+    ns = cat[cat.mcal_type == "noshear"]
+    near = np.hypot(ns.x - 60, ns.y - 60) < 3
+    far = np.hypot(ns.x - 150, ns.y - 150) < 3
+    assert near.sum() <= 1 and (ns["flags"][near] != 0).all()
+    assert far.sum() == 1 and (ns["flags"][far] == 0).all()
+    assert np.isfinite(ns.chi1[far]).all()
+
+
+def test_scalar_and_model_boost_agree_and_correction_is_applied():
+    rng = np.random.default_rng(6)
+    img, psf = _field(rng, n=200, n_gal=8)
+    img += rng.normal(0, 1.0, img.shape)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "k"})
+
+    class Constant:
+        def predict(self, cat):
+            return np.full(len(cat), 0.7)
+
+    a = run(exp, boost=0.7, rng=np.random.default_rng(1))
+    b = run(exp, boost=Constant(), rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(a.chi_corr1.to_numpy(), b.chi_corr1.to_numpy())
+    good = a["flags"] == 0
+    expected = a.chi1[good] - 0.7 * a.psm11[good] * a.p1[good]
+    np.testing.assert_allclose(a.chi_corr1[good], expected, rtol=1e-12)
+    assert (a.p1 > 0).all()  # PSF sheared by +g1
+
+
+def test_bad_config_is_named():
+    with pytest.raises(ValueError, match="unknown key"):
+        MetadetectConfig.from_dict({"cel_size": 3})
