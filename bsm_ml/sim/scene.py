@@ -237,7 +237,7 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
 
 
 def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
-                   seed: int | None = None) -> list[Exposure]:
+                   seed: int | None = None, noise: bool = True) -> list[Exposure]:
     """Simulate every matched variant of one field.
 
     Parameters
@@ -250,6 +250,9 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     field_id : str
     seed : int, optional
         Recorded in the metadata (the seed ``rng`` was made from), for reproducing the field.
+    noise : bool
+        False gives the noiseless drawings of the same field (the noise is still drawn from
+        ``rng``, so everything else is identical; the variance still describes the noise).
 
     Returns
     -------
@@ -265,7 +268,7 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     population = Population(bright_mag_limit=cfg.bright_mag_limit,
                             faint_mag_limit=cfg.faint_mag_limit, faint_slope=cfg.faint_slope)
     gals = field_layout(cfg, setup, population, rng)
-    noise = rng.standard_normal(shape) * sigma
+    noise_image = rng.standard_normal(shape) * sigma if noise else 0.0
     base_psf = dataclasses.replace(setup.psf, e1=cfg.psf_e1, e2=cfg.psf_e2,
                                    size_scale=cfg.psf_size_scale)
     # The +eps and -eps PSFs are rotations of each other (round base profile), so one wing
@@ -292,7 +295,7 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
         model_psf = true_psf.with_model_error(cfg.psf_model_delta_e1, cfg.psf_model_delta_e2,
                                               cfg.psf_model_delta_r2)
         image = draw_galaxies(shape, drawn, half, true_psf.galsim(GALAXY_GSPARAMS), p,
-                              shear=(g1, g2)) + noise
+                              shear=(g1, g2)) + noise_image
         if model_psf not in psf_images:
             psf_images[model_psf] = effective_psf_image(model_psf.galsim(), p, oversampling,
                                                         psf_stamp)

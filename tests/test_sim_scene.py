@@ -1,0 +1,163 @@
+"""Simulated fields: matched variants, geometry, shear, noise, against independent drawings."""
+
+import galsim
+import numpy as np
+import pytest
+
+from bsm_ml.sim.config import SimConfig
+from bsm_ml.sim.population import Population
+from bsm_ml.sim.scene import SETUPS, field_layout, simulate_field
+
+ALL = ["shear_sign", "rotation", "psf_sign"]
+
+
+def _field(noise=True, seed=4, **kw):
+    d = dict(setup="euclid", image_size=180, n_fields=1, variants=ALL, shear=0.02,
+             shear_angle_deg=0.0, psf_e1=0.06, psf_e2=-0.02, grid_faint_mag_limit=23.0, seed=seed)
+    d.update(kw)
+    fid, fseed, cfg = SimConfig.from_dict(d).field_configs()[0]
+    return simulate_field(cfg, np.random.default_rng(fseed), fid, seed=fseed, noise=noise), cfg
+
+
+@pytest.fixture(scope="module")
+def grid_field():
+    return _field(noise=True)[0], _field(noise=False)[0]
+
+
+def _key(e):
+    m = e.meta
+    return (int(np.sign(m["true_g1"] + m["true_g2"])), m["rotated"], m["psf_sign"])
+
+
+def test_variant_product_and_metadata(grid_field):
+    noisy, _ = grid_field
+    assert len(noisy) == 8 and len({e.exposure_id for e in noisy}) == 8
+    assert {_key(e) for e in noisy} == {(s, r, p) for s in (1, -1) for r in (False, True)
+                                         for p in (1, -1)}
+    for e in noisy:
+        m = e.meta
+        s, _, p = _key(e)
+        assert m["true_g1"] == pytest.approx(0.02 * s) and m["true_g2"] == pytest.approx(0.0)
+        assert (m["true_psf_e1"], m["true_psf_e2"]) == pytest.approx((0.06 * p, -0.02 * p))
+        assert m["field_id"] == "f000000" and m["setup"] == "euclid"
+        assert m["sigma_w_arcsec"] == 0.2 and e.pixel_scale == 0.1
+        assert e.psf_pixel_scale == pytest.approx(0.1 / 5)
+
+
+def test_variants_share_noise_and_galaxies(grid_field):
+    noisy, clean = grid_field
+    noise0 = noisy[0].image - clean[0].image
+    for a, b in zip(noisy, clean):
+        # Pixel noise identical in every variant (up to float rounding of the subtraction).
+        assert np.abs((a.image - b.image) - noise0).max() < 1e-12
+        assert a.exposure_id == b.exposure_id
+    base = noisy[0].truth
+    for e in noisy[1:]:
+        t = e.truth
+        for c in ("mag", "flux", "r_half_arcsec", "sersic_n", "x", "y"):
+            np.testing.assert_array_equal(t[c], base[c])       # positions not lensed (default)
+        sign = -1 if e.meta["rotated"] else 1                  # rotation flips polarisations
+        np.testing.assert_array_equal(t["e1_int"], sign * base["e1_int"])
+        np.testing.assert_array_equal(t["e2_int"], sign * base["e2_int"])
+
+
+def test_noise_level(grid_field):
+    noisy, clean = grid_field
+    noise = (noisy[0].image - clean[0].image).ravel()
+    sigma = 0.1 * 10 ** (-0.4 * (27.7 - 30.0))      # method.md section 2, Euclid mu = 27.7
+    assert noisy[0].noise_sigma == pytest.approx(sigma)
+    assert abs(noise.std() - sigma) < 4 * sigma / np.sqrt(2 * noise.size)
+    assert abs(noise.mean()) < 4 * sigma / np.sqrt(noise.size)
+
+
+def test_images_match_an_independent_galsim_drawing(grid_field):
+    """Each isolated galaxy equals GalSim's standard drawing of the truth with the variant's
+    shear and PSF: checks positions (x = column, 0-based), shear, rotation and PSF sign."""
+    _, clean = grid_field
+    for e in clean[::3]:
+        m = e.meta
+        psf = galsim.Airy(lam=800, diam=1.2, obscuration=0.3, scale_unit=galsim.arcsec)
+        psf = psf.shear(g1=m["true_psf_e1"], g2=m["true_psf_e2"])
+        model = np.zeros_like(e.image)
+        img = galsim.ImageD(e.image.shape[1], e.image.shape[0], xmin=0, ymin=0, scale=0.1)
+        for _, g in e.truth.iterrows():
+            gal = galsim.Sersic(g.sersic_n, half_light_radius=g.r_half_arcsec,
+                                trunc=4.5 * g.r_half_arcsec, flux=g.flux)
+            gal = gal.shear(g1=g.e1_int, g2=g.e2_int).shear(g1=m["true_g1"], g2=m["true_g2"])
+            galsim.Convolve(gal, psf).drawImage(image=img, center=galsim.PositionD(g.x, g.y),
+                                                add_to_image=True, method="auto")
+        model = img.array
+        sigma = e.noise_sigma
+        assert np.abs(e.image - model).max() < 5e-3 * sigma   # the reference has default gsparams
+        # A wrong convention (e.g. x and y swapped, or unrotated) would differ by far more.
+        assert np.abs(e.image - model.T).max() > 1.0 * sigma
+
+
+def test_psf_sign_stored_psf(grid_field):
+    noisy, _ = grid_field
+    by_key = {_key(e): e for e in noisy}
+    plus, minus = by_key[(1, False, 1)].psf_image, by_key[(1, False, -1)].psf_image
+    assert np.abs(np.rot90(plus) - minus).max() < 1e-6 * plus.max()
+    np.testing.assert_array_equal(by_key[(1, False, 1)].psf_image, by_key[(-1, True, 1)].psf_image)
+
+
+def test_psf_model_error_only_changes_the_stored_psf():
+    clean, _ = _field(noise=False, variants=["psf_sign"], psf_model_delta_e1=0.02)
+    clean0, _ = _field(noise=False, variants=["psf_sign"])
+    for a, b in zip(clean, clean0):
+        np.testing.assert_array_equal(a.image, b.image)         # drawn with the true PSF
+        assert not np.allclose(a.psf_image, b.psf_image)
+        assert a.meta["model_psf_e1"] == pytest.approx(a.meta["true_psf_e1"] + 0.02)
+
+
+def test_lensed_positions_follow_the_shear_matrix():
+    lensed, _ = _field(noise=False, variants=["shear_sign"], lens_positions=True, layout="random",
+                       density_factor=0.05, shear=0.05, shear_angle_deg=30.0, image_size=120)
+    plain, _ = _field(noise=False, variants=["shear_sign"], layout="random",
+                      density_factor=0.05, shear=0.05, shear_angle_deg=30.0, image_size=120)
+    c = (120 - 1) / 2
+    for e, e0 in zip(lensed, plain):
+        g1, g2 = e.meta["true_g1"], e.meta["true_g2"]
+        a = np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g1**2 - g2**2)
+        src = np.stack([e0.truth["x"] - c, e0.truth["y"] - c])
+        np.testing.assert_allclose(np.stack([e.truth["x"], e.truth["y"]]), a @ src + c,
+                                   atol=1e-9)
+
+
+def test_layouts():
+    setup, pop = SETUPS["euclid"], Population()
+    base = SimConfig.from_dict({"image_size": 900, "n_fields": 1}).field_configs()[0][2]
+    rng = np.random.default_rng(2)
+    grid = field_layout(base, setup, pop, rng)
+    assert len(grid) == 100                                  # 90" / 9" = 10 per side
+    dx = np.diff(np.sort(np.unique(np.rint(grid["x"] / 90))))
+    assert np.all(dx == 1)
+    # A grid of 10 x 10 centred on the image centre (899 / 2): first point at 449.5 - 4.5 * 90.
+    for c in ("x", "y"):
+        ideal = 44.5 + 90 * np.rint((grid[c] - 44.5) / 90)
+        assert np.all(np.abs(grid[c] - ideal) <= 0.5) and grid[c].std() > 250
+    assert grid["mag"].max() <= 25.5
+    import dataclasses
+    for n_fac in (0.1, 0.2):
+        cfg = dataclasses.replace(base, layout="random", density_factor=n_fac)
+        gals = field_layout(cfg, setup, pop, rng)
+        side = (900 + 2 * 30) * 0.1 / 60                    # arcmin, 3" margins
+        mean = n_fac * pop.density() * side**2
+        assert abs(len(gals) - mean) < 4 * np.sqrt(mean)
+        # Galaxies just outside the image are kept so that their light enters.
+        assert ((gals["x"] < 0) | (gals["x"] > 899)).any()
+    zero = field_layout(dataclasses.replace(base, layout="random", density_factor=0), setup,
+                        pop, rng)
+    assert len(zero) == 100                                  # n_fac = 0 is the grid case
+
+
+@pytest.mark.parametrize("setup", ["ground", "ground_gradient", "gaussian"])
+def test_other_setups(setup):
+    exps, _ = _field(setup=setup, variants=["psf_sign"], image_size=64)
+    s = SETUPS[setup]
+    for e in exps:
+        assert e.pixel_scale == s.pixel_scale
+        assert e.noise_sigma == pytest.approx(s.pixel_scale * 10 ** (-0.4 * (s.noise_mu - 30)))
+        assert e.meta["sigma_w_arcsec"] == s.sigma_w_arcsec
+        assert e.psf_image.shape[0] % 2 == 1
+    assert SETUPS["ground"].noise_mu == 28.1 and SETUPS["ground"].sigma_w_arcsec == 0.6
