@@ -1,0 +1,24 @@
+"""The learned boost b_sm(x) (method.md section 8): features, null-bias losses, the tree and
+network models, and safe storage.
+
+    from bsm_ml.surrogate import GBTBoost, NNBoost, save, load
+    model = GBTBoost(mode="data").fit(catalogue)     # noshear rows + science selection
+    b = model.predict(catalogue)                      # b per row, any mcal_type
+    save(model, "b_gbt.json"); model = load("b_gbt.json")
+
+NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
+"""
+
+from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
+from .gbt import GBTBoost
+from .store import ModelFormatError, load, save
+
+__all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
+           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError"]
+
+
+def __getattr__(name):
+    if name == "NNBoost":
+        from .nn import NNBoost
+        return NNBoost
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

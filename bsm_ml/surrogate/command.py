@@ -1,0 +1,107 @@
+"""The ``bsm-ml train`` and ``bsm-ml predict`` verbs (method.md 8).
+
+    bsm-ml train CAT --model gbt|nn [--mode data|simulation] -o MODEL
+    bsm-ml predict MODEL CAT -o CAT2
+
+``train`` fits b_sm(x) on the noshear rows of CAT passing the science selection, saves the
+model and prints the training metrics: scalar b_sm and the residual additive bias in quantile
+bins of each feature (chi^2 of the scalar and of the model). ``predict`` applies a model to
+every row of CAT (all five mcal types) and writes CAT2 with ``b_sm_pred``, ``b_sm`` set to it,
+and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a`` (section 3).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from ..calibrate.selection import add_selection_arguments, selection_from_args
+
+def add_arguments(parser):
+    """The cli.py contract for both verbs; the verb is the last word of the parser's prog."""
+    {"train": _add_train_arguments, "predict": _add_predict_arguments}[
+        parser.prog.split()[-1]](parser)
+
+
+def run(args) -> int:
+    return {"train": run_train, "predict": run_predict}[args.command](args)
+
+
+def _add_train_arguments(parser):
+    parser.add_argument("catalogue", help="catalogue (Parquet) to train on")
+    parser.add_argument("--model", choices=("gbt", "nn"), required=True,
+                        help="gradient-boosted trees or neural network")
+    parser.add_argument("--mode", choices=("data", "simulation"), default="data",
+                        help="data: no truth, chi_par features refused (default); simulation: "
+                             "may use chi_par and the truth columns chi_round1, chi_round2")
+    parser.add_argument("--features", default=None,
+                        help="comma-separated feature names (default: the mode's default)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("-o", "--output", required=True, help="model file to write")
+    add_selection_arguments(parser)
+
+
+def _add_predict_arguments(parser):
+    parser.add_argument("model", help="model file written by `bsm-ml train`")
+    parser.add_argument("catalogue", help="catalogue (Parquet) to correct")
+    parser.add_argument("-o", "--output", required=True, help="corrected catalogue to write")
+
+
+def format_metrics(metrics) -> str:
+    """The training metrics as a small text table."""
+    lines = [f"rows used {metrics['n_train']} (dropped {metrics['n_dropped']}: s <= 0 or "
+             "non-finite)",
+             f"scalar b_sm = {metrics['b_sm_scalar']:.4f}; model b: mean {metrics['b_mean']:.4f}"
+             f", rms {metrics['b_std']:.4f}",
+             "residual additive bias in quantile bins (training rows):",
+             f"  {'feature':16s} {'bins':>4s} {'chi2 scalar':>12s} {'chi2 model':>11s} "
+             f"{'max|c| scalar':>14s} {'max|c| model':>13s}"]
+    for name, m in metrics["bins"].items():
+        lines.append(f"  {name:16s} {m['ndof']:4d} {m['chi2_scalar']:12.1f} "
+                     f"{m['chi2_model']:11.1f} {m['max_abs_c_scalar']:14.2e} "
+                     f"{m['max_abs_c_model']:13.2e}")
+    return "\n".join(lines)
+
+
+def run_train(args) -> int:
+    from ..catalog import read_catalogue
+    from . import save
+    cat = read_catalogue(args.catalogue)
+    features = None if args.features is None else \
+        [f.strip() for f in args.features.split(",") if f.strip()]
+    if args.model == "gbt":
+        from .gbt import GBTBoost as Model
+    else:
+        from .nn import NNBoost as Model
+    model = Model(mode=args.mode, features=features, random_state=args.seed).fit(
+        cat, selection=selection_from_args(args))
+    save(model, args.output)
+    print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "
+          f"-> {args.output}")
+    print(format_metrics(model.metrics_))
+    return 0
+
+
+def apply_model(model, cat):
+    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``."""
+    from ..calibrate.response import corrected_chi
+    b = model.predict(cat)
+    out = cat.copy()
+    out["b_sm_pred"] = b
+    out["b_sm"] = b
+    out["chi_corr1"], out["chi_corr2"] = corrected_chi(cat, b)
+    return out
+
+
+def run_predict(args) -> int:
+    import numpy as np
+
+    from ..catalog import read_catalogue, write_catalogue
+    from . import load
+    model = load(args.model)
+    cat = read_catalogue(args.catalogue)
+    out = apply_model(model, cat)
+    write_catalogue(out, args.output)
+    n_nan = int(np.sum(~np.isfinite(out["b_sm_pred"])))
+    print(f"b_sm for {len(out)} rows -> {args.output} (b mean {np.nanmean(out['b_sm_pred']):.4f}"
+          f"; {n_nan} rows NaN: non-finite features)", file=sys.stdout)
+    return 0

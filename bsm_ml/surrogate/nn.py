@@ -1,0 +1,254 @@
+"""Neural b_sm(x): a small MLP trained on the group null-bias loss (method.md 8, loss.py), with
+PyTorch and Lightning.
+
+``b(x) = b_scalar + MLP((x - mean) / std)``: the last layer starts at zero, so training starts
+from the scalar b_sm of the training split. Each training batch is split into groups by
+quantile bins of ``n_proj`` random projections of the standardised features (new directions
+every step), so every region of feature space is constrained over an epoch; the loss is
+
+    L = (1 / n_groups) sum_g (sum_{i in g} r_i)^2 / sum_{i in g} var_i,   r_i = t_i - b(x_i) s_i
+
+with ``var_i = t_i^2`` (the residual is dominated by shape noise; a fixed estimate keeps L a
+quadratic form in b). Groups must hold many galaxies (~1e3): the sum inside the square is what
+imposes the unweighted null condition; single-galaxy groups would give ordinary least squares.
+Early stopping monitors the same loss on a held-out split, with fixed groups: ``n_val_bins``
+quantile bins of each feature in turn (the binned null test of the acceptance criteria); the
+best epoch's weights are kept. Training is deterministic for a given ``random_state`` (seeded
+generators, ``deterministic=True``); it runs on the GPU when one is present
+(``accelerator="auto"``) and leaves no files behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import tempfile
+import warnings
+
+import numpy as np
+import torch
+
+from .base import BoostModel
+from .loss import group_null_loss_torch, null_scalar
+
+__all__ = ["NNBoost"]
+
+
+class _Net(torch.nn.Module):
+    """b(x) = baseline + MLP(standardised x); standardisation and baseline are buffers, so
+    they are saved with the weights."""
+
+    def __init__(self, n_in, hidden):
+        super().__init__()
+        layers, width = [], n_in
+        for h in hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.SiLU()]
+            width = h
+        last = torch.nn.Linear(width, 1)
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.zeros_(last.bias)
+        self.mlp = torch.nn.Sequential(*layers, last)
+        self.register_buffer("mean", torch.zeros(n_in))
+        self.register_buffer("std", torch.ones(n_in))
+        self.register_buffer("baseline", torch.zeros(()))
+
+    def standardise(self, x):
+        return (x - self.mean) / self.std
+
+    def forward(self, x):
+        return self.baseline + self.mlp(self.standardise(x)).squeeze(-1)
+
+
+def _quantile_groups(proj, n_bins):
+    """Group labels of the cells of equal-count quantile bins of each column of ``proj``."""
+    n = proj.shape[0]
+    groups = torch.zeros(n, dtype=torch.long, device=proj.device)
+    rank_bin = torch.arange(n, device=proj.device) * n_bins // n
+    for k in range(proj.shape[1]):
+        b = torch.empty(n, dtype=torch.long, device=proj.device)
+        b[torch.argsort(proj[:, k])] = rank_bin
+        groups = groups * n_bins + b
+    return groups
+
+
+def _random_groups(z, n_proj, n_bins, generator):
+    """Group labels from quantile bins of ``n_proj`` random directions in the standardised
+    feature space ``z`` (n, d): each direction is a random feature axis with probability 1/2
+    (so the one-feature dependences are constrained directly), otherwise isotropic."""
+    d = z.shape[1]
+    dirs = torch.randn(d, n_proj, generator=generator)
+    axis = torch.randint(d, (n_proj,), generator=generator)
+    use_axis = torch.rand(n_proj, generator=generator) < 0.5
+    dirs[:, use_axis] = torch.nn.functional.one_hot(axis[use_axis], d).T.to(dirs)
+    return _quantile_groups(z @ dirs.to(z), n_bins)
+
+
+class _Batches(torch.utils.data.IterableDataset):
+    """Whole shuffled batches (x, t, s); a new seeded permutation every epoch."""
+
+    def __init__(self, x, t, s, batch_size, seed):
+        self.x, self.t, self.s, self.batch_size = x, t, s, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __iter__(self):
+        perm = torch.randperm(len(self.x), generator=self.generator)
+        n_batches = max(len(perm) // self.batch_size, 1)   # equal-size batches, no stragglers
+        for idx in torch.chunk(perm, n_batches):
+            yield self.x[idx], self.t[idx], self.s[idx]
+
+
+def _module(net, cfg, val_groups):
+    import lightning.pytorch as pl
+
+    class Module(pl.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.net = net
+            self.generator = torch.Generator().manual_seed(cfg.random_state)
+            self.val_groups, self.n_val_groups = val_groups
+
+        def training_step(self, batch, _):
+            x, t, s = batch
+            r = t - self.net(x) * s
+            groups = _random_groups(self.net.standardise(x), cfg.n_proj, cfg.n_bins,
+                                    self.generator)
+            n_groups = cfg.n_bins ** cfg.n_proj
+            return group_null_loss_torch(r, groups, t * t, n_groups) / n_groups
+
+        def validation_step(self, batch, _):
+            x, t, s = batch
+            r = t - self.net(x) * s
+            k = self.val_groups.shape[1]
+            loss = group_null_loss_torch(r.repeat(k), self.val_groups.T.reshape(-1),
+                                         (t * t).repeat(k), self.n_val_groups)
+            self.log("val_loss", loss / self.n_val_groups, on_epoch=True, batch_size=len(x))
+
+        def configure_optimizers(self):
+            return torch.optim.AdamW(self.net.parameters(), lr=cfg.learning_rate,
+                                     weight_decay=cfg.weight_decay)
+    return Module()
+
+
+def _keep_best(patience):
+    import lightning.pytorch as pl
+
+    class KeepBest(pl.Callback):
+        """Early stopping that keeps the best epoch's weights in memory."""
+
+        def __init__(self):
+            self.best, self.state, self.wait, self.best_epoch = np.inf, None, 0, -1
+
+        def on_validation_epoch_end(self, trainer, module):
+            loss = float(trainer.callback_metrics["val_loss"])
+            if loss < self.best:
+                self.best, self.wait, self.best_epoch = loss, 0, trainer.current_epoch
+                self.state = copy.deepcopy(module.net.state_dict())
+            else:
+                self.wait += 1
+                if self.wait >= patience:
+                    trainer.should_stop = True
+    return KeepBest()
+
+
+@contextlib.contextmanager
+def _quiet_deterministic():
+    """Silence Lightning's banners and hints; restore torch's determinism setting after."""
+    was = torch.are_deterministic_algorithms_enabled()
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
+    levels = [lg.level for lg in loggers]
+    try:
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module="lightning")
+            warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            yield
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.setLevel(lv)
+        torch.use_deterministic_algorithms(was)
+
+
+class NNBoost(BoostModel):
+    """b_sm(x) as a small MLP on the group null-bias loss (module docstring; ``BoostModel``
+    for fit/predict and the modes).
+
+    Parameters
+    ----------
+    mode : "data" or "simulation".
+    features : feature names (``features.FEATURES``); None = the mode's default.
+    hidden : hidden layer widths (SiLU activations: a smooth b).
+    learning_rate, weight_decay : AdamW.
+    batch_size : rows per step (groups hold batch_size / n_bins**n_proj rows).
+    n_proj, n_bins : random projections per step and quantile bins per projection.
+    max_epochs, patience : epoch cap and early-stopping patience (epochs without improvement).
+    validation_fraction : held-out fraction (seeded split).
+    n_val_bins : quantile bins per feature of the held-out monitor (the binned null test).
+    random_state : int seed of every random draw.
+    accelerator : Lightning accelerator ("auto": GPU if present, else CPU).
+
+    Learned attributes: ``net_`` (torch module, float32), ``baseline_``, ``best_epoch_``,
+    ``features_``, ``metrics_``, ``data_hash_``, ``feature_schema_``.
+    """
+
+    kind = "nn"
+
+    def __init__(self, mode="data", features=None, *, hidden=(64, 64), learning_rate=3e-3,
+                 weight_decay=1e-4, batch_size=32768, n_proj=2, n_bins=6, max_epochs=300,
+                 patience=30, validation_fraction=0.2, n_val_bins=20, random_state=0,
+                 accelerator="auto"):
+        self.mode = mode
+        self.features = features
+        self.hidden = hidden
+        self.learning_rate = learning_rate
+        self.weight_decay = weight_decay
+        self.batch_size = batch_size
+        self.n_proj = n_proj
+        self.n_bins = n_bins
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.validation_fraction = validation_fraction
+        self.n_val_bins = n_val_bins
+        self.random_state = random_state
+        self.accelerator = accelerator
+
+    def _fit_features(self, F, t, s):
+        import lightning.pytorch as pl
+
+        tr, va = self._split(len(F))
+        with _quiet_deterministic():
+            pl.seed_everything(self.random_state, verbose=False)
+            net = _Net(F.shape[1], tuple(self.hidden))
+            std = F[tr].std(axis=0)
+            net.mean.copy_(torch.as_tensor(F[tr].mean(axis=0)))
+            net.std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0)))
+            net.baseline.fill_(null_scalar(t[tr], s[tr]))
+            as_t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+            x_tr, x_va = as_t(F[tr]), as_t(F[va])
+            z_va = net.standardise(x_va)
+            val_groups = torch.stack([_quantile_groups(z_va[:, [j]], self.n_val_bins)
+                                      + j * self.n_val_bins for j in range(F.shape[1])], dim=1)
+            module = _module(net, self, (val_groups, F.shape[1] * self.n_val_bins))
+            best = _keep_best(self.patience)
+            train = torch.utils.data.DataLoader(
+                _Batches(x_tr, as_t(t[tr]), as_t(s[tr]), self.batch_size, self.random_state),
+                batch_size=None)
+            val = torch.utils.data.DataLoader([(x_va, as_t(t[va]), as_t(s[va]))],
+                                              batch_size=None)
+            with tempfile.TemporaryDirectory() as tmp:
+                trainer = pl.Trainer(
+                    max_epochs=self.max_epochs, accelerator=self.accelerator, devices=1,
+                    deterministic=True, logger=False, enable_checkpointing=False,
+                    enable_progress_bar=False, enable_model_summary=False,
+                    num_sanity_val_steps=0, callbacks=[best], default_root_dir=tmp)
+                trainer.fit(module, train, val)
+        net.load_state_dict(best.state)
+        self.net_ = net.cpu().eval()
+        self.baseline_ = float(net.baseline)
+        self.best_epoch_ = best.best_epoch
+        self.n_epochs_ = trainer.current_epoch
+
+    def _predict_features(self, F):
+        with torch.no_grad():
+            return self.net_(torch.as_tensor(F, dtype=torch.float32)).double().numpy()
