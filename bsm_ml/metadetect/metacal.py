@@ -360,8 +360,26 @@ class MetacalOperator:
         return self._impulse[mcal_type]
 
     def noise_gain(self, mcal_type: str) -> float:
-        """Output/input variance ratio for white noise (sum of the squared impulse response)."""
-        return float(np.sum(self.impulse_response(mcal_type) ** 2))
+        """Output/input variance ratio for white noise: the sum of the squared impulse response.
+
+        For sheared types it is averaged over unit pixels that the shear moves by fractions
+        (fx, fy) of a pixel spread over [0, 1/2]^2 (a Latin square), because the spline
+        resampling damps the band edge by a fraction-dependent amount (~2 % in variance).
+        """
+        key = ("gain", mcal_type)
+        if key not in self._impulse:
+            fracs = [(0.0, 0.0)] if mcal_type == "noshear" else [
+                (0.0, 0.25), (0.125, 0.5), (0.25, 0.0), (0.375, 0.375), (0.5, 0.125)]
+            offsets = [(int(round(fx / self.step)), int(round(fy / self.step)))
+                       for fx, fy in fracs]
+            n = 2 * (max(max(o) for o in offsets) + 2 * self.pad) + 1
+            gains = []
+            for ox, oy in offsets:
+                delta = np.zeros((n, n))
+                delta[n // 2 + oy, n // 2 + ox] = 1.0
+                gains.append(np.sum(self.apply(delta, mcal_type) ** 2))
+            self._impulse[key] = float(np.mean(gains))
+        return self._impulse[key]
 
     @functools.cached_property
     def mask_radius(self) -> float:
