@@ -17,7 +17,8 @@ Two implementations of the same continuous model:
     The literal GalSim construction (``Convolve(Deconvolve)...shear...drawImage(no_pixel)``),
     the reference (:func:`metacal_galsim_reference`).
 
-``method="fourier"`` (default, about 3-4x faster)
+``method="fourier"`` (default; 1.8 s per 1000^2 exposure against GalSim's 2.2 s with the
+    quintic spline, 1.3 s with ``spline_order=3``: benchmarks/metacal.md)
     Shearing commutes with convolution (area-preserving map), so with S the shear matrix
 
         O_t(x) = Q_t(S^-1 x),    Q_t^(q) = I_int^(q) P_meta^(S^-1 q) / P_int^(q),
@@ -26,8 +27,9 @@ Two implementations of the same continuous model:
     multiplication in k-space on the FFT grid of the (zero-padded) image, where I_int^ is the
     image DFT times the lanczos15 transform (exactly GalSim's model). Q_t is band-limited by the
     lanczos kernel (|k| < ~1.07 pi / pixel plus ripples), so it is computed on a 2x oversampled
-    grid and evaluated at the sheared positions S^-1 x with a quintic B-spline whose prefilter is
-    applied in k-space (the same FFT). The interpolation error of a quintic spline at 2x
+    grid and evaluated at the sheared positions S^-1 x with a quintic (or cubic) B-spline whose
+    prefilter is
+    applied in k-space (the same FFT); noshear needs no resampling. The interpolation error of a quintic spline at 2x
     oversampling is <= (w / (2 pi - w))^6 for a mode at w: 1e-5 at half the image Nyquist,
     1.4e-3 at the Nyquist frequency itself, where the signal is weak. The PSF's k-values at
     sheared arguments are interpolated (cubic spline) from an exact DFT table 16x oversampled
