@@ -40,7 +40,7 @@ from ..exposure import Exposure
 from .population import Population
 from .psf import PSFSpec, effective_psf_image, psf_wing_bound
 
-__all__ = ["Setup", "SETUPS", "VARIANTS", "GALAXY_GSPARAMS", "SERSIC_TRUNC", "STAMP_TOLERANCE",
+__all__ = ["Setup", "SETUPS", "VARIANTS", "GSPARAMS_TIERS", "gsparams_index", "SERSIC_TRUNC", "STAMP_TOLERANCE",
            "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
            "variant_list", "exposure_id"]
 
@@ -104,11 +104,22 @@ SETUPS = {
 
 VARIANTS = ("shear_sign", "rotation", "psf_sign")
 
-#: Galaxy drawing settings. The stamp (sized by STAMP_TOLERANCE) bounds the FFT box, so GalSim's
-#: own box-size criterion (folding_threshold) may be loose; maxk_threshold sets the k-space
-#: truncation. Tuned in benchmarks/bench_sim.py against a tight reference.
-GALAXY_GSPARAMS = galsim.GSParams(folding_threshold=2e-2, maxk_threshold=1e-4,
-                                  kvalue_accuracy=1e-5, maximum_fft_size=16384)
+#: Galaxy drawing settings, by flux in units of the noise sigma: (largest flux / sigma,
+#: GSParams). The stamp (sized by STAMP_TOLERANCE) bounds the FFT box, so GalSim's own box-size
+#: criterion (folding_threshold) may be loose. kvalue_accuracy sets the error of the Sersic
+#: tables, which scales with flux (1e-5: 1.6e-2 sigma for an m = 20, n = 4 Euclid galaxy; 1e-7:
+#: 1.7e-4 sigma); it costs only when a table is built (once per index and tier per process,
+#: 20 ms at 1e-5, 180 ms at 1e-7), so faint galaxies use the cheap tables. benchmarks/sim.md.
+GSPARAMS_TIERS = tuple(
+    (max_snr, galsim.GSParams(folding_threshold=2e-2, maxk_threshold=1e-5, kvalue_accuracy=kacc,
+                              maximum_fft_size=16384))
+    for max_snr, kacc in ((250.0, 1e-5), (1500.0, 1e-6), (np.inf, 1e-7)))
+
+
+def gsparams_index(flux_over_sigma) -> np.ndarray:
+    """Index into GSPARAMS_TIERS for each galaxy flux (in units of the noise sigma)."""
+    return np.searchsorted([t[0] for t in GSPARAMS_TIERS], flux_over_sigma, side="left")
+
 
 #: Sersic profiles are truncated at this many half-light radii (the half-light radius is that of
 #: the truncated profile). A fixed ratio lets every galaxy of one index share one GalSim table.
@@ -206,31 +217,34 @@ def stamp_half_widths(gals: pd.DataFrame, psf: PSFSpec, pixel_scale: float,
 
 
 def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
-                  pixel_scale: float, shear=(0.0, 0.0),
-                  gsparams: galsim.GSParams = GALAXY_GSPARAMS) -> np.ndarray:
+                  pixel_scale: float, noise_sigma: float, shear=(0.0, 0.0)) -> np.ndarray:
     """Noiseless image of the galaxies ``gals`` convolved with ``psf``, one stamp each.
 
     Each galaxy is the unit truncated Sersic of index ``sersic_n`` dilated to ``r_half_arcsec``,
     given ``flux``, sheared by its intrinsic (``e1_int``, ``e2_int``) and then by ``shear`` (the
     lensing shear), centred at image position (``x``, ``y``) in pixels (0-based). Stamps are
-    squares of half-width ``half_widths`` pixels around the nearest pixel. Returns a (ny, nx)
-    float64 array.
+    squares of half-width ``half_widths`` pixels around the nearest pixel; the GalSim settings
+    follow the flux in units of ``noise_sigma`` (GSPARAMS_TIERS). Returns a (ny, nx) float64
+    array.
     """
     ny, nx = shape
     image = galsim.ImageD(galsim.BoundsI(0, nx - 1, 0, ny - 1), scale=pixel_scale)
     cols = [gals[c].to_numpy() for c in
             ("x", "y", "flux", "r_half_arcsec", "sersic_n", "e1_int", "e2_int")]
+    tiers = gsparams_index(cols[2] / noise_sigma)
+    psfs = [psf.withGSParams(gs) for _, gs in GSPARAMS_TIERS]
     g1, g2 = shear
-    for x, y, flux, r_h, n, e1, e2, h in zip(*cols, half_widths):
+    for x, y, flux, r_h, n, e1, e2, h, tier in zip(*cols, half_widths, tiers):
         ix, iy = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
         bounds = galsim.BoundsI(ix - h, ix + h, iy - h, iy + h)
         overlap = bounds & image.bounds
         if not overlap.isDefined():
             continue
-        gal = _unit_sersic(n, gsparams).dilate(r_h).withFlux(flux)
+        gs = GSPARAMS_TIERS[tier][1]
+        gal = _unit_sersic(n, gs).dilate(r_h).withFlux(flux)
         gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
         stamp = galsim.ImageD(bounds, scale=pixel_scale)
-        galsim.Convolve(gal, psf, gsparams=gsparams).drawImage(
+        galsim.Convolve(gal, psfs[tier], gsparams=gs).drawImage(
             image=stamp, center=galsim.PositionD(x, y), method="auto")
         image[overlap] += stamp[overlap]
     return image.array
@@ -294,7 +308,7 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
         true_psf = base_psf.with_sign(psf_sign)
         model_psf = true_psf.with_model_error(cfg.psf_model_delta_e1, cfg.psf_model_delta_e2,
                                               cfg.psf_model_delta_r2)
-        image = draw_galaxies(shape, drawn, half, true_psf.galsim(GALAXY_GSPARAMS), p,
+        image = draw_galaxies(shape, drawn, half, true_psf.galsim(), p, sigma,
                               shear=(g1, g2)) + noise_image
         if model_psf not in psf_images:
             psf_images[model_psf] = effective_psf_image(model_psf.galsim(), p, oversampling,
