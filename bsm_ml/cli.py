@@ -20,6 +20,7 @@ COMMANDS = {
     "predict": ("bsm_ml.surrogate.command", "apply a b_sm(x) model: per-row b_sm, corrected chi"),
     "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
     "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),
+    "experiment": ("bsm_ml.report.command", "run an experiment: simulate, metadetect, m, c, b_sm"),
 }
 
 

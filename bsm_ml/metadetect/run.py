@@ -16,6 +16,7 @@ includes the selection.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import zlib
 
 import numpy as np
@@ -86,20 +87,38 @@ def _unshear(x, y, g1, g2, xc, yc):
 
 
 def cells(shape, cell_size: int, buffer: int):
-    """Split an image of ``shape`` into cells: list of (core, extent) slices as (y0, y1, x0, x1).
+    """Split an image of ``shape`` into cells: list of (core, extent) as (y0, y1, x0, x1).
 
-    Cores tile the image without overlap; extents add ``buffer`` pixels on each side, clipped to
-    the image.
+    Cores tile the image without overlap. Every extent has the same shape, core + 2 buffer
+    (or the whole image if smaller): at the image edges the extent is shifted inwards instead of
+    clipped, so one set of MetaCalibration kernels serves every cell.
     """
     ny, nx = shape
+    ey, ex = min(cell_size + 2 * buffer, ny), min(cell_size + 2 * buffer, nx)
     out = []
     for y0 in range(0, ny, cell_size):
         for x0 in range(0, nx, cell_size):
             core = (y0, min(y0 + cell_size, ny), x0, min(x0 + cell_size, nx))
-            ext = (max(core[0] - buffer, 0), min(core[1] + buffer, ny),
-                   max(core[2] - buffer, 0), min(core[3] + buffer, nx))
-            out.append((core, ext))
+            ext_y0 = min(max(y0 - buffer, 0), ny - ey)
+            ext_x0 = min(max(x0 - buffer, 0), nx - ex)
+            out.append((core, (ext_y0, ext_y0 + ey, ext_x0, ext_x0 + ex)))
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_operator(psf_bytes: bytes, psf_shape, psf_pixel_scale, pixel_scale, step, target):
+    psf = np.frombuffer(psf_bytes, dtype=np.float64).reshape(psf_shape)
+    # pad=8: the cell buffer already keeps FFT wrap-around away from the core.
+    return MetacalOperator(psf, psf_pixel_scale, pixel_scale, step=step, target=target, pad=8)
+
+
+def metacal_operator(exposure: Exposure, cfg: "MetadetectConfig") -> MetacalOperator:
+    """The MetaCalibration operator of an exposure's PSF, reused across the exposures a process
+    handles (matched variants and fields of one set-up share PSFs, and building the k-space
+    kernels costs more than applying them to a cell)."""
+    psf = np.ascontiguousarray(exposure.psf_image, dtype=np.float64)
+    return _cached_operator(psf.tobytes(), psf.shape, float(exposure.psf_pixel_scale),
+                            float(exposure.pixel_scale), float(cfg.step), cfg.target)
 
 
 def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
@@ -198,8 +217,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     cell_list = cells(exposure.shape, cfg.cell_size, cfg.cell_buffer)
     cell_seeds = rng.integers(0, 2**63 - 1, size=len(cell_list))
     # The reconvolution PSF and its kernels are the same for every cell and type: build once.
-    operator = MetacalOperator(exposure.psf_image, exposure.psf_pixel_scale,
-                               exposure.pixel_scale, step=cfg.step, target=cfg.target)
+    operator = metacal_operator(exposure, cfg)
     parts = []
     for (core, ext), seed in zip(cell_list, cell_seeds):
         parts.extend(_measure_cell(_sub_exposure(exposure, ext), core, ext, cfg, sigma_w,

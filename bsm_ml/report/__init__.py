@@ -1,0 +1,1 @@
+"""The report stage: experiments (simulate -> MetaDetection -> calibrate) and figures."""

@@ -1,0 +1,47 @@
+"""``bsm-ml experiment NAME [--quick]``: run one experiment and write its table and figure."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from bsm_ml.parallel import BACKENDS
+from bsm_ml.report.experiment import analyse, load_experiment, run_experiment, write_results
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("name", help="experiment name (training/experiments/NAME.yaml) or a YAML path")
+    p.add_argument("--quick", action="store_true",
+                   help="the small size (minutes on 2 cores) instead of the full one")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler tcp://host:port or local-dask")
+    p.add_argument("--run-dir", type=Path, default=None,
+                   help="where the per-field catalogues go (default runs/NAME[_quick])")
+    p.add_argument("--out", type=Path, default=Path("docs") / "figures",
+                   help="where tables and figures go (default docs/figures)")
+
+
+def run(args) -> int:
+    exp = load_experiment(args.name)
+    t0 = time.time()
+    dirs = run_experiment(exp, quick=args.quick, run_dir=args.run_dir, jobs=args.jobs,
+                          backend=args.backend, scheduler=args.scheduler)
+    cpu = dirs.pop("_cpu_s")
+    table, binned = analyse(exp, dirs)
+    command = "bsm-ml " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == [
+        "experiment"] else f"bsm-ml experiment {args.name}"
+    files = write_results(exp, table, binned, args.out, quick=args.quick, cpu_s=cpu,
+                          command=command)
+    cols = [c for c in ("label", "b_sm", "b_sm_err", "b0_m", "b0_m_err", "b1_m", "b1_m_err",
+                        "bsm_m", "bsm_m_err", "b0_c1", "b1_c1", "bsm_c1", "bsm_c1_err", "n")
+            if c in table]
+    print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print(f"CPU time of the fields run now: {cpu:.0f} s; wall {time.time() - t0:.0f} s")
+    for f in files:
+        print(f"wrote {f}")
+    return 0

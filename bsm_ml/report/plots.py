@@ -1,0 +1,69 @@
+"""Figures of the experiments: m, c and b_sm against a scanned parameter or in bins.
+
+Every point carries its bootstrap error bar. The requirement bands of method.md section 9
+(|m| < 2e-3, |c| < 5.2e-5) are shaded so a reader sees at once where they are met.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+M_REQUIREMENT = 2e-3
+C_REQUIREMENT = 5.2e-5
+_B_STYLES = (("b0", "b = 0 (no correction)", "C3"), ("b1", "b = 1 (KSB)", "C0"),
+             ("bsm", "b = b_sm", "C2"))
+
+
+def _errorbar(ax, x, table, col, **kw):
+    err = table[f"{col}_err"] if f"{col}_err" in table else None
+    ax.errorbar(x, table[col], yerr=err, marker="o", capsize=3, **kw)
+
+
+def plot_scan(table, key: str, path, title: str = "") -> Path:
+    """m, c1 and b_sm against the scanned ``key`` for b = 0, 1 and b_sm."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    x = table[key].astype(float)
+    for prefix, label, colour in _B_STYLES:
+        _errorbar(axes[0], x, table, f"{prefix}_m", label=label, color=colour)
+        _errorbar(axes[1], x, table, f"{prefix}_c1", label=label, color=colour)
+    _errorbar(axes[2], x, table, "b_sm", color="C2", label="b_sm")
+    axes[0].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
+    axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
+    axes[2].axhline(1.0, color="C0", ls=":", label="KSB (b = 1)")
+    for ax, ylabel in zip(axes, ("m", "c$_1$", "b$_{sm}$")):
+        ax.set_xlabel(key)
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_binned(table, column: str, path, title: str = "") -> Path:
+    """b_sm and the residual c1 (b = 0, 1, bin b_sm, scalar b_sm) in bins of ``column``."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for label, t in table.groupby("label", sort=False):
+        suffix = "" if label == "all" else f" ({label})"
+        _errorbar(axes[0], t["mean"], t, "b_sm", label=f"b_sm{suffix}")
+        for col, name in (("c1_b1", "b = 1"), ("c1_bscalar", "scalar b_sm")):
+            _errorbar(axes[1], t["mean"], t, col, label=name + suffix)
+        _errorbar(axes[2], t["mean"], t, "m_bsm", label=f"m (b_sm){suffix}")
+    axes[0].axhline(1.0, color="0.5", ls=":")
+    axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
+    axes[2].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
+    for ax, ylabel in zip(axes, ("b$_{sm}$", "c$_1$", "m")):
+        ax.set_xlabel(column)
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
