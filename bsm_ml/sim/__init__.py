@@ -12,10 +12,19 @@ Simulate one field in Python::
 or from the command line: ``bsm-ml simulate CONFIG.yaml -o DIR`` (``bsm_ml.sim.command``).
 """
 
-from .config import SimConfig, field_seed
-from .population import Population
-from .psf import PSFSpec, effective_psf_image
-from .scene import SETUPS, VARIANTS, Setup, exposure_id, simulate_field, variant_list
+import importlib
 
-__all__ = ["SimConfig", "field_seed", "Population", "PSFSpec", "effective_psf_image", "SETUPS",
-           "VARIANTS", "Setup", "exposure_id", "simulate_field", "variant_list"]
+# Names are loaded on first use (PEP 562) so that the CLI can import bsm_ml.sim.command without
+# paying for GalSim.
+_WHERE = {"SimConfig": "config", "field_seed": "config", "Population": "population",
+          "PSFSpec": "psf", "effective_psf_image": "psf", "SETUPS": "scene",
+          "VARIANTS": "scene", "Setup": "scene", "exposure_id": "scene",
+          "simulate_field": "scene", "variant_list": "scene"}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -23,12 +23,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-import yaml
-
-from .config import SimConfig
-from .scene import exposure_id, simulate_field, variant_list
+# GalSim and the stage's modules are imported inside the functions: the CLI builds every verb's
+# parser at start-up, and ``bsm-ml --help`` should not pay for GalSim.
 
 __all__ = ["add_arguments", "run", "run_simulation", "default_config_path"]
 
@@ -47,6 +43,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from .config import SimConfig
+
     if bool(args.config) == bool(args.default):
         raise ValueError("give either a CONFIG.yaml or --default (not both)")
     path = default_config_path() if args.default else Path(args.config)
@@ -57,11 +55,17 @@ def run(args) -> int:
 
 
 def _field_exposure_ids(field_id, cfg) -> list[str]:
+    from .scene import exposure_id, variant_list
+
     return [exposure_id(field_id, *v) for v in variant_list(cfg.variants)]
 
 
 def _simulate_and_write(field_id, seed, cfg, out_dir) -> list[str]:
     """Worker: simulate one field, write the exposures not yet on disk."""
+    import numpy as np
+
+    from .scene import simulate_field
+
     out_dir = Path(out_dir)
     written = []
     for exp in simulate_field(cfg, np.random.default_rng(seed), field_id, seed=seed):
@@ -72,11 +76,13 @@ def _simulate_and_write(field_id, seed, cfg, out_dir) -> list[str]:
     return written
 
 
-def run_simulation(cfg: SimConfig, out_dir, jobs: int = 1, progress: bool = True) -> int:
-    """Simulate every field of ``cfg`` into ``out_dir``; returns the number of exposures there.
+def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True) -> int:
+    """Simulate every field of ``cfg`` (a SimConfig) into ``out_dir``; returns the number of
+    exposures there.
 
     Exposures already in ``out_dir`` are kept (resumption); see the module doc.
     """
+    import yaml
     from tqdm import tqdm
 
     if jobs < 1:
@@ -118,6 +124,7 @@ def run_simulation(cfg: SimConfig, out_dir, jobs: int = 1, progress: bool = True
 def write_truth_table(out_dir, ids) -> Path:
     """Concatenate the TRUTH HDUs of the exposures ``ids`` [(field_id, exposure_id)] into
     ``out_dir/truth.parquet`` (atomically)."""
+    import pandas as pd
     from astropy.io import fits
     from astropy.table import Table
 
