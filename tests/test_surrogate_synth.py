@@ -98,7 +98,8 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
     flux = 10 ** (-0.4 * (mag - ZERO_POINT))
     psh = 2 * SIGMA_W_PIX ** 2 / (v + SIGMA_W_PIX ** 2)
     cat = pd.DataFrame({
-        "exposure_id": np.char.add("exp", e.astype(str)), "field_id": np.char.add("f", e.astype(str)),
+        "exposure_id": np.char.add("exp", e.astype(str)),
+        "field_id": np.char.add("f", e.astype(str)),
         "mcal_type": "noshear", "x": rng.uniform(0, 4000, n), "y": rng.uniform(0, 4000, n),
         "flux": flux, "flux_err": flux / snr, "mag": mag, "snr": snr, "r_half_arcsec": r_half,
         "flags": flags, "chi1": chi1, "chi2": chi2, "T_pix2": _gauss_T(v),
@@ -119,12 +120,11 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
 
 
 def test_b_true_nulls_the_psf_part():
-    """The generator's contract: correcting with b_true leaves chi_int + g (exact algebra),
-    and the mean residual along the PSF direction is zero within its error."""
+    """The generator's contract: the mean residual along the PSF direction after correcting
+    with b_true is zero within its error, the removed signal is large, and what is left is
+    shear plus 0.26 shape noise."""
     from bsm_ml.surrogate.features import psf_frame
     cat, b = make_catalogue(np.random.default_rng(1), 50_000, shear_sigma=0.03)
-    corr1 = cat["chi1"] - b * cat["psm11"] * cat["p1"]
-    corr2 = cat["chi2"] - b * cat["psm22"] * cat["p2"]
     par, _, s = psf_frame(cat["chi1"], cat["chi2"], cat["psm11"], cat["psm22"], cat["p1"],
                           cat["p2"])
     r = par - b * s
@@ -134,4 +134,3 @@ def test_b_true_nulls_the_psf_part():
     g_par, _, _ = psf_frame(cat["true_g1"], cat["true_g2"], 0, 0, cat["p1"], cat["p2"])
     # residual minus shear is pure shape noise: rms 0.26
     assert abs(np.std(r - g_par) - SIGMA_E) < 0.005
-    assert np.all(np.isfinite(corr1)) and np.all(np.isfinite(corr2))

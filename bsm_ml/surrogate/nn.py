@@ -152,9 +152,12 @@ def _keep_best(patience):
 
 
 @contextlib.contextmanager
-def _quiet_deterministic():
-    """Silence Lightning's banners and hints; restore torch's determinism setting after."""
+def _quiet_deterministic(n_threads):
+    """Silence Lightning's banners and hints, use ``n_threads`` CPU threads; restore torch's
+    determinism and thread settings after."""
     was = torch.are_deterministic_algorithms_enabled()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(n_threads)
     loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
     levels = [lg.level for lg in loggers]
     try:
@@ -168,6 +171,7 @@ def _quiet_deterministic():
         for lg, lv in zip(loggers, levels):
             lg.setLevel(lv)
         torch.use_deterministic_algorithms(was)
+        torch.set_num_threads(threads)
 
 
 class NNBoost(BoostModel):
@@ -187,6 +191,8 @@ class NNBoost(BoostModel):
     n_val_bins : quantile bins per feature of the held-out monitor (the binned null test).
     random_state : int seed of every random draw.
     accelerator : Lightning accelerator ("auto": GPU if present, else CPU).
+    n_threads : torch CPU threads while training. The default 1 is fastest for this small
+        network: on a shared 2-core machine 2 threads made a step 5x slower (benchmarks/).
 
     Learned attributes: ``net_`` (torch module, float32), ``baseline_``, ``best_epoch_``,
     ``features_``, ``metrics_``, ``data_hash_``, ``feature_schema_``.
@@ -194,10 +200,10 @@ class NNBoost(BoostModel):
 
     kind = "nn"
 
-    def __init__(self, mode="data", features=None, *, hidden=(64, 64), learning_rate=3e-3,
+    def __init__(self, mode="data", features=None, *, hidden=(32, 32), learning_rate=2e-3,
                  weight_decay=1e-4, batch_size=32768, n_proj=2, n_bins=6, max_epochs=300,
-                 patience=30, validation_fraction=0.2, n_val_bins=20, random_state=0,
-                 accelerator="auto"):
+                 patience=20, validation_fraction=0.2, n_val_bins=20, random_state=0,
+                 accelerator="auto", n_threads=1):
         self.mode = mode
         self.features = features
         self.hidden = hidden
@@ -212,12 +218,13 @@ class NNBoost(BoostModel):
         self.n_val_bins = n_val_bins
         self.random_state = random_state
         self.accelerator = accelerator
+        self.n_threads = n_threads
 
     def _fit_features(self, F, t, s):
         import lightning.pytorch as pl
 
         tr, va = self._split(len(F))
-        with _quiet_deterministic():
+        with _quiet_deterministic(self.n_threads):
             pl.seed_everything(self.random_state, verbose=False)
             net = _Net(F.shape[1], tuple(self.hidden))
             std = F[tr].std(axis=0)

@@ -1,0 +1,50 @@
+"""The `bsm-ml train` and `bsm-ml predict` verbs end to end on a synthetic catalogue."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bsm_ml.catalog import read_catalogue, write_catalogue
+from bsm_ml.cli import main
+from bsm_ml.surrogate import load
+from test_surrogate_synth import make_catalogue
+
+
+@pytest.fixture(scope="module")
+def cat_path(tmp_path_factory):
+    cat, _ = make_catalogue(np.random.default_rng(600), 30_000)
+    sheared = cat.iloc[:2000].copy()
+    sheared["mcal_type"] = np.repeat(["1p", "1m", "2p", "2m"], 500)
+    path = tmp_path_factory.mktemp("cat") / "cat.parquet"
+    write_catalogue(pd.concat([cat, sheared], ignore_index=True), path)
+    return path
+
+
+@pytest.mark.parametrize("kind", ["gbt", "nn"])
+def test_train_then_predict(tmp_path, cat_path, capsys, kind):
+    model_path, out_path = tmp_path / "model", tmp_path / "out.parquet"
+    assert main(["train", str(cat_path), "--model", kind, "-o", str(model_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "scalar b_sm =" in printed and "chi2 scalar" in printed and "mag_w" in printed
+    assert main(["predict", str(model_path), str(cat_path), "-o", str(out_path)]) == 0
+    cat, out = read_catalogue(cat_path), read_catalogue(out_path)
+    b = load(model_path).predict(cat)
+    np.testing.assert_array_equal(out["b_sm_pred"], b)
+    np.testing.assert_array_equal(out["b_sm"], b)
+    np.testing.assert_allclose(out["chi_corr1"], cat["chi1"] - b * cat["psm11"] * cat["p1"])
+    np.testing.assert_allclose(out["chi_corr2"], cat["chi2"] - b * cat["psm22"] * cat["p2"])
+    assert set(out["mcal_type"]) == {"noshear", "1p", "1m", "2p", "2m"}
+    assert np.isfinite(out["b_sm_pred"]).all()
+
+
+def test_bad_input(tmp_path, cat_path, capsys):
+    assert main(["predict", str(tmp_path / "nope"), str(cat_path), "-o",
+                 str(tmp_path / "o.parquet")]) == 2
+    assert "nope" in capsys.readouterr().err
+    (tmp_path / "junk").write_text("{}")
+    assert main(["predict", str(tmp_path / "junk"), str(cat_path), "-o",
+                 str(tmp_path / "o.parquet")]) == 2
+    assert "not a bsm-ml model" in capsys.readouterr().err
+    assert main(["train", str(cat_path), "--model", "gbt", "--features", "mag_w,chi_par",
+                 "-o", str(tmp_path / "m")]) == 2
+    assert "chi_par" in capsys.readouterr().err
