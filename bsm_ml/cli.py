@@ -13,6 +13,7 @@ import sys
 
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
+    "demo": ("bsm_ml.report.demo", "small end-to-end demo: m and c for b = 0, 1 and b_sm"),
     "simulate": ("bsm_ml.sim.command", "simulate exposures (FITS) and their truth from a YAML config"),
     "metadetect": ("bsm_ml.metadetect.command",
                    "MetaDetection + KSB catalogues (five mcal types) from exposure FITS files"),

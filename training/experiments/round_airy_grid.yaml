@@ -9,7 +9,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation]
-  n_fields: 400
+  n_fields: 120
   seed: 11
 quick:
   n_fields: 4
