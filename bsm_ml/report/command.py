@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from bsm_ml.parallel import BACKENDS
+from bsm_ml.parallel import add_parallel_arguments
 from bsm_ml.report.experiment import analyse, load_experiment, run_experiment, write_results
 
 __all__ = ["add_arguments", "run"]
@@ -17,9 +17,7 @@ def add_arguments(p) -> None:
     p.add_argument("name", help="experiment name (training/experiments/NAME.yaml) or a YAML path")
     p.add_argument("--quick", action="store_true",
                    help="the small size (minutes on 2 cores) instead of the full one")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--backend", choices=BACKENDS, default="local")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler tcp://host:port or local-dask")
+    add_parallel_arguments(p)
     p.add_argument("--run-dir", type=Path, default=None,
                    help="where the per-field catalogues go (default runs/NAME[_quick])")
     p.add_argument("--out", type=Path, default=Path("docs") / "figures",
