@@ -11,6 +11,11 @@ Results do not depend on the back-end or the worker count: every unit carries it
 caller derives it from the run seed and the unit's index), and nothing random is drawn here.
 Results are yielded as units finish (``ordered=False``, the default, for progress bars and
 incremental writing) or in input order.
+
+Every verb that maps over units (``bsm-ml simulate``, ``metadetect``, ``experiment``) takes the
+same ``--jobs/--backend/--scheduler`` options, added by ``add_parallel_arguments``. With Dask, the
+workers read inputs and write their results themselves, so every worker must see the input and
+output directories at the same paths (a shared file system).
 """
 
 from __future__ import annotations
@@ -18,9 +23,28 @@ from __future__ import annotations
 import concurrent.futures as cf
 from typing import Callable, Iterable, Iterator
 
-__all__ = ["map_units", "BACKENDS"]
+__all__ = ["map_units", "BACKENDS", "add_parallel_arguments", "parallel_options"]
 
 BACKENDS = ("local", "dask")
+
+
+def add_parallel_arguments(parser) -> None:
+    """Add ``--jobs``, ``--backend`` and ``--scheduler`` (the arguments of ``map_units``) to an
+    argparse parser, in their own group; ``parallel_options(args)`` reads them back."""
+    g = parser.add_argument_group("parallel execution")
+    g.add_argument("--jobs", type=int, default=1,
+                   help="worker processes: the local pool, or the LocalCluster of --scheduler "
+                        "local-dask (default 1: run in this process)")
+    g.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="local processes (default) or Dask distributed")
+    g.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address tcp://host:port (its workers do the work; "
+                        "--jobs is ignored), or local-dask; implies --backend dask")
+
+
+def parallel_options(args) -> dict:
+    """The ``map_units`` keyword arguments from options added by ``add_parallel_arguments``."""
+    return {"jobs": args.jobs, "backend": args.backend, "scheduler": args.scheduler}
 
 
 def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = "local",

@@ -19,7 +19,7 @@ from bsm_ml.catalog import write_catalogue
 from bsm_ml.exposure import read_exposure
 from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
 from bsm_ml.metadetect.run import run as metadetect_exposure
-from bsm_ml.parallel import BACKENDS, map_units
+from bsm_ml.parallel import add_parallel_arguments, map_units
 
 __all__ = ["add_arguments", "run_command", "part_path", "find_exposures"]
 
@@ -37,10 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="YAML with MetadetectConfig keys (step, cell_size, detect: {...}, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise fix (default 0)")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--backend", choices=BACKENDS, default="local")
-    p.add_argument("--scheduler", default=None,
-                   help="Dask scheduler address tcp://host:port, or local-dask")
+    add_parallel_arguments(p)
 
 
 def find_exposures(inputs) -> list[Path]:

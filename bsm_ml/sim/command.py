@@ -1,6 +1,6 @@
 """``bsm-ml simulate``: FITS exposures, their truth and the resolved config from a YAML config.
 
-    bsm-ml simulate CONFIG.yaml -o DIR [--jobs N]
+    bsm-ml simulate CONFIG.yaml -o DIR [--jobs N] [--backend local|dask] [--scheduler ADDR]
     bsm-ml simulate --default -o DIR          (bsm_ml/configs/default.yaml)
 
 Writes into DIR:
@@ -12,16 +12,18 @@ Writes into DIR:
 - ``config_resolved.yaml``: the config and every field's resolved values. A re-run into a DIR
   whose resolved config differs is refused rather than mixing two runs.
 
-Fields run in parallel over ``--jobs`` local processes; every field has its own seed
-(``config.field_seed``), so the files do not depend on ``--jobs``.
+Fields are the work units, mapped by ``bsm_ml.parallel.map_units`` over local processes or
+Dask workers; every field has its own seed (``config.field_seed``), so the files do not depend
+on the back-end or the number of workers.
 """
 
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from importlib import resources
 from pathlib import Path
+
+from ..parallel import add_parallel_arguments, parallel_options
 
 # GalSim and the stage's modules are imported inside the functions: the CLI builds every verb's
 # parser at start-up, and ``bsm-ml --help`` should not pay for GalSim.
@@ -38,7 +40,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--default", action="store_true",
                         help="use the built-in default config (a small Euclid-like run)")
     parser.add_argument("-o", "--output", required=True, help="output directory")
-    parser.add_argument("--jobs", type=int, default=1, help="local worker processes (1)")
+    add_parallel_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -49,7 +51,8 @@ def run(args) -> int:
         raise ValueError("give either a CONFIG.yaml or --default (not both)")
     path = default_config_path() if args.default else Path(args.config)
     cfg = SimConfig.from_yaml(path)
-    done = run_simulation(cfg, args.output, jobs=args.jobs, progress=not args.no_progress)
+    done = run_simulation(cfg, args.output, progress=not args.no_progress,
+                          **parallel_options(args))
     print(f"{done} exposures in {args.output}")
     return 0
 
@@ -60,12 +63,14 @@ def _field_exposure_ids(field_id, cfg) -> list[str]:
     return [exposure_id(field_id, *v) for v in variant_list(cfg.variants)]
 
 
-def _simulate_and_write(field_id, seed, cfg, out_dir) -> list[str]:
-    """Worker: simulate one field, write the exposures not yet on disk."""
+def _simulate_and_write(unit) -> list[str]:
+    """Worker: simulate one field ``(field_id, seed, cfg, out_dir)``, write the exposures not
+    yet on disk."""
     import numpy as np
 
     from .scene import simulate_field
 
+    field_id, seed, cfg, out_dir = unit
     out_dir = Path(out_dir)
     written = []
     for exp in simulate_field(cfg, np.random.default_rng(seed), field_id, seed=seed):
@@ -76,14 +81,18 @@ def _simulate_and_write(field_id, seed, cfg, out_dir) -> list[str]:
     return written
 
 
-def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True) -> int:
+def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: str = "local",
+                   scheduler: str | None = None) -> int:
     """Simulate every field of ``cfg`` (a SimConfig) into ``out_dir``; returns the number of
     exposures there.
 
-    Exposures already in ``out_dir`` are kept (resumption); see the module doc.
+    Exposures already in ``out_dir`` are kept (resumption); see the module doc. ``jobs``,
+    ``backend`` and ``scheduler`` are those of ``bsm_ml.parallel.map_units``.
     """
     import yaml
     from tqdm import tqdm
+
+    from ..parallel import map_units
 
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
@@ -100,20 +109,13 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True) -> int:
         _atomic_write_text(cfg_path, text)
 
     fields = cfg.field_configs()
-    todo = [(fid, seed, fcfg) for fid, seed, fcfg in fields
+    todo = [(fid, seed, fcfg, str(out_dir)) for fid, seed, fcfg in fields
             if not all((out_dir / f"{e}.fits").exists() for e in _field_exposure_ids(fid, fcfg))]
     bar = tqdm(total=len(fields), initial=len(fields) - len(todo), unit="field",
                desc="simulate", disable=not progress)
-    if jobs == 1:
-        for item in todo:
-            _simulate_and_write(*item, out_dir)
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(_simulate_and_write, *item, out_dir) for item in todo]
-            for fut in as_completed(futures):
-                fut.result()
-                bar.update()
+    for _ in map_units(_simulate_and_write, todo, jobs=jobs, backend=backend,
+                       scheduler=scheduler):
+        bar.update()
     bar.close()
 
     ids = [(fid, e) for fid, _, fcfg in fields for e in _field_exposure_ids(fid, fcfg)]
