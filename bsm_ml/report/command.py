@@ -7,8 +7,11 @@ import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from bsm_ml.parallel import add_parallel_arguments
-from bsm_ml.report.experiment import analyse, load_experiment, run_experiment, write_results
+from bsm_ml.report.experiment import (EXPERIMENT_DIR, analyse, load_experiment, run_experiment,
+                                      write_results)
 
 __all__ = ["add_arguments", "run"]
 
@@ -24,15 +27,24 @@ def add_arguments(p) -> None:
                    help="where tables and figures go (default docs/figures)")
 
 
+def _command_line(args) -> str:
+    return "bsm-ml " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == [
+        "experiment"] else f"bsm-ml experiment {args.name}"
+
+
 def run(args) -> int:
+    # A YAML with `kind: single_galaxy` is the single-galaxy experiment (no sims of fields).
+    path = Path(args.name) if Path(args.name).suffix else EXPERIMENT_DIR / f"{args.name}.yaml"
+    if path.exists() and (yaml.safe_load(path.read_text()) or {}).get("kind") == "single_galaxy":
+        from bsm_ml.report.single_galaxy import run_command
+        return run_command(args, path, _command_line(args))
     exp = load_experiment(args.name)
     t0 = time.time()
     dirs = run_experiment(exp, quick=args.quick, run_dir=args.run_dir, jobs=args.jobs,
                           backend=args.backend, scheduler=args.scheduler)
     cpu = dirs.pop("_cpu_s")
     table, binned = analyse(exp, dirs)
-    command = "bsm-ml " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == [
-        "experiment"] else f"bsm-ml experiment {args.name}"
+    command = _command_line(args)
     files = write_results(exp, table, binned, args.out, quick=args.quick, cpu_s=cpu,
                           command=command)
     cols = [c for c in ("label", "b_sm", "b_sm_err", "b0_m", "b0_m_err", "b1_m", "b1_m_err",
