@@ -22,6 +22,7 @@ COMMANDS = {
     "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
     "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),
     "experiment": ("bsm_ml.report.command", "run an experiment: simulate, metadetect, m, c, b_sm"),
+    "status": ("bsm_ml.status", "what a simulate, metadetect or experiment run has finished"),
 }
 
 

@@ -1,0 +1,149 @@
+"""Scale-out: Dask gives the local results bit for bit, a killed run resumes to the same
+catalogue, ``bsm-ml status`` counts correctly, and metadetect memory does not grow with the
+image (cells are processed one at a time)."""
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from bsm_ml.catalog import empty_catalogue, read_catalogue, write_catalogue
+from bsm_ml.cli import main
+from bsm_ml.metadetect.run import run as metadetect
+from bsm_ml.sim.config import SimConfig
+from bsm_ml.sim.scene import simulate_field
+from bsm_ml.status import status
+
+SMALL = {"setup": "euclid", "image_size": 200, "layout": "grid", "variants": ["shear_sign"],
+         "psf_e1": 0.05, "seed": 11}
+
+
+@pytest.fixture(scope="module")
+def exposures(tmp_path_factory):
+    """Six small Euclid-like exposures (3 fields x shear sign) as FITS files."""
+    d = tmp_path_factory.mktemp("exposures")
+    for fid, seed, fcfg in SimConfig.from_dict({**SMALL, "n_fields": 3}).field_configs():
+        for exp in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
+            exp.write(d / f"{exp.exposure_id}.fits")
+    return d
+
+
+@pytest.fixture(scope="module")
+def reference(exposures, tmp_path_factory):
+    """The uninterrupted single-process catalogue of all six exposures."""
+    out = tmp_path_factory.mktemp("ref") / "cat.parquet"
+    assert main(["metadetect", str(exposures), "-o", str(out), "--jobs", "1"]) == 0
+    return out
+
+
+def _sorted(path):
+    cat = read_catalogue(path)
+    return cat.sort_values(["exposure_id", "mcal_type", "x"]).reset_index(drop=True)
+
+
+def _parts(d):
+    return sorted(p.name for p in d.iterdir() if not p.name.startswith("."))
+
+
+def test_dask_local_cluster_matches_local_backend(exposures, reference, tmp_path):
+    pytest.importorskip("dask.distributed")
+    files = sorted(exposures.glob("*.fits"))[:3]
+    out = tmp_path / "dask.parquet"
+    assert main(["metadetect", *map(str, files), "-o", str(out), "--jobs", "2",
+                 "--backend", "dask", "--scheduler", "local-dask"]) == 0
+    dask = _sorted(out)
+    local = _sorted(reference)
+    local = local[local.exposure_id.isin([f.stem for f in files])].reset_index(drop=True)
+    assert len(dask) > 100 and dask.exposure_id.nunique() == 3
+    pd.testing.assert_frame_equal(dask, local, check_exact=True)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_catalogue(exposures, reference, tmp_path):
+    out = tmp_path / "cat.parquet"
+    proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect", str(exposures),
+                             "-o", str(out), "--jobs", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (out.is_dir() and list(out.glob("part-*.parquet"))):
+        assert proc.poll() is None and time.time() < deadline, "no part written"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=30)
+    finished = _parts(out)
+    assert 1 <= len(finished) < 6, f"kill came too late to test resumption: {finished}"
+    for name in finished:  # every visible part is complete (atomic writes)
+        read_catalogue(out / name)
+    # A temporary file left by a write killed midway is hidden: readers and resume ignore it.
+    (out / ".part-x.parquet.999999.tmp").write_bytes(b"truncated parquet")
+    prog = status(out, inputs=[exposures])
+    assert (prog.done, prog.expected, prog.remaining) == (len(finished), 6, 6 - len(finished))
+    assert prog.leftover_tmp == 1
+    mtimes = {n: os.stat(out / n).st_mtime_ns for n in finished}
+    assert main(["metadetect", str(exposures), "-o", str(out), "--jobs", "1"]) == 0
+    assert all(os.stat(out / n).st_mtime_ns == t for n, t in mtimes.items())  # not redone
+    assert _parts(out) == _parts(reference)
+    pd.testing.assert_frame_equal(_sorted(out), _sorted(reference), check_exact=True)
+    assert status(out, inputs=[exposures]).complete
+
+
+def test_status_of_simulate_and_experiment_directories(tmp_path, capsys):
+    cfg = {**SMALL, "image_size": 64, "n_fields": 2}
+    (tmp_path / "sim.yaml").write_text(yaml.safe_dump(cfg))
+    sim = tmp_path / "sim"
+    assert main(["simulate", str(tmp_path / "sim.yaml"), "-o", str(sim), "--no-progress"]) == 0
+    fits = sorted(sim.glob("*.fits"))
+    assert len(fits) == 4
+    fits[2].unlink()
+    prog = status(sim)
+    assert (prog.kind, prog.done, prog.expected) == ("simulate", 3, 4)
+    assert any(fits[2].stem in n for n in prog.notes)
+
+    exp = {"name": "tiny", "sim": cfg, "scan": {"key": "psf_e1", "values": [0.0, 0.05]},
+           "quick": {"n_fields": 3}}
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(exp))
+    run_dir = tmp_path / "runs" / "tiny_quick"
+    for point, fields in (("psf_e1_0.0", ["f000000", "f000001", "f000002"]),
+                          ("psf_e1_0.05", ["f000001"])):
+        (run_dir / point).mkdir(parents=True)
+        for fid in fields:
+            write_catalogue(empty_catalogue(), run_dir / point / f"part-{fid}.parquet")
+    prog = status(run_dir, experiment=str(tmp_path / "tiny.yaml"), quick=True)
+    assert (prog.kind, prog.done, prog.expected) == ("experiment", 4, 6)
+    assert prog.points == {"psf_e1_0.0": (3, 3), "psf_e1_0.05": (1, 3)}
+    assert main(["status", str(run_dir), "--experiment", str(tmp_path / "tiny.yaml"),
+                 "--quick"]) == 0
+    text = capsys.readouterr().out
+    assert "4 of 6 fields done, 2 remaining" in text and "psf_e1_0.05: 1 of 3" in text
+    assert main(["status", str(tmp_path / "nothing")]) == 2  # named error, no traceback
+
+
+def _noise_exposure(base, n):
+    image = np.random.default_rng(n).normal(size=(n, n)) * base.noise_sigma
+    return dataclasses.replace(base, image=image, mask=None, truth=None)
+
+
+def test_metadetect_memory_does_not_grow_with_image_area():
+    """Cells are MetaCalibrated one at a time, so the peak (Python/numpy allocations, traced)
+    grows with the image by far less than one float64 image copy per extra pixel; holding the
+    whole image's five sheared images and their noise images would cost >= 10 copies."""
+    fid, seed, fcfg = SimConfig.from_dict({**SMALL, "image_size": 64, "n_fields": 1,
+                                           "variants": []}).field_configs()[0]
+    base = simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed)[0]
+    metadetect(_noise_exposure(base, 300))  # warm the cached MetaCalibration kernels
+    peaks = {}
+    for n in (300, 600):  # 4 and 9 cells of 280^2
+        exposure = _noise_exposure(base, n)
+        tracemalloc.start()
+        metadetect(exposure)
+        peaks[n] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    growth_per_pixel = (peaks[600] - peaks[300]) / (600**2 - 300**2)
+    assert growth_per_pixel < 2 * 8, (peaks, growth_per_pixel)
