@@ -36,3 +36,40 @@ def test_failure_propagates_and_bad_arguments_are_named():
         list(map_units(_draw, [1], backend="spark"))
     with pytest.raises(ValueError, match="jobs"):
         list(map_units(_draw, [1], jobs=0))
+
+
+def test_simulate_metadetect_experiment_share_the_parallel_options():
+    from bsm_ml.cli import build_parser
+    from bsm_ml.parallel import parallel_options
+
+    parser = build_parser()
+    opts = ["--jobs", "3", "--backend", "dask", "--scheduler", "tcp://node1:8786"]
+    for argv in (["simulate", "c.yaml", "-o", "d"], ["metadetect", "d", "-o", "cat"],
+                 ["experiment", "name"]):
+        args = parser.parse_args(argv + opts)
+        assert parallel_options(args) == {"jobs": 3, "backend": "dask",
+                                          "scheduler": "tcp://node1:8786"}, argv[0]
+        assert parallel_options(parser.parse_args(argv)) == {"jobs": 1, "backend": "local",
+                                                             "scheduler": None}
+
+
+def test_simulate_on_dask_writes_the_same_files_as_one_process(tmp_path):
+    pytest.importorskip("dask.distributed")
+    import yaml
+
+    from bsm_ml.cli import main
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"image_size": 64, "n_fields": 2, "layout": "random",
+                                   "density_factor": 0.3, "variants": ["shear_sign"],
+                                   "seed": 5}))
+    common = ["simulate", str(cfg), "--no-progress", "-o"]
+    assert main(common + [str(tmp_path / "one"), "--jobs", "1"]) == 0
+    assert main(common + [str(tmp_path / "dask"), "--jobs", "2", "--backend", "dask",
+                          "--scheduler", "local-dask"]) == 0
+    names = sorted(p.name for p in (tmp_path / "one").iterdir())
+    assert len([n for n in names if n.endswith(".fits")]) == 4
+    assert names == sorted(p.name for p in (tmp_path / "dask").iterdir())
+    for name in names:
+        one, dask = (tmp_path / "one" / name).read_bytes(), (tmp_path / "dask" / name).read_bytes()
+        assert one == dask, name
