@@ -89,7 +89,10 @@ def run_command(args) -> int:
     if len(todo) < len(files):
         print(f"{len(files) - len(todo)} of {len(files)} exposures already done in {out}; "
               f"skipping them", file=sys.stderr)
-    units = [(str(f), str(out), args.boost, args.boost_model, config, args.seed) for f in todo]
+    # Absolute paths: Dask workers on other hosts need not share this working directory.
+    model = None if args.boost_model is None else args.boost_model.resolve()
+    units = [(str(f.resolve()), str(out.resolve()), args.boost, model, config, args.seed)
+             for f in todo]
     n_rows = 0
     with tqdm(total=len(units), desc="metadetect", unit="exp", disable=None) as bar:
         for _, (_, n) in map_units(_process, units, jobs=args.jobs, backend=args.backend,

@@ -109,7 +109,8 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: 
         _atomic_write_text(cfg_path, text)
 
     fields = cfg.field_configs()
-    todo = [(fid, seed, fcfg, str(out_dir)) for fid, seed, fcfg in fields
+    # An absolute path: Dask workers on other hosts need not share this working directory.
+    todo = [(fid, seed, fcfg, str(out_dir.resolve())) for fid, seed, fcfg in fields
             if not all((out_dir / f"{e}.fits").exists() for e in _field_exposure_ids(fid, fcfg))]
     bar = tqdm(total=len(fields), initial=len(fields) - len(todo), unit="field",
                desc="simulate", disable=not progress)
