@@ -12,7 +12,8 @@ b_sm measures is the ensemble value
 
     b = sum_i u . (chi_aniso - chi_round)_i / sum_i u . (P^sm_diag p)_i,
 
-summed over galaxies whose ellipticities fill a symmetric grid in -e_max..e_max per component.
+summed over galaxies whose ellipticities fill a symmetric grid (cell centres) uniform in
+-e_max..e_max per component.
 u = p / |p| projects on the PSF anisotropy direction (the PSF frame of method.md 8): for a PSF
 sheared along e1 it is component 1, and component 2, where p2 = 0, carries no information. The
 round drawing makes the intrinsic shape cancel galaxy by galaxy; the symmetric grid in addition
@@ -138,12 +139,13 @@ class SingleGalaxyConfig:
 
 
 def ellipticity_grid(e_max: float, n_e: int) -> np.ndarray:
-    """(n_e^2, 2) intrinsic ellipticities (e1, e2) on a grid uniform in -e_max..e_max.
+    """(n_e^2, 2) intrinsic ellipticities (e1, e2): the centres of n_e equal cells of
+    -e_max..e_max per component, i.e. the midpoint rule for a distribution uniform there.
 
     The grid is symmetric under e -> -e per component, so the terms odd in the galaxy shape
-    cancel in ensemble sums. n_e = 1 gives the round galaxy alone.
+    cancel in ensemble sums; an odd n_e contains the round galaxy, and n_e = 1 is that alone.
     """
-    ticks = np.linspace(-e_max, e_max, int(n_e)) if n_e > 1 else np.zeros(1)
+    ticks = -e_max + (np.arange(int(n_e)) + 0.5) * (2 * e_max / int(n_e))
     e1, e2 = np.meshgrid(ticks, ticks, indexing="ij")
     return np.column_stack([e1.ravel(), e2.ravel()])
 
@@ -281,7 +283,8 @@ def summary_table(df: pd.DataFrame, eps_psf: float) -> pd.DataFrame:
 
 
 def plot_single_galaxy(df: pd.DataFrame, eps_psf: float, path, title: str = "") -> Path:
-    """b against Sersic n, one curve per (PSF, sigma_w), the +-size band shaded."""
+    """b against Sersic n, one panel per PSF (own y range: the Gaussian's b - 1 is ~1e-3), one
+    curve per sigma_w with the PSF-size band shaded and the larger-eps_PSF check as crosses."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -289,26 +292,31 @@ def plot_single_galaxy(df: pd.DataFrame, eps_psf: float, path, title: str = "") 
 
     table = summary_table(df, eps_psf)
     band = sorted(c for c in table if c.startswith("b_size_"))
-    fig, ax = plt.subplots(figsize=(7, 4.6))
-    colours = {"Gaussian": ("C0", "C9"), "Airy": ("C3", "C1")}
-    for (psf, sw), t in table.groupby(["psf", "sigma_w_arcsec"], sort=False):
-        t = t.sort_values("sersic_n")
-        pair = colours.get(psf, ("C2", "C4"))
-        colour = pair[0] if sw == min(table.sigma_w_arcsec) else pair[1]
-        label = f"{psf} PSF, $\\sigma_w$ = {sw:g}\""
-        ax.plot(t.sersic_n, t.b, marker="o", color=colour, label=label)
-        if band:
-            lo, hi = t[band].min(axis=1), t[band].max(axis=1)
-            ax.fill_between(t.sersic_n, lo, hi, color=colour, alpha=0.2, lw=0)
-        for col in (c for c in t if c.startswith("b_eps_")):
-            ax.plot(t.sersic_n, t[col], ls="none", marker="x", color=colour)
-    ax.axhline(1.0, color="0.4", ls=":", lw=1)
-    ax.set_xlabel("Sersic index n")
-    ax.set_ylabel("b (ensemble boost)")
-    ax.legend(fontsize=8, title=f"bands: PSF size x{min(df.size_scale):g}..x"
-              f"{max(df.size_scale):g}; x: larger eps_PSF", title_fontsize=7)
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
+    psfs = list(dict.fromkeys(table.psf))
+    fig, axes = plt.subplots(1, len(psfs), figsize=(5.2 * len(psfs), 4.2), squeeze=False)
+    scales = sorted(df.size_scale.unique())
+    for ax, psf in zip(axes[0], psfs):
+        for k, (sw, t) in enumerate(table[table.psf == psf].groupby("sigma_w_arcsec")):
+            t = t.sort_values("sersic_n")
+            colour, tag = f"C{k}", f"$\\sigma_w$ = {sw:g}\": "
+            ax.plot(t.sersic_n, t.b, marker="o", color=colour,
+                    label=f"{tag}eps$_{{PSF}}$ = {eps_psf:g}")
+            if band:
+                ax.fill_between(t.sersic_n, t[band].min(axis=1), t[band].max(axis=1),
+                                color=colour, alpha=0.25, lw=0,
+                                label=f"{tag}PSF size x{scales[0]:g}..x{scales[-1]:g}")
+            for col in (c for c in t if c.startswith("b_eps_")):
+                ax.plot(t.sersic_n, t[col], ls="none", marker="x", color=colour,
+                        label=f"{tag}eps$_{{PSF}}$ = {col.removeprefix('b_eps_')}")
+        ax.axhline(1.0, color="0.4", ls=":", lw=1)
+        ax.set_title(f"{psf} PSF", fontsize=10)
+        ax.set_xlabel("Sersic index n")
+        ax.set_ylabel("ensemble b")
+    # The panels share their curve labels: one legend under them keeps the points visible.
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
