@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from bsm_ml.cli import main
 from bsm_ml.measure import measure_stamps
@@ -112,7 +113,7 @@ def test_quick_experiment_end_to_end(tmp_path):
     """`bsm-ml experiment sersic_single --quick` writes finite b for every combination."""
     assert main(["experiment", str(YAML), "--quick", "--out", str(tmp_path)]) == 0
     df = pd.read_csv(tmp_path / "sersic_single_quick.csv")
-    cfg = SingleGalaxyConfig.from_dict(__import__("yaml").safe_load(YAML.read_text()))
+    cfg = SingleGalaxyConfig.from_dict(yaml.safe_load(YAML.read_text()))
     quick = cfg.resolved(True)
     n_cases = 1 + len(quick.size_scales) + len(quick.eps_psf_check)
     assert len(df) == len(quick.setups) * len(quick.sersic_n) * len(quick.sigma_w_arcsec) * n_cases
