@@ -50,6 +50,7 @@ def test_noise_free_ring_test_m_below_1e3():
         gammas.append((chi["noshear"][0], r11))
     e = np.array(gammas)
     m = e[:, 0].mean() / e[:, 1].mean() / g_true - 1
+    print(f"ring test m = {m:.2e}")
     assert abs(m) < 1e-3, m
 
 
@@ -70,7 +71,24 @@ def test_detection_on_cell_boundary_is_kept_exactly_once():
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
                    variance=1.0, meta={"exposure_id": "b", "sigma_w_arcsec": 0.2})
-    cat = run(exp, config={"cell_size": 100, "cell_buffer": 40}, rng=np.random.default_rng(1))
+    for cells_mode in ("tiles", "objects"):
+        cat = run(exp, config={"cells": cells_mode, "cell_size": 100, "cell_buffer": 40},
+                  rng=np.random.default_rng(1))
+        _assert_each_found_once(cat, positions)
+
+
+def test_close_pair_each_kept_once_in_object_cells():
+    """Two galaxies 1.2" apart: each is the seed of its own cell and kept once per type."""
+    rng = np.random.default_rng(8)
+    positions = np.array([[90.0, 100.0], [102.0, 100.0], [150.0, 40.0]])
+    img, psf = _field(rng, n=200, positions=positions)
+    img += rng.normal(0, 1.0, img.shape)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "pair", "sigma_w_arcsec": 0.2})
+    _assert_each_found_once(run(exp, rng=np.random.default_rng(1)), positions)
+
+
+def _assert_each_found_once(cat, positions):
     for t in MCAL_TYPES:
         sub = cat[(cat.mcal_type == t) & (cat.snr > 20)]
         d = np.hypot(sub.x.to_numpy()[:, None] - positions[:, 0],

@@ -21,6 +21,7 @@ import zlib
 
 import numpy as np
 import pandas as pd
+from scipy.spatial import cKDTree
 
 from bsm_ml.catalog import COLUMNS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
 from bsm_ml.exposure import Exposure
@@ -28,7 +29,7 @@ from bsm_ml.measure import correct, measure_psf, measure_stamps
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect, stamp_size
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
 
-__all__ = ["MetadetectConfig", "run", "cells", "exposure_rng"]
+__all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
 
 
 @dataclasses.dataclass
@@ -42,9 +43,18 @@ class MetadetectConfig:
     fixnoise : apply the 90-degree-rotated correlated-noise fix (method.md section 4.5).
     sigma_w_arcsec : weight width; None takes the exposure's ``meta['sigma_w_arcsec']`` (set by
         the simulation set-up), else 0.2 arcsec, the Euclid-like baseline.
-    cell_size : core size of a cell in pixels (method.md 11: metacal in small cells keeps the
-        rotated noise image aligned with each galaxy between 1p and 1m).
-    cell_buffer : buffer in pixels around a core; must exceed a stamp half-width plus the
+    cells : ``"objects"`` (default) or ``"tiles"``. MetaCalibration shears a cell about its
+        centre, and the rotated noise-fix image moves against a galaxy by 4 step |x| between 1p
+        and 1m, x being the galaxy's offset from the cell centre; that makes the per-galaxy
+        response noisy (method.md 11). ``"objects"`` centres one small cell on every seed
+        detected on the original image (detections of the sheared images belong to the cell of
+        the nearest seed, a Voronoi tiling fixed by the unsheared data and shared by all five
+        types); ``"tiles"`` is a regular grid of cores of ``cell_size`` plus ``cell_buffer``.
+    seed_snr_min : S/N a seed detection needs to get a cell of its own (objects mode).
+    object_cell_buffer : pixels between a stamp's edge and its cell's edge (objects mode); must
+        exceed the deconvolution edge ringing (about 12 pixels for the Euclid-like set-up).
+    cell_size : core size of a tile in pixels (tiles mode).
+    cell_buffer : buffer in pixels around a tile core; must exceed a stamp half-width plus the
         deconvolution edge ringing.
     stamp_sigmas : stamp half-width in units of the weight width (method.md 3: >= 4-5 s).
     detect : sep detection settings.
@@ -54,6 +64,9 @@ class MetadetectConfig:
     target: str = "dilate"
     fixnoise: bool = True
     sigma_w_arcsec: float | None = None
+    cells: str = "objects"
+    seed_snr_min: float = 5.0
+    object_cell_buffer: int = 20
     cell_size: int = 200
     cell_buffer: int = 40
     stamp_sigmas: float = 5.0
@@ -68,8 +81,11 @@ class MetadetectConfig:
         if "detect" in d and isinstance(d["detect"], dict):
             d["detect"] = DetectConfig(**d["detect"])
         cfg = cls(**d)
-        if cfg.cell_size < 16 or cfg.cell_buffer < 0:
-            raise ValueError("metadetect config: cell_size must be >= 16 and cell_buffer >= 0")
+        if cfg.cells not in ("objects", "tiles"):
+            raise ValueError(f"metadetect config: cells must be 'objects' or 'tiles', "
+                             f"got {cfg.cells!r}")
+        if cfg.cell_size < 16 or cfg.cell_buffer < 0 or cfg.object_cell_buffer < 0:
+            raise ValueError("metadetect config: cell_size must be >= 16 and the buffers >= 0")
         if not 0 < cfg.step < 0.1:
             raise ValueError(f"metadetect config: step must be in (0, 0.1), got {cfg.step}")
         return cfg
@@ -103,6 +119,37 @@ def cells(shape, cell_size: int, buffer: int):
             ext_x0 = min(max(x0 - buffer, 0), nx - ex)
             out.append((core, (ext_y0, ext_y0 + ey, ext_x0, ext_x0 + ex)))
     return out
+
+
+def _shifted_inside(start, size, n):
+    return min(max(start, 0), max(n - size, 0))
+
+
+def object_cells(seeds_xy, shape, extent: int):
+    """Square cells of side ``extent`` centred on each seed (x, y), shifted inwards at edges.
+
+    Returns a list of extents (y0, y1, x0, x1), one per seed; the core of cell i is the Voronoi
+    region of seed i (see :func:`_nearest_seed_owns`).
+    """
+    ny, nx = shape
+    ey, ex = min(extent, ny), min(extent, nx)
+    out = []
+    for x, y in np.asarray(seeds_xy).reshape(-1, 2):
+        y0 = _shifted_inside(int(round(y)) - ey // 2, ey, ny)
+        x0 = _shifted_inside(int(round(x)) - ex // 2, ex, nx)
+        out.append((y0, y0 + ey, x0, x0 + ex))
+    return out
+
+
+def _box_owns(core, ux, uy):
+    """Detections (exposure pixels, unsheared) inside a tile core (y0, y1, x0, x1)."""
+    return ((uy >= core[0] - 0.5) & (uy < core[1] - 0.5)
+            & (ux >= core[2] - 0.5) & (ux < core[3] - 0.5))
+
+
+def _nearest_seed_owns(tree, index, ux, uy):
+    """Detections whose nearest seed is seed ``index`` (the Voronoi core of its cell)."""
+    return tree.query(np.column_stack([ux, uy]))[1] == index
 
 
 @functools.lru_cache(maxsize=8)
@@ -142,9 +189,13 @@ def _sub_exposure(exposure: Exposure, ext) -> Exposure:
         meta=exposure.meta)
 
 
-def _measure_cell(cell_exp: Exposure, core, ext, cfg: MetadetectConfig, sigma_w: float,
+def _measure_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, sigma_w: float,
                   operator: MetacalOperator, rng: np.random.Generator) -> list[pd.DataFrame]:
-    """The catalogues of one cell's five images (positions in exposure pixels), core only."""
+    """The catalogues of one cell's five images (positions in exposure pixels).
+
+    ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
+    exposure pixels, belong to this cell's core.
+    """
     mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
                        rng=rng, operator=operator)
     h, w = cell_exp.image.shape
@@ -160,10 +211,7 @@ def _measure_cell(cell_exp: Exposure, core, ext, cfg: MetadetectConfig, sigma_w:
             continue
         g1, g2 = operator.shears[mcal_type]
         ux, uy = _unshear(det["x"].to_numpy(), det["y"].to_numpy(), g1, g2, xc, yc)
-        ux, uy = ux + ext[2], uy + ext[0]
-        in_core = (uy >= core[0] - 0.5) & (uy < core[1] - 0.5) & \
-                  (ux >= core[2] - 0.5) & (ux < core[3] - 0.5)
-        det = det[in_core].reset_index(drop=True)
+        det = det[owns(ux + ext[2], uy + ext[0])].reset_index(drop=True)
         if len(det) == 0:
             continue
         positions = det[["x", "y"]].to_numpy()
@@ -181,6 +229,31 @@ def _measure_cell(cell_exp: Exposure, core, ext, cfg: MetadetectConfig, sigma_w:
         cat["mcal_type"] = mcal_type
         out.append(cat)
     return out
+
+
+def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> list:
+    """The cells of an exposure: a list of (owns, extent) (see ``MetadetectConfig.cells``).
+
+    ``owns(ux, uy)`` selects the detections (unsheared exposure pixels) of the cell's core;
+    ``extent`` is the cell's (y0, y1, x0, x1) in the exposure.
+    """
+    if cfg.cells == "tiles":
+        return [(functools.partial(_box_owns, core), ext)
+                for core, ext in cells(exposure.shape, cfg.cell_size, cfg.cell_buffer)]
+    good = exposure.good_pixels()
+    noise = np.sqrt(exposure.variance) if np.ndim(exposure.variance) == 0 else \
+        np.sqrt(np.where(good, exposure.variance, np.inf))
+    det = detect(np.where(good, exposure.image, 0.0), noise, pixel_scale=exposure.pixel_scale,
+                 zero_point=exposure.zero_point, mask=~good, config=cfg.detect)
+    keep = np.isfinite(det["x"]) & np.isfinite(det["y"]) & (det["snr"] >= cfg.seed_snr_min)
+    seeds = det.loc[keep, ["x", "y"]].to_numpy()
+    if len(seeds) == 0:
+        return []
+    tree = cKDTree(seeds)
+    extent = stamp_size(sigma_w, exposure.pixel_scale, cfg.stamp_sigmas) \
+        + 2 * cfg.object_cell_buffer
+    return [(functools.partial(_nearest_seed_owns, tree, i), ext)
+            for i, ext in enumerate(object_cells(seeds, exposure.shape, extent))]
 
 
 def _apply_boost(cat: pd.DataFrame, boost) -> np.ndarray:
@@ -213,14 +286,14 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     cfg = config if isinstance(config, MetadetectConfig) else MetadetectConfig.from_dict(config)
     rng = exposure_rng(exposure) if rng is None else rng
     sigma_w = cfg.sigma_w_arcsec or float(exposure.meta.get("sigma_w_arcsec", 0.2))
-    # One seed per cell, drawn up front: a cell's noise does not depend on which cells ran.
-    cell_list = cells(exposure.shape, cfg.cell_size, cfg.cell_buffer)
-    cell_seeds = rng.integers(0, 2**63 - 1, size=len(cell_list))
+    layout = cell_layout(exposure, cfg, sigma_w)
+    # One noise seed per cell, drawn up front: a cell's noise does not depend on other cells.
+    noise_seeds = rng.integers(0, 2**63 - 1, size=len(layout))
     # The reconvolution PSF and its kernels are the same for every cell and type: build once.
     operator = metacal_operator(exposure, cfg)
     parts = []
-    for (core, ext), seed in zip(cell_list, cell_seeds):
-        parts.extend(_measure_cell(_sub_exposure(exposure, ext), core, ext, cfg, sigma_w,
+    for (owns, ext), seed in zip(layout, noise_seeds):
+        parts.extend(_measure_cell(_sub_exposure(exposure, ext), owns, ext, cfg, sigma_w,
                                    operator, np.random.default_rng(seed)))
     if not parts:
         return empty_catalogue()
