@@ -1,22 +1,23 @@
 """Scaling of ``bsm-ml metadetect``: strong scaling 1 -> N workers, throughput per worker, and the
 peak memory of one worker, on Euclid-like exposures of several sizes.
 
-    python benchmarks/bench_scaling.py                      # 1000^2 x 8 and 4000^2 x 2, 1 and 2 workers
-    python benchmarks/bench_scaling.py --sizes 200 --n-exposures 4 --workers 1 2   # smoke test
+    python benchmarks/bench_scaling.py    # 1000^2 x 8 and 4000^2 x 2 exposures, 1 and 2 workers
+    python benchmarks/bench_scaling.py --sizes 200 --n-exposures 4    # smoke test (30 s)
 
 Steps (results in benchmarks/scaling.md):
 
 1. Exposures are simulated once into ``--data`` (``bsm-ml simulate`` in a subprocess; not timed;
-   re-used by later runs): Euclid-like set-up, random layout with the full population
-   (20 < m < 29, blending), one exposure per field.
+   re-used by later runs): Euclid-like set-up, random layout (blending), galaxies
+   20 < m < 26.5, one exposure per field.
 2. Memory: for every size, one exposure is MetaDetected in a fresh process (``--probe``), which
    reports its high-water resident memory (``ru_maxrss``) after the imports, after reading the
    exposure, and after MetaDetection.
 3. Scaling: for every size and worker count w, the wall time of MetaDetecting all exposures with
-   ``bsm_ml.parallel.map_units`` (``--backend local``: w = 1 runs in this process, w > 1 in a
-   fresh process pool, whose start-up is included; or ``--backend dask``: a LocalCluster of w
-   workers, its start-up included), each worker count in a fresh process. Efficiency E(w) = T(1) / (w T(w)). Per-worker throughput
-   is exposures / s / w and noshear detections / s / w.
+   ``bsm_ml.parallel.map_units``, each w in a fresh process, so every run starts cold (imports
+   and MetaCalibration kernels paid as in a real run). ``--backend local``: w = 1 runs in that
+   process, w > 1 in a process pool; ``--backend dask``: a LocalCluster of w workers (its
+   start-up included). Efficiency E(w) = T(1) / (w T(w)); per-worker throughput is
+   exposures / s / w and detections (rows / 5) / s / w.
 
 The machine is shared: note the load average printed with the results (it is measured before
 and after), and compare the ratios measured side by side in one run.
@@ -37,6 +38,12 @@ from pathlib import Path
 import yaml
 
 
+#: Galaxies fainter than this are not drawn: they are rarely detected (completeness measured on
+#: these exposures: 40 % at 25.5 < m < 26, 11 % at 26 < m < 26.5) but would make most of the
+#: simulation cost of the 4000^2 exposures (the population rises by 10^0.37 per magnitude).
+FAINT_MAG_LIMIT = 26.5
+
+
 def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
@@ -45,7 +52,8 @@ def prepare(data: Path, size: int, n: int, seed: int) -> list[Path]:
     """n simulated size x size exposures in data/size<size>/ (made once, then re-used)."""
     out = data / f"size{size}"
     cfg = {"setup": "euclid", "image_size": size, "layout": "random", "density_factor": 1.0,
-           "variants": [], "psf_e1": 0.05, "n_fields": n, "seed": seed}
+           "faint_mag_limit": FAINT_MAG_LIMIT, "variants": [], "psf_e1": 0.05, "n_fields": n,
+           "seed": seed}
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out.parent / f"size{size}.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
