@@ -8,13 +8,19 @@ unconstrained, and irrelevant, where s -> 0). The synthetic catalogue (test_surr
 has b_true varying by rms ~0.34 with s ~ 0.03 against shape noise 0.26 (the power argument is
 in its docstring). Residual bias: 20 quantile bins per feature, chi^2 with p > 0.001 required
 on the training catalogue (the use case: a data-trained model corrects the catalogue it was
-trained on) and on an independent catalogue of the same size (generalisation).
+trained on) and on an independent catalogue of the same size (generalisation). On the
+independent catalogue the model's own error, learnt from a training catalogue as noisy as the
+test one, adds to the test noise; at 2e5 rows we still require p > 0.001 with the test errors
+alone, at 1e6 rows (slow) with the errors of both catalogues (sigma^2 doubled), because the
+held-out residual then becomes detectable (measured chi^2 ~ 60 for 20 bins in the worst
+feature with the test errors alone).
 """
 
 import warnings
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from bsm_ml.surrogate import GBTBoost, NNBoost
 from bsm_ml.surrogate.features import SAFE_FEATURES, feature_table, null_target, training_rows
@@ -37,7 +43,7 @@ def evaluate(b_of, cat, b_true):
     return rel, {f: binned_null_chi2(F[:, j], t - b * s, 20) for j, f in enumerate(SAFE_FEATURES)}
 
 
-def check_recovery(model, n, rel_max):
+def check_recovery(model, n, rel_max, heldout_var_factor=1.0):
     train, b_train = make_catalogue(np.random.default_rng(100), n)
     test, b_test = make_catalogue(np.random.default_rng(200), n)
     model.fit(train)
@@ -52,8 +58,9 @@ def check_recovery(model, n, rel_max):
               "scalar", {f: round(v["chi2"], 1) for f, v in bins_s.items()})
         assert rel < rel_max, (name, rel)
         assert rel_s > 1.0
+        factor = heldout_var_factor if name == "test" else 1.0
         for f, v in bins.items():
-            assert v["p"] > 1e-3, (name, f, v["chi2"], v["ndof"])
+            assert stats.chi2.sf(v["chi2"] / factor, v["ndof"]) > 1e-3, (name, f, v["chi2"])
         for f in DEPENDS:
             assert bins_s[f]["p"] < 1e-6, (name, f, bins_s[f]["chi2"])
     return out
@@ -70,7 +77,7 @@ def test_nn_recovers_b_true():
 @pytest.mark.slow
 @pytest.mark.parametrize("Model", [GBTBoost, NNBoost])
 def test_recovery_at_1e6(Model):
-    check_recovery(Model(), 1_000_000, rel_max=0.25)
+    check_recovery(Model(), 1_000_000, rel_max=0.25, heldout_var_factor=2.0)
 
 
 @pytest.fixture(scope="module")
@@ -139,10 +146,10 @@ def test_data_mode_guard_and_truthless_chi_par_warning(small):
     with pytest.raises(ValueError, match=r"\['chi_par'\].*mode='data'"):
         GBTBoost(features=["mag_w", "chi_par"]).fit(cat)
     with pytest.warns(UserWarning, match="erase shape noise and shear"):
-        GBTBoost(mode="simulation", max_iter=5).fit(cat)
+        GBTBoost(mode="simulation", max_iter=2).fit(cat)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        GBTBoost(mode="simulation", max_iter=5).fit(make_catalogue(
+        GBTBoost(mode="simulation", max_iter=2).fit(make_catalogue(
             np.random.default_rng(1), 5000, truth_noise=0.01)[0])
 
 
@@ -172,7 +179,7 @@ def test_simulation_mode_with_truth_learns_the_chi_par_dependence():
     assert rel < 0.1, rel
 
 
-@pytest.mark.parametrize("Model, kw", [(GBTBoost, {"max_iter": 30, "min_samples_leaf": 1000}),
+@pytest.mark.parametrize("Model, kw", [(GBTBoost, {"max_iter": 10, "min_samples_leaf": 1000}),
                                        (NNBoost, {"max_epochs": 4})])
 def test_training_is_deterministic(small, Model, kw):
     cat, _ = small

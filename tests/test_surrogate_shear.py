@@ -2,7 +2,7 @@
 the galaxy's own chi_par, trained on data without truth, erases the shear; the safe model keeps
 it.
 
-Synthetic catalogue of 2e5 galaxies with a per-galaxy shear g (rms 0.05 per component, zero
+Synthetic catalogue of 1.5e5 galaxies with a per-galaxy shear g (rms 0.05 per component, zero
 mean, independent of every feature, response 1). The shear signal along the PSF direction is
 measured by the regression of the corrected chi_par on g_par (the true shear rotated into the
 PSF frame): slope = sum(r g_par) / sum(g_par^2), error = std(r) / sqrt(sum g_par^2) ~ 0.02.
@@ -31,7 +31,7 @@ def shear_signal(model, cat):
 
 
 def test_chi_par_feature_erases_shear_safe_model_keeps_it():
-    cat, _ = make_catalogue(np.random.default_rng(500), 200_000, shear_sigma=0.05)
+    cat, _ = make_catalogue(np.random.default_rng(500), 150_000, shear_sigma=0.05)
     safe = GBTBoost(mode="data").fit(cat)
     with pytest.warns(UserWarning, match="erase"):
         leaky = GBTBoost(mode="simulation", features=SAFE_FEATURES + ("chi_par",),

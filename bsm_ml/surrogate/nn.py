@@ -60,28 +60,38 @@ class _Net(torch.nn.Module):
         return self.baseline + self.mlp(self.standardise(x)).squeeze(-1)
 
 
-def _quantile_groups(proj, n_bins):
-    """Group labels of the cells of equal-count quantile bins of each column of ``proj``."""
+def _quantile_groups(proj, n_bins, shift=None):
+    """Group labels of the cells of equal-count quantile bins of each column of ``proj``.
+
+    ``shift`` (one value in [0, 1) per column) moves the bin edges by that fraction of a bin,
+    giving ``n_bins + 1`` bins per column (two partial ones at the ends), so that edges drawn
+    anew every step fall everywhere and no scale finer than a bin goes unconstrained. Without
+    it: ``n_bins`` bins per column. Labels are ``sum_k bin_k * (bins per column)**k``.
+    """
     n = proj.shape[0]
+    per_column = n_bins if shift is None else n_bins + 1
     groups = torch.zeros(n, dtype=torch.long, device=proj.device)
-    rank_bin = torch.arange(n, device=proj.device) * n_bins // n
+    ranks = torch.arange(n, device=proj.device, dtype=torch.float64)
     for k in range(proj.shape[1]):
+        u = 0.0 if shift is None else float(shift[k])
         b = torch.empty(n, dtype=torch.long, device=proj.device)
-        b[torch.argsort(proj[:, k])] = rank_bin
-        groups = groups * n_bins + b
+        b[torch.argsort(proj[:, k])] = torch.floor(ranks * n_bins / n + u).long()
+        groups = groups * per_column + b
     return groups
 
 
 def _random_groups(z, n_proj, n_bins, generator):
-    """Group labels from quantile bins of ``n_proj`` random directions in the standardised
-    feature space ``z`` (n, d): each direction is a random feature axis with probability 1/2
-    (so the one-feature dependences are constrained directly), otherwise isotropic."""
+    """Group labels from shifted quantile bins (``_quantile_groups``) of ``n_proj`` random
+    directions in the standardised feature space ``z`` (n, d): each direction is a random
+    feature axis with probability 1/2 (so the one-feature dependences are constrained
+    directly), otherwise isotropic. There are ``(n_bins + 1)**n_proj`` labels."""
     d = z.shape[1]
     dirs = torch.randn(d, n_proj, generator=generator)
     axis = torch.randint(d, (n_proj,), generator=generator)
     use_axis = torch.rand(n_proj, generator=generator) < 0.5
     dirs[:, use_axis] = torch.nn.functional.one_hot(axis[use_axis], d).T.to(dirs)
-    return _quantile_groups(z @ dirs.to(z), n_bins)
+    shift = torch.rand(n_proj, generator=generator)
+    return _quantile_groups(z @ dirs.to(z), n_bins, shift)
 
 
 class _Batches(torch.utils.data.IterableDataset):
@@ -113,7 +123,7 @@ def _module(net, cfg, val_groups):
             r = t - self.net(x) * s
             groups = _random_groups(self.net.standardise(x), cfg.n_proj, cfg.n_bins,
                                     self.generator)
-            n_groups = cfg.n_bins ** cfg.n_proj
+            n_groups = (cfg.n_bins + 1) ** cfg.n_proj
             return group_null_loss_torch(r, groups, t * t, n_groups) / n_groups
 
         def validation_step(self, batch, _):
@@ -125,8 +135,14 @@ def _module(net, cfg, val_groups):
             self.log("val_loss", loss / self.n_val_groups, on_epoch=True, batch_size=len(x))
 
         def configure_optimizers(self):
-            return torch.optim.AdamW(self.net.parameters(), lr=cfg.learning_rate,
-                                     weight_decay=cfg.weight_decay)
+            opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.learning_rate,
+                                    weight_decay=cfg.weight_decay)
+            # the group loss is stochastic (new groups every step): lower the step size when
+            # the held-out loss stalls, so the fine structure of b(x) can settle
+            plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                opt, factor=0.3, patience=max(cfg.patience // 4, 1))
+            return {"optimizer": opt,
+                    "lr_scheduler": {"scheduler": plateau, "monitor": "val_loss"}}
     return Module()
 
 
@@ -184,7 +200,7 @@ class NNBoost(BoostModel):
     features : feature names (``features.FEATURES``); None = the mode's default.
     hidden : hidden layer widths (SiLU activations: a smooth b).
     learning_rate, weight_decay : AdamW.
-    batch_size : rows per step (groups hold batch_size / n_bins**n_proj rows).
+    batch_size : rows per step (groups hold about batch_size / (n_bins + 1)**n_proj rows).
     n_proj, n_bins : random projections per step and quantile bins per projection.
     max_epochs, patience : epoch cap and early-stopping patience (epochs without improvement).
     validation_fraction : held-out fraction (seeded split).
@@ -200,9 +216,9 @@ class NNBoost(BoostModel):
 
     kind = "nn"
 
-    def __init__(self, mode="data", features=None, *, hidden=(32, 32), learning_rate=2e-3,
+    def __init__(self, mode="data", features=None, *, hidden=(32, 32), learning_rate=5e-3,
                  weight_decay=1e-4, batch_size=32768, n_proj=2, n_bins=6, max_epochs=300,
-                 patience=20, validation_fraction=0.2, n_val_bins=20, random_state=0,
+                 patience=40, validation_fraction=0.2, n_val_bins=20, random_state=0,
                  accelerator="auto", n_threads=1):
         self.mode = mode
         self.features = features

@@ -65,8 +65,6 @@ def save(model, path) -> None:
         _atomic_write(path, json.dumps(header, allow_nan=False).encode())
     elif model.kind == "nn":
         from safetensors.torch import save as st_save
-        header["hidden"] = list(model.net_.mlp[i].out_features
-                                for i in range(0, len(model.net_.mlp) - 1, 2))
         header["best_epoch"] = model.best_epoch_
         tensors = {k: v.detach().cpu().contiguous() for k, v in model.net_.state_dict().items()}
         _atomic_write(path, st_save(tensors, metadata={"bsm_ml": json.dumps(header)}))
@@ -111,7 +109,7 @@ def _rebuild_nn(header, tensors):
     config = dict(header["config"])
     config["hidden"] = tuple(config["hidden"])
     model = NNBoost(**config)
-    net = _Net(len(header["features"]), tuple(header["hidden"]))
+    net = _Net(len(header["features"]), config["hidden"])
     net.load_state_dict(tensors)
     model.net_ = net.eval()
     model.best_epoch_ = header["best_epoch"]

@@ -1,0 +1,109 @@
+"""Benchmark of the b_sm(x) models: training time, prediction rate, memory peak, accuracy.
+
+    /tmp/venv/bin/python benchmarks/bench_surrogate.py [--rows 1000000] [--out FILE]
+
+Each model is trained in its own subprocess on the synthetic catalogue of
+tests/test_surrogate_synth.py (``--rows`` noshear rows, seed 100) so that the reported memory
+peak (``ru_maxrss``) is that model's alone. Prediction rate is measured on a catalogue of the
+same size (features included) and on a prebuilt feature array (the model alone). Accuracy: the
+relative correction error ``rel`` (tests/test_surrogate_models.py) and the largest binned
+chi^2 on an independent catalogue. A side-by-side ratio checks the NN thread setting: one
+training step with 1 and with 2 torch threads in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+
+def _phase(kind, rows):
+    import numpy as np
+
+    from bsm_ml.surrogate import GBTBoost, NNBoost
+    from bsm_ml.surrogate.features import feature_table
+    from test_surrogate_models import evaluate
+    from test_surrogate_synth import make_catalogue
+
+    train, _ = make_catalogue(np.random.default_rng(100), rows)
+    test, b_test = make_catalogue(np.random.default_rng(200), rows)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    model = GBTBoost() if kind == "gbt" else NNBoost()
+    t0 = time.perf_counter()
+    model.fit(train)
+    t_fit = time.perf_counter() - t0
+    rss_fit = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    model.predict(test)
+    t_cat = time.perf_counter() - t0
+    F = feature_table(test, model.features_)
+    t0 = time.perf_counter()
+    model.predict(F)
+    t_arr = time.perf_counter() - t0
+    rel, bins = evaluate(model.predict, test, b_test)
+    worst = max(bins.items(), key=lambda kv: kv[1]["chi2"])
+    return {"model": kind, "rows": rows, "fit_s": t_fit,
+            "iterations": getattr(model, "n_iter_", getattr(model, "n_epochs_", None)),
+            "predict_catalogue_rows_per_s": rows / t_cat, "predict_array_rows_per_s": rows / t_arr,
+            "maxrss_before_fit_MB": rss0 / 1024, "maxrss_after_fit_MB": rss_fit / 1024,
+            "rel_test": rel, "worst_bin_chi2_test": [worst[0], worst[1]["chi2"], worst[1]["ndof"]]}
+
+
+def _thread_ratio():
+    import torch
+
+    from bsm_ml.surrogate.loss import group_null_loss_torch
+    from bsm_ml.surrogate.nn import _Net, _random_groups
+    out = {}
+    for nt in (1, 2):
+        torch.set_num_threads(nt)
+        net = _Net(8, (32, 32))
+        opt = torch.optim.AdamW(net.parameters(), 1e-3)
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(32768, 8, generator=g)
+        t, s = 0.26 * torch.randn(32768, generator=g), 0.05 * torch.rand(32768, generator=g)
+        t0 = time.perf_counter()
+        for _ in range(30):
+            r = t - net(x) * s
+            loss = group_null_loss_torch(r, _random_groups(net.standardise(x), 2, 6, g), t * t,
+                                         49)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        out[nt] = (time.perf_counter() - t0) / 30
+    return {"nn_step_s_1_thread": out[1], "nn_step_s_2_threads": out[2],
+            "ratio_2_over_1": out[2] / out[1]}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rows", type=int, default=1_000_000)
+    ap.add_argument("--phase", choices=("gbt", "nn", "threads"))
+    ap.add_argument("--out", default=None, help="write the results as JSON")
+    args = ap.parse_args()
+    if args.phase:
+        res = _thread_ratio() if args.phase == "threads" else _phase(args.phase, args.rows)
+        print(json.dumps(res))
+        return
+    results = {"load_average_start": os.getloadavg(), "cpus": os.cpu_count()}
+    for phase in ("threads", "gbt", "nn"):
+        proc = subprocess.run([sys.executable, __file__, "--phase", phase, "--rows",
+                               str(args.rows)], capture_output=True, text=True, check=True)
+        results[phase] = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(phase, json.dumps(results[phase], indent=1), flush=True)
+    results["load_average_end"] = os.getloadavg()
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
