@@ -4,8 +4,10 @@
 
 Each model is trained in its own subprocess on the synthetic catalogue of
 tests/test_surrogate_synth.py (``--rows`` noshear rows, seed 100) so that the reported memory
-peak (``ru_maxrss``) is that model's alone. Prediction rate is measured on a catalogue of the
-same size (features included) and on a prebuilt feature array (the model alone). Accuracy: the
+peak (``ru_maxrss``, which includes the two synthetic catalogues) is that model's alone;
+``tracemalloc`` gives the peak of the Python/numpy allocations made during ``fit`` (torch's and
+scikit-learn's C allocations are not traced: see the ru_maxrss growth for those). Prediction
+rate is measured on a catalogue of the same size (features included) and on a prebuilt feature array (the model alone). Accuracy: the
 relative correction error ``rel`` (tests/test_surrogate_models.py) and the largest binned
 chi^2 on an independent catalogue. A side-by-side ratio checks the NN thread setting: one
 training step with 1 and with 2 torch threads in the same run.
@@ -20,6 +22,7 @@ import resource
 import subprocess
 import sys
 import time
+import tracemalloc
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
@@ -37,9 +40,12 @@ def _phase(kind, rows):
     test, b_test = make_catalogue(np.random.default_rng(200), rows)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     model = GBTBoost() if kind == "gbt" else NNBoost()
+    tracemalloc.start()
     t0 = time.perf_counter()
     model.fit(train)
     t_fit = time.perf_counter() - t0
+    traced_peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
     rss_fit = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     model.predict(test)
@@ -53,6 +59,7 @@ def _phase(kind, rows):
     return {"model": kind, "rows": rows, "fit_s": t_fit,
             "iterations": getattr(model, "n_iter_", getattr(model, "n_epochs_", None)),
             "predict_catalogue_rows_per_s": rows / t_cat, "predict_array_rows_per_s": rows / t_arr,
+            "tracemalloc_peak_fit_MB": traced_peak / 2 ** 20,
             "maxrss_before_fit_MB": rss0 / 1024, "maxrss_after_fit_MB": rss_fit / 1024,
             "rel_test": rel, "worst_bin_chi2_test": [worst[0], worst[1]["chi2"], worst[1]["ndof"]]}
 

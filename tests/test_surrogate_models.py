@@ -188,3 +188,17 @@ def test_training_is_deterministic(small, Model, kw):
     b3 = Model(random_state=6, **kw).fit(cat).predict(cat)
     np.testing.assert_array_equal(b1, b2)
     assert not np.array_equal(b1, b3)
+
+
+def test_nn_starts_at_the_scalar_and_leaves_no_files(small, tmp_path, monkeypatch):
+    """The last layer starts at zero, so b(x) = the scalar baseline before training; training
+    writes nothing (no lightning_logs, no checkpoints) in the working directory."""
+    import torch
+
+    from bsm_ml.surrogate.nn import _Net
+    net = _Net(3, (8, 8))
+    net.baseline.fill_(1.23)
+    assert torch.all(net(torch.randn(50, 3)) == torch.tensor(1.23))
+    monkeypatch.chdir(tmp_path)
+    NNBoost(max_epochs=1).fit(small[0])
+    assert list(tmp_path.iterdir()) == []

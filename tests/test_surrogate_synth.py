@@ -12,8 +12,8 @@ chi_int is Gaussian with sigma_e = 0.26 per component (the realistic shape noise
 drawn per galaxy (zero mean, independent of every feature, so the null condition holds on the
 whole sample) with R = 1.
 
-Power (why the numbers below): a strongly anisotropic PSF, |eps| 0.10-0.18 (chi* ~ 0.2-0.35), and small galaxies (r_half
-~ 0.22" at 0.1"/pixel, s_w = 0.2") give s = P^sm |p| ~ 0.03. b_true varies with rms ~0.3, so the
+Power (why the numbers below): a strongly anisotropic PSF, |eps| 0.10-0.18 (chi* ~ 0.2-0.35),
+and small galaxies (r_half ~ 0.22" at 0.1"/pixel, s_w = 0.2") give s = P^sm |p| ~ 0.03. b_true varies with rms ~0.3, so the
 scalar b_sm leaves residuals ~0.3 * 0.03 ~ 1e-2 in bins of a feature, against a bin error of
 0.26 / sqrt(1e4) ~ 2.6e-3 for 20 bins of 2e5 rows: ~4 sigma per bin, chi^2 in the hundreds.
 """
@@ -110,7 +110,7 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
         "b_sm": np.ones(n), "chi_corr1": chi1 - psm11 * p1, "chi_corr2": chi2 - psm22 * p2,
         "noise_sigma": noise[e], "pixel_scale": PIXEL_SCALE,
         "sigma_w_arcsec": SIGMA_W_PIX * PIXEL_SCALE, "zero_point": ZERO_POINT,
-        "flux_w": flux_w, "mag_w": mag_w, "mcal_step": 0.01,
+        "flux_w": flux_w, "mag_w": mag_w, "snr_w": snr, "mcal_step": 0.01,
         "true_g1": g[0], "true_g2": g[1], "setup": "synthetic",
     })
     if truth_noise is not None:

@@ -68,8 +68,8 @@ def binned_null_chi2(values, r, n_bins: int = 20) -> dict:
     Per bin: mean residual ``c``, its error ``sigma = std(r) / sqrt(n)``; ``chi2 = sum (c /
     sigma)^2`` with one degree of freedom per bin (the condition fixes every bin mean to zero)
     and its p-value. Features with few distinct values (exposure-level ones) get fewer bins:
-    repeated quantile edges are merged. Returns a dict with arrays ``edges``, ``c``, ``sigma``, ``n`` and scalars
-    ``chi2``, ``ndof``, ``p``.
+    repeated quantile edges are merged. Returns a dict with arrays ``edges``, ``c``,
+    ``sigma``, ``n`` and scalars ``chi2``, ``ndof``, ``p``.
     """
     values, r = np.asarray(values, float), np.asarray(r, float)
     edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, n_bins + 1)))
