@@ -7,10 +7,11 @@ tests/test_surrogate_synth.py (``--rows`` noshear rows, seed 100) so that the re
 peak (``ru_maxrss``, which includes the two synthetic catalogues) is that model's alone;
 ``tracemalloc`` gives the peak of the Python/numpy allocations made during ``fit`` (torch's and
 scikit-learn's C allocations are not traced: see the ru_maxrss growth for those). Prediction
-rate is measured on a catalogue of the same size (features included) and on a prebuilt
-feature array (the model alone). Accuracy: the relative correction error ``rel`` (tests/test_surrogate_models.py) and the largest binned
-chi^2 on an independent catalogue. A side-by-side ratio checks the NN thread setting: one
-training step with 1 and with 2 torch threads in the same run.
+rate is measured on a catalogue of the same size (features included) and on a prebuilt feature
+array (the model alone). Accuracy: the relative correction error ``rel``
+(tests/test_surrogate_models.py) and the largest binned chi^2 on an independent catalogue. A
+side-by-side ratio checks the NN thread setting: one training step with 1 and with 2 torch
+threads in the same run.
 """
 
 from __future__ import annotations

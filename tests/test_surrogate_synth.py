@@ -13,9 +13,10 @@ drawn per galaxy (zero mean, independent of every feature, so the null condition
 whole sample) with R = 1.
 
 Power (why the numbers below): a strongly anisotropic PSF, |eps| 0.10-0.18 (chi* ~ 0.2-0.35),
-and small galaxies (r_half ~ 0.22" at 0.1"/pixel, s_w = 0.2") give s = P^sm |p| ~ 0.03.
-b_true varies with rms ~0.3, so the scalar b_sm leaves residuals ~0.3 * 0.03 ~ 1e-2 in bins of a feature, against a bin error of
-0.26 / sqrt(1e4) ~ 2.6e-3 for 20 bins of 2e5 rows: ~4 sigma per bin, chi^2 in the hundreds.
+and small galaxies (r_half ~ 0.22" at 0.1"/pixel, s_w = 0.2") give s = P^sm |p| ~ 0.03. b_true
+varies with rms ~0.3, so the scalar b_sm leaves residuals ~0.3 * 0.03 ~ 1e-2 in bins of a
+feature, against a bin error of 0.26 / sqrt(1e4) ~ 2.6e-3 for 20 bins of 2e5 rows: ~4 sigma per
+bin, chi^2 in the hundreds.
 """
 
 from __future__ import annotations
