@@ -63,6 +63,7 @@ COLUMNS = {
     # Additions to catalogue.md (allowed: "add columns freely").
     "flux_w": ("float64", "fixed-weight flux S[W I] / (1 - T/(2 s^2)): continuous, for cuts"),
     "mag_w": ("float64", "magnitude from flux_w (the science cut uses it; method.md 11)"),
+    "snr_w": ("float64", "S/N of the fixed-weight flux (continuous; the S/N cut uses it)"),
     "mcal_step": ("float64", "MetaCalibration shear step gamma (0.01)"),
 }
 

@@ -160,7 +160,7 @@ def synthetic_catalogue(rng: np.random.Generator, n_fields: int = 20, n_per_fiel
         "field_id": col(field_ids[:, None, None, None]),
         "mcal_type": col(np.array(MCAL_TYPES, dtype=object)[None, None, :, None]),
         "x": col(xy[..., 0]), "y": col(xy[..., 1]),
-        "flux": col(flux), "flux_err": col(flux / snr), "mag": col(mag), "snr": col(snr),
+        "flux": col(flux), "flux_err": col(flux / snr), "mag": col(mag), "snr": col(snr), "snr_w": col(snr),
         "r_half_arcsec": col(r_half),
         "flags": col(np.where(flagged, FLAGS["NONPOSITIVE_PSM"], 0)),
         "chi1": col(chi[..., 0]), "chi2": col(chi[..., 1]),

@@ -13,7 +13,8 @@ def test_select_cuts_each_row_on_its_own_values():
     cat = pd.DataFrame({
         "mag_w": [19.9, 20.1, 24.4, 24.6, 22.0, 22.0, 22.0, np.nan, 22.0],
         "mag": [22.0] * 9,
-        "snr": [50, 50, 50, 50, 9.9, 10.1, 50, 50, 50],
+        "snr_w": [50, 50, 50, 50, 9.9, 10.1, 50, 50, 50],
+        "snr": [50] * 9,
         "flags": [0, 0, 0, 0, 0, 0, FLAGS["STAMP_EDGE"], 0, FLAGS["IMAGE_EDGE"]],
     })
     expected = [False, True, True, False, False, True, False, False, False]
@@ -22,6 +23,8 @@ def test_select_cuts_each_row_on_its_own_values():
     tolerant = Selection(flags=FLAGS["IMAGE_EDGE"])
     assert select(cat, tolerant)[8] and not select(cat, tolerant)[6]
     assert select(cat, Selection(mag_column="mag")).sum() == 6
+    # The Kron S/N when asked for (all 50 here, so rows 4 and 5 both pass).
+    assert select(cat, Selection(snr_column="snr"))[4]
 
 
 def test_selection_from_dict_and_yaml(tmp_path):
@@ -101,7 +104,8 @@ def _two_galaxy_catalogue(g):
             chi1, chi2 = a[i] + R[i] * (g + d1), R[i] * d2
             rows.append(dict(exposure_id="e0", field_id="f0", mcal_type=t, chi1=chi1, chi2=chi2,
                              chi_corr1=chi1, chi_corr2=chi2, psm11=0.1, psm22=0.1, p1=0.0,
-                             p2=0.0, mcal_step=0.01, mag_w=22.0, snr=30.0, flags=0))
+                             p2=0.0, mcal_step=0.01, mag_w=22.0, snr=30.0, snr_w=30.0,
+                             flags=0))
     return pd.DataFrame(rows), R, a
 
 
@@ -129,7 +133,7 @@ def test_selection_is_applied_per_catalogue():
     carried = cat.copy()
     ns = carried[carried.mcal_type == "noshear"]
     for t in MCAL_TYPES[1:]:
-        carried.loc[carried.mcal_type == t, ["mag_w", "snr"]] = ns[["mag_w", "snr"]].to_numpy()
+        carried.loc[carried.mcal_type == t, ["mag_w", "snr_w"]] = ns[["mag_w", "snr_w"]].to_numpy()
     bad = shear_response(carried, b=1.0, n_boot=200, rng=rng)
     assert abs(bad.gamma1 - g) > 5 * good.gamma1_err, (bad.gamma1, good.gamma1_err)
     assert bad.R < good.R

@@ -27,7 +27,7 @@ __all__ = ["Selection", "select", "require_selected", "add_selection_arguments",
 
 @dataclasses.dataclass(frozen=True)
 class Selection:
-    """A catalogue cut: ``mag_min < mag_column < mag_max``, ``snr > snr_min``, no flags.
+    """A catalogue cut: ``mag_min < mag_column < mag_max``, ``snr_column > snr_min``, no flags.
 
     Parameters
     ----------
@@ -41,6 +41,10 @@ class Selection:
     mag_column : str
         Column the magnitude cut uses: ``"mag_w"`` (continuous fixed-weight magnitude, the
         default) or ``"mag"`` (Kron).
+    snr_column : str
+        Column the S/N cut uses: ``"snr_w"`` (S/N of the fixed-weight flux, continuous, the
+        default) or ``"snr"`` (sep's Kron S/N, which jumps between sheared copies of a faint
+        galaxy and so adds selection noise to the response; method.md 11).
     """
 
     mag_min: float = 20.0
@@ -48,6 +52,7 @@ class Selection:
     snr_min: float = 10.0
     flags: int = 0
     mag_column: str = "mag_w"
+    snr_column: str = "snr_w"
 
     def __post_init__(self):
         if not self.mag_min < self.mag_max:
@@ -60,7 +65,7 @@ class Selection:
     @property
     def columns(self) -> tuple[str, ...]:
         """Catalogue columns the cut reads."""
-        return (self.mag_column, "snr", "flags")
+        return (self.mag_column, self.snr_column, "flags")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Selection":
@@ -99,7 +104,7 @@ def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
     """
     require_columns(cat, selection.columns)
     mag = cat[selection.mag_column].to_numpy(dtype=float, na_value=np.nan)
-    snr = cat["snr"].to_numpy(dtype=float, na_value=np.nan)
+    snr = cat[selection.snr_column].to_numpy(dtype=float, na_value=np.nan)
     flags = cat["flags"].to_numpy(dtype=np.int64)
     return ((mag > selection.mag_min) & (mag < selection.mag_max) & (snr > selection.snr_min)
             & ((flags & ~np.int64(selection.flags)) == 0))
@@ -116,13 +121,14 @@ def add_selection_arguments(parser) -> None:
     g.add_argument("--snr-min", type=float, help=f"S/N cut (default {d.snr_min})")
     g.add_argument("--flags", type=int, help="tolerated flag bits (default 0: no flags)")
     g.add_argument("--mag-column", help=f"magnitude column of the cut (default {d.mag_column})")
+    g.add_argument("--snr-column", help=f"S/N column of the cut (default {d.snr_column})")
 
 
 def selection_from_args(args) -> Selection:
     """The Selection given by the options of ``add_selection_arguments``."""
     sel = Selection.from_yaml(args.selection) if args.selection else Selection()
-    overrides = {k: getattr(args, k) for k in ("mag_min", "mag_max", "snr_min", "flags",
-                                               "mag_column") if getattr(args, k) is not None}
+    keys = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column")
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     return dataclasses.replace(sel, **overrides)
 
 

@@ -466,8 +466,8 @@ def _check_exposure(exposure):
 
 def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
                   fixnoise: bool = True, rng: np.random.Generator | None = None,
-                  method: str = "fourier", operator: MetacalOperator | None = None
-                  ) -> MetacalResult:
+                  method: str = "fourier", operator: MetacalOperator | None = None,
+                  unit_noise: np.ndarray | None = None) -> MetacalResult:
     """MetaCalibration images of an Exposure with the correlated-noise fix (method.md 4).
 
     Parameters
@@ -486,13 +486,21 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
         Fast k-space implementation or the literal GalSim reference (same model).
     operator : MetacalOperator, optional
         Reuse precomputed kernels across cells of one exposure (must match PSF and settings).
+    unit_noise : (ny, nx) array, optional
+        A standard-normal field to use for the noise image instead of a draw from ``rng``
+        (scaled by the per-pixel sigma). MetaDetection passes slices of one field per
+        exposure, so overlapping cells, and the matched variants of a simulated field, see the
+        same noise-fix realisation at the same pixel.
 
     Returns
     -------
     MetacalResult
     """
     _check_exposure(exposure)
-    if fixnoise and not isinstance(rng, np.random.Generator):
+    if unit_noise is not None and np.shape(unit_noise) != np.shape(exposure.image):
+        raise MetacalError(f"unit_noise has shape {np.shape(unit_noise)}, the image "
+                           f"{np.shape(exposure.image)}")
+    if fixnoise and unit_noise is None and not isinstance(rng, np.random.Generator):
         raise MetacalError("fixnoise=True needs rng, a numpy.random.Generator (the noise image "
                            f"must be reproducible); got {type(rng).__name__}")
     if method not in ("fourier", "galsim"):
@@ -524,7 +532,9 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
 
     images = run(image)
     if fixnoise:
-        noise = rng.standard_normal(image.shape) * np.sqrt(np.where(good, var_map, 0.0))
+        if unit_noise is None:
+            unit_noise = rng.standard_normal(image.shape)
+        noise = unit_noise * np.sqrt(np.where(good, var_map, 0.0))
         processed = run(np.ascontiguousarray(np.rot90(noise)))
         for t in MCAL_TYPES:
             images[t] = images[t] + np.rot90(processed[t], k=-1)

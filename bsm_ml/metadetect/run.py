@@ -169,11 +169,14 @@ def metacal_operator(exposure: Exposure, cfg: "MetadetectConfig") -> MetacalOper
 
 
 def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
-    """A Generator for the noise fix of one exposure, from a run seed and the exposure id.
+    """A Generator for the noise fix of one exposure, from a run seed and the field id.
 
-    The same exposure gets the same draws whatever order or worker processes it.
+    Keyed on ``meta['field_id']`` (the exposure id if there is none): the matched variants of
+    a simulated field share their pixel noise, and must share the noise-fix realisation too,
+    or the +g/-g and rotation pairs stop cancelling noise (method.md 11). The same exposure
+    gets the same draws whatever order or worker processes it.
     """
-    key = zlib.crc32(exposure.exposure_id.encode())
+    key = zlib.crc32(str(exposure.meta.get("field_id") or exposure.exposure_id).encode())
     return np.random.default_rng(np.random.SeedSequence([int(seed), key]))
 
 
@@ -190,14 +193,14 @@ def _sub_exposure(exposure: Exposure, ext) -> Exposure:
 
 
 def _measure_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, sigma_w: float,
-                  operator: MetacalOperator, rng: np.random.Generator) -> list[pd.DataFrame]:
+                  operator: MetacalOperator, unit_noise: np.ndarray) -> list[pd.DataFrame]:
     """The catalogues of one cell's five images (positions in exposure pixels).
 
     ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
     exposure pixels, belong to this cell's core.
     """
     mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
-                       rng=rng, operator=operator)
+                       operator=operator, unit_noise=unit_noise)
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
     size = stamp_size(sigma_w, cell_exp.pixel_scale, cfg.stamp_sigmas)
@@ -226,9 +229,30 @@ def _measure_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, sigma_w:
             if col not in ("x", "y", "flags"):
                 cat[col] = shapes[col].to_numpy()
         cat["flags"] = det["flags"].to_numpy() | shapes["flags"].to_numpy()
+        cat["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
+                                        sigma_w / cell_exp.pixel_scale)
         cat["mcal_type"] = mcal_type
         out.append(cat)
     return out
+
+
+def fixed_weight_snr(shapes: pd.DataFrame, noise_variance, s_pix: float) -> np.ndarray:
+    """S/N of the fixed-weight flux: S[W I] / (sigma sqrt(S[W^2])), with S[W^2] = pi s^2.
+
+    S[W I] = flux_w (1 - T/(2 s^2)) (the inverse of the flux_w definition). Unlike sep's Kron
+    S/N it changes continuously with the image, so galaxies do not jump across an S/N cut
+    between sheared copies (method.md 11). ``noise_variance`` is the per-pixel variance of the
+    image (scalar, or a map sampled at the rounded centroid).
+    """
+    sum_wi = shapes["flux_w"].to_numpy() * (1.0 - shapes["T_pix2"].to_numpy() / (2 * s_pix**2))
+    if np.ndim(noise_variance) == 0:
+        var = float(noise_variance)
+    else:
+        h, w = np.shape(noise_variance)
+        iy = np.clip(np.round(shapes["y"].to_numpy()).astype(int), 0, h - 1)
+        ix = np.clip(np.round(shapes["x"].to_numpy()).astype(int), 0, w - 1)
+        var = np.asarray(noise_variance)[iy, ix]
+    return sum_wi / (np.sqrt(var * np.pi) * s_pix)
 
 
 def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> list:
@@ -287,14 +311,16 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     rng = exposure_rng(exposure) if rng is None else rng
     sigma_w = cfg.sigma_w_arcsec or float(exposure.meta.get("sigma_w_arcsec", 0.2))
     layout = cell_layout(exposure, cfg, sigma_w)
-    # One noise seed per cell, drawn up front: a cell's noise does not depend on other cells.
-    noise_seeds = rng.integers(0, 2**63 - 1, size=len(layout))
+    # One noise-fix field for the whole exposure: a pixel gets the same noise in every cell
+    # that contains it, whatever the cells are.
+    unit_noise = rng.standard_normal(exposure.shape)
     # The reconvolution PSF and its kernels are the same for every cell and type: build once.
     operator = metacal_operator(exposure, cfg)
     parts = []
-    for (owns, ext), seed in zip(layout, noise_seeds):
-        parts.extend(_measure_cell(_sub_exposure(exposure, ext), owns, ext, cfg, sigma_w,
-                                   operator, np.random.default_rng(seed)))
+    for owns, (y0, y1, x0, x1) in layout:
+        parts.extend(_measure_cell(_sub_exposure(exposure, (y0, y1, x0, x1)), owns,
+                                   (y0, y1, x0, x1), cfg, sigma_w, operator,
+                                   unit_noise[y0:y1, x0:x1]))
     if not parts:
         return empty_catalogue()
     cat = pd.concat(parts, ignore_index=True)
