@@ -147,3 +147,26 @@ def test_metadetect_memory_does_not_grow_with_image_area():
         tracemalloc.stop()
     growth_per_pixel = (peaks[600] - peaks[300]) / (600**2 - 300**2)
     assert growth_per_pixel < 2 * 8, (peaks, growth_per_pixel)
+
+
+def test_detection_pixel_stack_grows_on_demand_with_the_same_detections():
+    """sep's pixel stack is sized by need (memory), not by the image: a field whose active
+    pixels overflow the first stack is retried with a larger one and gives the detections a
+    stack sized for the whole image gives."""
+    import sep
+
+    from bsm_ml.metadetect.detect import detect
+
+    y, x = np.mgrid[:600, :600]
+    rng = np.random.default_rng(2)
+    image = 50.0 * np.exp(-((x - 300.0)**2 + (y - 300.0)**2) / (2 * 200.0**2))  # > 300000 px
+    image += 20.0 * np.exp(-((x - 80.0)**2 + (y - 520.0)**2) / 8.0) + rng.normal(size=x.shape)
+    got = detect(image, 1.0, pixel_scale=0.1, zero_point=30.0)
+    assert len(got) >= 1
+    original = sep.set_extract_pixstack
+    try:  # the same call with the whole-image stack the code used to allocate
+        sep.set_extract_pixstack = lambda n: original(2 * image.size)
+        expected = detect(image, 1.0, pixel_scale=0.1, zero_point=30.0)
+    finally:
+        sep.set_extract_pixstack = original
+    pd.testing.assert_frame_equal(got, expected, check_exact=True)

@@ -163,14 +163,25 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
         mask = bad_pix if mask is None else (mask | bad_pix)
         data = np.where(bad_pix, 0.0, data)
     err = _noise_map(noise, data.shape)
-    # Dense fields: sep's default pixel stack (300000) and sub-object limit (1024) overflow.
-    sep.set_extract_pixstack(max(300000, 2 * data.size))
+    # Dense fields: sep's default sub-object limit (1024) overflows.
     sep.set_sub_object_limit(4096)
     kernel = gaussian_kernel(cfg.kernel_fwhm_pix) if cfg.kernel_fwhm_pix > 0 else None
-    objs = sep.extract(data, cfg.thresh, err=err, mask=mask, minarea=cfg.minarea,
-                       filter_kernel=kernel, deblend_nthresh=cfg.deblend_nthresh,
-                       deblend_cont=cfg.deblend_cont, clean=cfg.clean,
-                       clean_param=cfg.clean_param)
+    # sep allocates its pixel stack up front (~44 bytes per entry): 2 entries per pixel of a
+    # whole 4000^2 exposure would be 1.4 GB. Start small and grow only if a dense field
+    # overflows it; the detections do not depend on the stack size.
+    pixstack = max(300000, data.size // 16)
+    while True:
+        sep.set_extract_pixstack(pixstack)
+        try:
+            objs = sep.extract(data, cfg.thresh, err=err, mask=mask, minarea=cfg.minarea,
+                               filter_kernel=kernel, deblend_nthresh=cfg.deblend_nthresh,
+                               deblend_cont=cfg.deblend_cont, clean=cfg.clean,
+                               clean_param=cfg.clean_param)
+            break
+        except Exception as exc:  # sep raises a bare Exception
+            if "pixel buffer full" not in str(exc) or pixstack >= 2 * data.size:
+                raise
+            pixstack = min(4 * pixstack, 2 * data.size)
     n = len(objs)
     if n == 0:
         return _empty_table()
