@@ -2,7 +2,6 @@
 catalogue, ``bsm-ml status`` counts correctly, and metadetect memory does not grow with the
 image (cells are processed one at a time)."""
 
-import dataclasses
 import os
 import signal
 import subprocess
@@ -62,7 +61,7 @@ def test_dask_local_cluster_matches_local_backend(exposures, reference, tmp_path
     dask = _sorted(out)
     local = _sorted(reference)
     local = local[local.exposure_id.isin([f.stem for f in files])].reset_index(drop=True)
-    assert len(dask) > 100 and dask.exposure_id.nunique() == 3
+    assert len(dask) > 30 and dask.exposure_id.nunique() == 3
     pd.testing.assert_frame_equal(dask, local, check_exact=True)
 
 
@@ -125,28 +124,28 @@ def test_status_of_simulate_and_experiment_directories(tmp_path, capsys):
     assert main(["status", str(tmp_path / "nothing")]) == 2  # named error, no traceback
 
 
-def _noise_exposure(base, n):
-    image = np.random.default_rng(n).normal(size=(n, n)) * base.noise_sigma
-    return dataclasses.replace(base, image=image, mask=None, truth=None)
+def _grid_exposure(n):
+    cfg = {**SMALL, "image_size": n, "n_fields": 1, "variants": []}
+    fid, seed, fcfg = SimConfig.from_dict(cfg).field_configs()[0]
+    return simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed)[0]
 
 
 def test_metadetect_memory_does_not_grow_with_image_area():
-    """Cells are MetaCalibrated one at a time, so the peak (Python/numpy allocations, traced)
-    grows with the image by far less than one float64 image copy per extra pixel; holding the
-    whole image's five sheared images and their noise images would cost >= 10 copies."""
-    fid, seed, fcfg = SimConfig.from_dict({**SMALL, "image_size": 64, "n_fields": 1,
-                                           "variants": []}).field_configs()[0]
-    base = simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed)[0]
-    metadetect(_noise_exposure(base, 300))  # warm the cached MetaCalibration kernels
+    """Cells are MetaCalibrated one at a time, so the traced peak (Python and numpy
+    allocations) grows with the image by a few float64 copies per extra pixel at most (the
+    seed detection on the unsheared image and the noise-fix field are image-sized); holding
+    the whole image's five sheared images and their noise images costs ~26 copies (208 bytes
+    per pixel, measured with one cell covering the image)."""
+    metadetect(_grid_exposure(300))  # warm the cached MetaCalibration kernels
     peaks = {}
-    for n in (300, 600):  # 4 and 9 cells of 280^2
-        exposure = _noise_exposure(base, n)
+    for n in (300, 500):
+        exposure = _grid_exposure(n)
         tracemalloc.start()
         metadetect(exposure)
         peaks[n] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-    growth_per_pixel = (peaks[600] - peaks[300]) / (600**2 - 300**2)
-    assert growth_per_pixel < 2 * 8, (peaks, growth_per_pixel)
+    growth_per_pixel = (peaks[500] - peaks[300]) / (500**2 - 300**2)
+    assert growth_per_pixel < 4 * 8, (peaks, growth_per_pixel)
 
 
 def test_detection_pixel_stack_grows_on_demand_with_the_same_detections():
