@@ -50,13 +50,17 @@ def _gauss_T(v):
 
 def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
                    shear_sigma: float = 0.0, truth_noise: float | None = None,
-                   flagged_fraction: float = 0.01):
+                   flagged_fraction: float = 0.01, size_scale: float = 1.0,
+                   b_true=b_true_of):
     """(catalogue, b_true): ``n`` noshear rows; see the module docstring.
 
     shear_sigma: rms per component of the per-galaxy shear g (true_g1, true_g2 columns).
     truth_noise: if not None, add the simulation-truth columns chi_round1/2 = chi_int + g +
     N(0, truth_noise) (the same galaxy measured with a round PSF).
     flagged_fraction: rows with a non-positive P^sm_11 and the NONPOSITIVE_PSM flag.
+    size_scale: factor on every galaxy's half-light radius (another population).
+    b_true: callable(mag_w, r_half_arcsec, psf_r2_arcsec2, chi_perp) -> the boost that nulls
+    the PSF part (default ``b_true_of``).
     """
     # Exposures: PSF size, ellipticity and direction, noise.
     psf_sig = rng.uniform(0.9, 1.4, n_exposures)                      # pixels
@@ -75,7 +79,7 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
     # Galaxies.
     mag_w = rng.uniform(19.5, 25.0, n)
     snr = 10 ** (0.4 * (27.2 - mag_w)) * np.exp(rng.normal(0, 0.1, n)) / noise[e]
-    r_half = 0.22 * 10 ** (-0.05 * (mag_w - 22.0) + rng.normal(0, 0.12, n))
+    r_half = size_scale * 0.22 * 10 ** (-0.05 * (mag_w - 22.0) + rng.normal(0, 0.12, n))
     v = (r_half / PIXEL_SCALE) ** 2 / (2 * np.log(2)) + psf_v[e]     # observed, pixel^2
     psm0 = _gauss_psm(v)
     psm11 = psm0 * (1 + rng.normal(0, 0.03, n))
@@ -85,7 +89,7 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
     chi0 = chi_int + g
     norm = np.hypot(p1, p2)
     chi_perp0 = (-chi0[0] * p2 + chi0[1] * p1) / norm
-    b_true = b_true_of(mag_w, r_half, psf_r2, chi_perp0)
+    b_true = b_true(mag_w, r_half, psf_r2, chi_perp0)
     chi1 = chi0[0] + b_true * psm11 * p1
     chi2 = chi0[1] + b_true * psm22 * p2
 
@@ -118,6 +122,23 @@ def make_catalogue(rng: np.random.Generator, n: int, *, n_exposures: int = 100,
         cat["chi_round1"] = chi0[0] + rng.normal(0, truth_noise, n)
         cat["chi_round2"] = chi0[1] + rng.normal(0, truth_noise, n)
     return validate_catalogue(cat, "synthetic"), b_true
+
+
+def with_sheared_copies(cat: pd.DataFrame, step: float = 0.01) -> pd.DataFrame:
+    """``cat`` (noshear rows) plus its 1p, 1m, 2p, 2m MetaCalibration copies: the same
+    galaxies with chi and chi_corr shifted by the step (response R = 1, as in the generator;
+    no selection response), so calibrate's response and additive bias apply."""
+    out = [cat]
+    for mcal_type, d1, d2 in (("1p", step, 0), ("1m", -step, 0), ("2p", 0, step),
+                              ("2m", 0, -step)):
+        c = cat.copy()
+        c["mcal_type"] = mcal_type
+        for col, d in (("chi1", d1), ("chi_corr1", d1), ("chi2", d2), ("chi_corr2", d2)):
+            c[col] = c[col] + d
+        out.append(c)
+    full = pd.concat(out, ignore_index=True)
+    full["mcal_step"] = step
+    return full
 
 
 def test_b_true_nulls_the_psf_part():

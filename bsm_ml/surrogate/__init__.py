@@ -5,16 +5,19 @@ network models, and safe storage.
     model = GBTBoost(mode="data").fit(catalogue)     # noshear rows + science selection
     b = model.predict(catalogue)                      # b per row, any mcal_type
     save(model, "b_gbt.json"); model = load("b_gbt.json")
+    report = compare(data_catalogue, sim_catalogue)  # data- vs simulation-trained b(x)
 
 NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
 """
 
+from .compare import CompareReport, compare, compare_models
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
 from .store import ModelFormatError, load, save
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
-           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError"]
+           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError",
+           "compare", "compare_models", "CompareReport"]
 
 
 def __getattr__(name):
