@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from bsm_ml.catalog import COLUMNS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
+from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import correct, measure_psf, measure_stamps
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect, stamp_size
@@ -192,9 +192,13 @@ def _sub_exposure(exposure: Exposure, ext) -> Exposure:
         meta=exposure.meta)
 
 
-def _measure_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, sigma_w: float,
-                  operator: MetacalOperator, unit_noise: np.ndarray) -> list[pd.DataFrame]:
+def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: MetadetectConfig,
+                  sigma_w: float, operator: MetacalOperator,
+                  unit_noise: np.ndarray) -> list[pd.DataFrame]:
     """The catalogues of one cell's five images (positions in exposure pixels).
+
+    The Kron photometry of a galaxy larger than the cell is truncated at the cell edge; the
+    science cut uses the fixed-weight flux and S/N, which the cell does not truncate.
 
     ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
     exposure pixels, belong to this cell's core.
@@ -228,7 +232,15 @@ def _measure_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, sigma_w:
         for col in shapes.columns:
             if col not in ("x", "y", "flags"):
                 cat[col] = shapes[col].to_numpy()
-        cat["flags"] = det["flags"].to_numpy() | shapes["flags"].to_numpy()
+        # sep's truncation flag refers to the cell's edge, which is not a property of the
+        # galaxy and flips between sheared copies (it made 2% of the galaxies cross the cut
+        # between 1p and 1m); keep it only where the stamp reaches the exposure's own edge.
+        det_flags = det["flags"].to_numpy() & ~np.int64(FLAGS["IMAGE_EDGE"])
+        x_exp, y_exp = origins[:, 0] + ext[2], origins[:, 1] + ext[0]
+        h_exp, w_exp = exposure_shape
+        off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
+        det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
+        cat["flags"] = det_flags | shapes["flags"].to_numpy()
         cat["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
                                         sigma_w / cell_exp.pixel_scale)
         cat["mcal_type"] = mcal_type
@@ -319,7 +331,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     parts = []
     for owns, (y0, y1, x0, x1) in layout:
         parts.extend(_measure_cell(_sub_exposure(exposure, (y0, y1, x0, x1)), owns,
-                                   (y0, y1, x0, x1), cfg, sigma_w, operator,
+                                   (y0, y1, x0, x1), exposure.shape, cfg, sigma_w, operator,
                                    unit_noise[y0:y1, x0:x1]))
     if not parts:
         return empty_catalogue()
