@@ -248,10 +248,12 @@ def test_null_p_uniform_over_seeds():
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["population", "detector"])
 def test_realistic_amplitudes(case):
-    """1e5 observed galaxies, all safe features, the default trees, n_boot = 20, the
+    """The settings of training/compare_example.py: 1e5 observed galaxies, all safe features,
+    the default trees (64 feature bins), n_boot = 20, the size term at amplitude 0.3 and the
     detector bias at 5e-3: both differences detected at p < 0.01."""
     data = observed_catalogue(case, 51, 100_000)
-    rep = compare(data, simulation_catalogue(52, 100_000), model="gbt", n_boot=20, seed=5)
+    rep = compare(data, simulation_catalogue(52, 100_000), model=GBTBoost(max_bins=64),
+                  n_boot=20, seed=5)
     print(rep.summary())
     assert rep.p_value < 0.01
     if case == "population":

@@ -78,6 +78,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 from sklearn.base import clone
 
 from ..calibrate.response import reduce_catalogue, shear_from_sums
@@ -434,15 +435,25 @@ def _summary_lines(rep: CompareReport) -> list:
         lines.append(f"verdict: the two b(x) DIFFER at alpha = {rep.alpha}; features driving "
                      f"it: {drive or 'none singly (the global offset)'}")
         sig = rep.table[rep.table["significant"]]
-        if len(sig) and (np.all(sig["delta"] > 0) or np.all(sig["delta"] < 0)):
-            more = sig["delta"].iloc[0] > 0
+        # after the overall test rejects (gatekeeping), the pre-specified global entry is
+        # judged on its own two-sided level
+        offset = abs(g["significance"]) > stats.norm.isf(rep.alpha / 2)
+        one_sign = np.all(sig["delta"] > 0) or np.all(sig["delta"] < 0)
+        if offset and one_sign:
+            more = g["delta"] > 0
             lines.append(
-                f"  every significant bin has delta {'> 0' if more else '< 0'}: the data need "
-                f"a {'larger' if more else 'smaller'} boost than the simulations predict, i.e. "
-                f"the observed catalogue carries {'more' if more else 'less'} additive bias "
-                "along the PSF direction than the simulations: unrealistic simulations or "
-                "another source of additive bias along the PSF (e.g. detector effects); the "
-                "data-trained model absorbs it, the simulation-trained one does not")
+                f"  a global offset (delta {'> 0' if more else '< 0'} in every significant "
+                f"bin): the data need a {'larger' if more else 'smaller'} boost than the "
+                f"simulations predict, i.e. the observed catalogue carries "
+                f"{'more' if more else 'less'} additive bias along the PSF direction than the "
+                "simulations: unrealistic simulations or another source of additive bias "
+                "along the PSF (e.g. detector effects); the data-trained model absorbs it, "
+                "the simulation-trained one does not")
+        else:
+            lines.append("  a dependence on the features above that the simulations do not "
+                         "reproduce (population or realism mismatch along them)"
+                         + ("; also a global offset" if offset else
+                            "; the global offset is not significant"))
     else:
         lines.append(f"verdict: no significant difference at alpha = {rep.alpha}")
     if rep.additive_bias is not None:
