@@ -16,6 +16,7 @@ import pandas as pd
 __all__ = [
     "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "FLAGS", "CatalogueError",
     "empty_catalogue", "validate_catalogue", "read_catalogue", "write_catalogue",
+    "catalogue_parts",
     "require_columns",
 ]
 
@@ -148,13 +149,31 @@ def write_catalogue(df: pd.DataFrame, path) -> None:
     os.replace(tmp, path)
 
 
+def catalogue_parts(path) -> list[Path]:
+    """The Parquet files of a catalogue: the file itself, or a directory's ``*.parquet`` parts.
+
+    Hidden files (temporary files of writes in progress) and other files beside the parts
+    (such as the CPU-time records of experiments) are not parts.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return sorted(p for p in path.glob("*.parquet") if not p.name.startswith((".", "_")))
+    return [path]
+
+
 def read_catalogue(path) -> pd.DataFrame:
     """Read a catalogue (a Parquet file or a partitioned Parquet directory) and validate it."""
     path = Path(path)
     if not path.exists():
         raise CatalogueError(f"{path}: no such catalogue")
-    try:
-        df = pd.read_parquet(path)
-    except Exception as err:
-        raise CatalogueError(f"{path}: not a readable Parquet catalogue ({err})") from err
-    return validate_catalogue(df, str(path))
+    parts = catalogue_parts(path)
+    if not parts:
+        raise CatalogueError(f"{path}: directory holds no catalogue parts (*.parquet)")
+    frames = []
+    for part in parts:
+        try:
+            frames.append(pd.read_parquet(part))
+        except Exception as err:
+            raise CatalogueError(f"{part}: not a readable Parquet catalogue ({err})") from err
+    non_empty = [f for f in frames if len(f)] or frames[:1]
+    return validate_catalogue(pd.concat(non_empty, ignore_index=True), str(path))

@@ -30,6 +30,8 @@ def test_tiny_experiment_runs_resumes_and_reports_errors(tmp_path):
     # A re-run finds every field done and does no work.
     again = run_experiment(exp, run_dir=tmp_path / "run", progress=False)
     assert again.pop("_cpu_s") == 0.0
+    from bsm_ml.report.experiment import recorded_cpu_seconds
+    assert recorded_cpu_seconds(dirs) > 0
     table, binned = analyse(exp, dirs)
     row = table.iloc[0]
     for key in ("b_sm", "b0_c1", "b1_c1", "bsm_c1", "b0_m", "bsm_m"):

@@ -10,8 +10,8 @@ from pathlib import Path
 import yaml
 
 from bsm_ml.parallel import add_parallel_arguments
-from bsm_ml.report.experiment import (EXPERIMENT_DIR, analyse, load_experiment, run_experiment,
-                                      write_results)
+from bsm_ml.report.experiment import (EXPERIMENT_DIR, analyse, load_experiment,
+                                      recorded_cpu_seconds, run_experiment, write_results)
 
 __all__ = ["add_arguments", "run"]
 
@@ -42,7 +42,8 @@ def run(args) -> int:
     t0 = time.time()
     dirs = run_experiment(exp, quick=args.quick, run_dir=args.run_dir, jobs=args.jobs,
                           backend=args.backend, scheduler=args.scheduler)
-    cpu = dirs.pop("_cpu_s")
+    cpu_now = dirs.pop("_cpu_s")
+    cpu = recorded_cpu_seconds(dirs)  # every finished field, this call or an earlier one
     table, binned = analyse(exp, dirs)
     command = _command_line(args)
     files = write_results(exp, table, binned, args.out, quick=args.quick, cpu_s=cpu,
@@ -51,7 +52,8 @@ def run(args) -> int:
                         "bsm_m", "bsm_m_err", "b0_c1", "b1_c1", "bsm_c1", "bsm_c1_err", "n")
             if c in table]
     print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    print(f"CPU time of the fields run now: {cpu:.0f} s; wall {time.time() - t0:.0f} s")
+    print(f"CPU time of the fields: {cpu:.0f} s recorded, {cpu_now:.0f} s in this call; "
+          f"wall {time.time() - t0:.0f} s")
     for f in files:
         print(f"wrote {f}")
     return 0

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import yaml
 
-from bsm_ml.report.experiment import Experiment, analyse, run_experiment, write_results
+from bsm_ml.report.experiment import (Experiment, analyse, recorded_cpu_seconds,
+                                      run_experiment, write_results)
 
 __all__ = ["add_arguments", "run"]
 
@@ -30,7 +31,8 @@ def run(args) -> int:
     exp = Experiment.from_dict(yaml.safe_load(text), "demo.yaml")
     t0 = time.time()
     dirs = run_experiment(exp, run_dir=args.output / "catalogues", jobs=args.jobs)
-    cpu = dirs.pop("_cpu_s")
+    dirs.pop("_cpu_s")
+    cpu = recorded_cpu_seconds(dirs)
     table, binned = analyse(exp, dirs)
     files = write_results(exp, table, binned, args.output, quick=False, cpu_s=cpu,
                           command="bsm-ml demo")

@@ -44,7 +44,8 @@ from bsm_ml.parallel import map_units
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import simulate_field
 
-__all__ = ["Experiment", "load_experiment", "run_experiment", "analyse", "EXPERIMENT_DIR"]
+__all__ = ["Experiment", "load_experiment", "run_experiment", "analyse", "write_results",
+           "recorded_cpu_seconds", "EXPERIMENT_DIR"]
 
 #: Where ``bsm-ml experiment NAME`` looks for NAME.yaml (relative to the working directory).
 EXPERIMENT_DIR = Path("training") / "experiments"
@@ -118,8 +119,23 @@ def _run_field(unit) -> float:
     exposures = simulate_field(cfg, np.random.default_rng(seed), field_id=field_id, seed=seed)
     cats = [metadetect_exposure(e, boost=1.0, config=md_config, rng=exposure_rng(e, seed))
             for e in exposures]
+    cpu = time.process_time() - t0
+    # The CPU time goes beside the part, written first, so a finished part always has it.
+    _write_text_atomic(Path(out_path).with_suffix(".cpu"), f"{cpu:.3f}\n")
     write_catalogue(pd.concat(cats, ignore_index=True), out_path)
-    return time.process_time() - t0
+    return cpu
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def recorded_cpu_seconds(dirs: dict) -> float:
+    """CPU seconds of every finished field of a run (from the ``.cpu`` files beside parts)."""
+    return sum(float(p.read_text()) for d in dirs.values() if isinstance(d, Path)
+               for p in Path(d).glob("part-*.cpu"))
 
 
 def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, jobs: int = 1,
@@ -198,10 +214,10 @@ def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *
     table.to_csv(files[0], index=False)
     meta = {"experiment": exp.name, "description": exp.description, "quick": quick,
             "command": command, "cpu_seconds_fields": round(cpu_s, 1),
+            "n_fields_per_point": int(exp.sim_configs(quick)[table["label"].iloc[0]].get(
+                "n_fields", 4)),
             "results": json.loads(table.to_json(orient="records"))}
-    tmp = files[1].with_suffix(f".json.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, files[1])
+    _write_text_atomic(files[1], json.dumps(meta, indent=1))
     if exp.scan is not None and len(table) > 1:
         files.append(plot_scan(table, exp.scan["key"], out_dir / f"{stem}.png",
                                title=exp.description or exp.name))
