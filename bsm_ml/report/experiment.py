@@ -155,7 +155,8 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, jobs: 
         for field_id, seed, field_cfg in SimConfig.from_dict(sim).field_configs():
             part = d / f"part-{field_id}.parquet"
             if not part.exists():
-                units.append((field_id, seed, field_cfg.to_dict(), exp.metadetect, str(part)))
+                units.append((field_id, seed, field_cfg.to_dict(), exp.metadetect,
+                              str(part.resolve())))  # remote workers: absolute paths
     cpu = 0.0
     with tqdm(total=len(units), desc=exp.name, unit="field", disable=not progress or None) as bar:
         for _, seconds in map_units(_run_field, units, jobs=jobs, backend=backend,

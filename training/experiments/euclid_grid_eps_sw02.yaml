@@ -9,7 +9,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 16
+  n_fields: 8
   seed: 21
 scan:
   key: psf_e1

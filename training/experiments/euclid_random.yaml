@@ -11,7 +11,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 40
+  n_fields: 12
   seed: 31
 quick:
   n_fields: 2
