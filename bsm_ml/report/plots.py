@@ -35,15 +35,7 @@ def plot_scan(table, key: str, path, title: str = "") -> Path:
     axes[0].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhline(1.0, color="C0", ls=":", label="KSB (b = 1)")
-    for ax, ylabel in zip(axes, ("m", "c$_1$", "b$_{sm}$")):
-        ax.set_xlabel(key)
-        ax.set_ylabel(ylabel)
-        ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return _finish(fig, axes, key, ("m", "c$_1$", "b$_{sm}$"), title, path)
 
 
 def plot_binned(table, column: str, path, title: str = "") -> Path:
@@ -58,8 +50,12 @@ def plot_binned(table, column: str, path, title: str = "") -> Path:
     axes[0].axhline(1.0, color="0.5", ls=":")
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
-    for ax, ylabel in zip(axes, ("b$_{sm}$", "c$_1$", "m")):
-        ax.set_xlabel(column)
+    return _finish(fig, axes, column, ("b$_{sm}$", "c$_1$", "m"), title, path)
+
+
+def _finish(fig, axes, xlabel: str, ylabels, title: str, path) -> Path:
+    for ax, ylabel in zip(axes, ylabels):
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
