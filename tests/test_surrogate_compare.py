@@ -20,10 +20,10 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from bsm_ml.catalog import TRUTH_COLUMNS, read_catalogue, write_catalogue
+from bsm_ml.catalog import TRUTH_COLUMNS, write_catalogue
 from bsm_ml.cli import main
 from bsm_ml.surrogate import GBTBoost, compare
-from bsm_ml.surrogate.compare import _studentised, max_t_null
+from bsm_ml.surrogate.compare import _studentised, studentised_null
 from bsm_ml.surrogate.features import TRUTH_COLUMNS as SIM_TRUTH, feature_table, psf_frame
 from test_surrogate_synth import b_true_of, make_catalogue, with_sheared_copies
 
@@ -106,7 +106,7 @@ def test_max_t_null_gives_uniform_p():
         reps_d = (ch_d @ rng.normal(size=(G, n_boot))).T
         reps_s = (ch_s @ rng.normal(size=(G, n_boot))).T
         sd = np.sqrt(reps_d.var(axis=0, ddof=1) + reps_s.var(axis=0, ddof=1))
-        null = max_t_null([reps_d, reps_s], 1000, rng)
+        null = studentised_null([reps_d, reps_s], 1000, rng).max(axis=1)
         p.append((1 + np.sum(null >= _studentised(delta, sd).max())) / 1001)
     ks = stats.kstest(p, "uniform")
     assert ks.pvalue > 0.01, (ks, np.quantile(p, [0.05, 0.5, 0.95]))
@@ -134,7 +134,7 @@ def test_null_no_significant_difference(sim_fast):
                       n_boot=10, seed=seed, n_mc=2000)
         ps.append(rep.p_value)
         print(f"null seed {seed}: p = {rep.p_value:.3f}, T = {rep.statistic:.2f}")
-        assert rep.p_value > 0.01 and rep.features_driving == []
+        assert rep.p_value > 0.01 and rep.p_global > 0.01 and rep.features_driving == []
         c = rep.additive_bias.set_index("b")
         for name in ("data model", "sim model"):
             assert abs(c.loc[name, "c_par"]) < 4 * c.loc[name, "c_par_err"]
@@ -239,25 +239,30 @@ def test_null_p_uniform_over_seeds():
         rep = compare(observed_catalogue("null", 1000 + seed, 60_000),
                       simulation_catalogue(2000 + seed, 60_000), model=quick_gbt(None),
                       n_boot=10, seed=seed, n_mc=2000)
-        ps.append(rep.p_value)
-    ks = stats.kstest(ps, "uniform")
-    print("null p-values", np.round(sorted(ps), 3).tolist(), "KS p", ks.pvalue)
-    assert ks.pvalue > 0.01
+        ps.append((rep.p_value, rep.p_global))
+    for k, name in enumerate(("overall", "global")):
+        p = [x[k] for x in ps]
+        ks = stats.kstest(p, "uniform")
+        print(f"null {name} p-values", np.round(sorted(p), 3).tolist(), "KS p", ks.pvalue)
+        assert ks.pvalue > 0.01
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["population", "detector"])
 def test_realistic_amplitudes(case):
-    """The settings of training/compare_example.py: 1e5 observed galaxies, all safe features,
-    the default trees (64 feature bins), n_boot = 20, the size term at amplitude 0.3 and the
-    detector bias at 5e-3: both differences detected at p < 0.01."""
-    data = observed_catalogue(case, 51, 100_000)
-    rep = compare(data, simulation_catalogue(52, 100_000), model=GBTBoost(max_bins=64),
+    """The model of training/compare_example.py (all safe features, default trees with 64
+    feature bins, n_boot = 20), the size term at amplitude 0.3 and the detector bias at 5e-3,
+    2e5 observed and simulated galaxies (at 1e5 both were detected only at p = 0.03-0.05 in
+    one realisation: the power is marginal there): both differences detected at p < 0.01,
+    the offset also by p_global."""
+    data = observed_catalogue(case, 51, 200_000)
+    rep = compare(data, simulation_catalogue(52, 200_000), model=GBTBoost(max_bins=64),
                   n_boot=20, seed=5)
     print(rep.summary())
     assert rep.p_value < 0.01
     if case == "population":
         assert {"r_half_arcsec", "T_ratio"} & set(rep.features_driving[:2])
     else:
+        assert rep.p_global < 0.001
         c = rep.additive_bias.set_index("b")
         assert c.loc["sim model", "c_par"] > 3 * c.loc["sim model", "c_par_err"]

@@ -56,7 +56,10 @@ re-estimated from the simulated replicates, T recomputed; p = (1 + #{T* >= T}) /
 This is the single-step max-T test (Westfall & Young), so the same null gives per-bin
 family-wise adjusted p-values ``p_adj`` and per-feature ones (the smallest over the feature's
 bins). ``features_driving`` are the features with adjusted p < ``alpha``, most significant
-first. The test is checked for uniform p on null comparisons in
+first. ``p_global`` is the same simulated null for the global entry alone: the pre-specified
+test of an offset the same everywhere (a detector-like bias), which the maximum over ~40
+entries dilutes (in the 1e5-galaxy detector example the overall p ranged 0.002-0.05 over two
+realisations). The test is checked for uniform p on null comparisons in
 tests/test_surrogate_compare.py.
 
 Additive bias
@@ -78,7 +81,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 from sklearn.base import clone
 
 from ..calibrate.response import reduce_catalogue, shear_from_sums
@@ -89,7 +91,7 @@ from .features import (FEATURES, TRUTH_COLUMNS, check_features, feature_table, n
                        psf_frame, training_rows)
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
-           "max_t_null", "plot_b", "plot_significance", "MIN_FIELDS"]
+           "studentised_null", "plot_b", "plot_significance", "MIN_FIELDS"]
 
 #: Fewest distinct fields for a field bootstrap; below it rows are resampled.
 MIN_FIELDS = 10
@@ -211,8 +213,10 @@ def _studentised(delta, sd):
     return np.where(np.isfinite(t), t, np.where(np.abs(delta) > 0, np.inf, 0.0))
 
 
-def max_t_null(reps, n_mc: int, rng: np.random.Generator, batch: int = 1000) -> np.ndarray:
-    """Null draws of ``T = max_j |delta_j| / sd_j`` (module docstring).
+def studentised_null(reps, n_mc: int, rng: np.random.Generator,
+                     batch: int = 1000) -> np.ndarray:
+    """Null draws (n_mc, G) of ``|delta_j| / sd_j``; their row maxima are draws of T (module
+    docstring).
 
     ``reps``: list of replicate arrays (n_boot, G) whose covariances add up to that of delta
     (two independent ones for refits, one paired one for the evaluation bootstrap); sd is
@@ -232,7 +236,7 @@ def max_t_null(reps, n_mc: int, rng: np.random.Generator, batch: int = 1000) -> 
             delta += rng.standard_normal((m, n)) @ a
             sim = rng.standard_normal((m, n, n)) @ a             # n simulated replicates
             var += sim.var(axis=1, ddof=1)
-        out.append(_studentised(delta, np.sqrt(var)).max(axis=1))
+        out.append(_studentised(delta, np.sqrt(var)))
     return np.concatenate(out)
 
 
@@ -294,6 +298,8 @@ class CompareReport:
     Attributes
     ----------
     p_value : overall p-value of "the two b(x) agree on the data's feature distribution".
+    p_global : p-value of the global entry alone (the pre-specified test of an offset, more
+        powerful than the overall test against a difference that is the same everywhere).
     statistic : T, the largest |delta| / delta_err (the "all" row included).
     table : DataFrame, one row per bin: feature ("all" first), bin, lo, hi, mean (of the
         feature in the bin), n (data rows), s_mean (<s>), b_data, b_data_err, b_sim,
@@ -308,6 +314,7 @@ class CompareReport:
     """
 
     p_value: float
+    p_global: float
     statistic: float
     table: pd.DataFrame
     features_driving: list
@@ -428,16 +435,16 @@ def _summary_lines(rep: CompareReport) -> list:
              f"{len(rep.table)} bins; {rep.n_mc} null draws), errors: {rep.error_method} "
              f"bootstrap, n_boot = {rep.n_boot}, {rep.n_eval} data rows",
              f"global: b_data = {g['b_data']:.4f}, b_sim = {g['b_sim']:.4f}, delta = "
-             f"{g['delta']:+.4f} +- {g['delta_err']:.4f} ({g['significance']:+.1f} sigma); "
-             f"delta > 0 in {n_pos} of {len(bins)} feature bins"]
+             f"{g['delta']:+.4f} +- {g['delta_err']:.4f} ({g['significance']:+.1f} sigma, "
+             f"p = {rep.p_global:.3g}); delta > 0 in {n_pos} of {len(bins)} feature bins"]
     if rep.p_value < rep.alpha:
         drive = ", ".join(f"{f} (p_adj {rep.feature_p[f]:.2g})" for f in rep.features_driving)
         lines.append(f"verdict: the two b(x) DIFFER at alpha = {rep.alpha}; features driving "
                      f"it: {drive or 'none singly (the global offset)'}")
         sig = rep.table[rep.table["significant"]]
         # after the overall test rejects (gatekeeping), the pre-specified global entry is
-        # judged on its own two-sided level
-        offset = abs(g["significance"]) > stats.norm.isf(rep.alpha / 2)
+        # judged on its own
+        offset = rep.p_global < rep.alpha
         one_sign = np.all(sig["delta"] > 0) or np.all(sig["delta"] < 0)
         if offset and one_sign:
             more = g["delta"] > 0
@@ -650,9 +657,11 @@ def compare_models(model_data: BoostModel, model_sim: BoostModel, catalogue: pd.
 
     delta = point_d - point_s
     t = _studentised(delta, sd)
-    null = max_t_null(null_reps, n_mc, rng)
+    null_t = studentised_null(null_reps, n_mc, rng)
+    null = null_t.max(axis=1)
     statistic = float(t.max())
     p_value = float((1 + np.sum(null >= statistic)) / (1 + n_mc))
+    p_global = float((1 + np.sum(null_t[:, 0] >= t[0])) / (1 + n_mc))
     p_adj = (1 + np.sum(null[None, :] >= t[:, None], axis=1)) / (1 + n_mc)
 
     table = bins.table.copy()
@@ -680,7 +689,7 @@ def compare_models(model_data: BoostModel, model_sim: BoostModel, catalogue: pd.
         bias = None
         notes.append(f"additive bias not computed: the data catalogue lacks mcal type(s) "
                      f"{sorted(set(MCAL_TYPES) - types)}")
-    return CompareReport(p_value=p_value, statistic=statistic, table=table,
+    return CompareReport(p_value=p_value, p_global=p_global, statistic=statistic, table=table,
                          features_driving=driving, feature_p=feature_p, additive_bias=bias,
                          error_method=error_method, n_boot=n_boot, n_mc=n_mc, alpha=alpha,
                          n_eval=int(ok.sum()), notes=notes, model_data=model_data,
