@@ -42,6 +42,12 @@ from bsm_ml.calibrate.selection import Selection, select
 __all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins"]
 
 
+#: A component whose mean P^sm p is below this fraction of the larger one, or below the
+#: absolute floor (dimensionless; a round PSF gives ~1e-17 from rounding), is not informative.
+RELATIVE_ANISOTROPY_FLOOR = 1e-6
+ABSOLUTE_ANISOTROPY_FLOOR = 1e-9
+
+
 def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
     """b_sm,1, b_sm,2 and b_sm from sums ``(..., n_classes, 5, n_bins, 9)``; see module doc.
 
@@ -62,9 +68,15 @@ def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
     else:
         method = "sum"
         x, y = means(np.ones(len(classes), bool))
+    # A component without PSF anisotropy (e.g. p2 = 0 up to rounding) carries no information
+    # on b: its ratio is 0/0 amplified by rounding, so it is NaN rather than garbage.
+    scale = np.abs(y).max(axis=-1, keepdims=True)
+    informative = (np.abs(y) > RELATIVE_ANISOTROPY_FLOOR * scale) & \
+        (np.abs(y) > ABSOLUTE_ANISOTROPY_FLOOR)
     with np.errstate(invalid="ignore", divide="ignore"):
-        per_component = np.where(y != 0, x / y, np.nan)
+        per_component = np.where(informative, x / y, np.nan)
         combined = (x * y).sum(-1) / (y**2).sum(-1)
+        combined = np.where(informative.any(axis=-1), combined, np.nan)
     return {"b1": per_component[..., 0], "b2": per_component[..., 1], "b": combined,
             "method": method}
 

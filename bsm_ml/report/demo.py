@@ -39,14 +39,16 @@ def run(args) -> int:
     r = table.iloc[0]
     print(f"\n{exp.description}: {int(r['n'])} galaxies (noshear, selected), "
           f"{exp.sim['n_fields']} fields x 8 matched variants\n")
-    print(f"{'correction':>14} {'m':>20} {'c1':>22} {'c2':>22}")
+    print("With +eps/-eps PSF variants the PSF-induced additive bias is c_psf, half the "
+          "difference between them;\nc is what is left in their sum.\n")
+    print(f"{'correction':>14} {'m':>19} {'c_psf1':>22} {'c1':>22}")
     for name, label in (("b0", "b = 0"), ("b1", "b = 1 (KSB)"),
                         ("bsm", f"b_sm = {r['b_sm']:.3f}")):
-        print(f"{label:>14} {r[f'{name}_m']:>+10.4f} +- {r[f'{name}_m_err']:.4f} "
-              f"{r[f'{name}_c1']:>+11.2e} +- {r[f'{name}_c1_err']:.1e} "
-              f"{r[f'{name}_c2']:>+11.2e} +- {r[f'{name}_c2_err']:.1e}")
-    print(f"\nb_sm = {r['b_sm']:.4f} +- {r['b_sm_err']:.4f} "
-          f"(b_sm_1 = {r['b_sm_1']:.4f}, b_sm_2 = {r['b_sm_2']:.4f})")
+        print(f"{label:>14} {r[f'{name}_m']:>+9.4f} +- {r[f'{name}_m_err']:.4f} "
+              f"{r[f'{name}_c_psf1']:>+11.2e} +- {r[f'{name}_c_psf1_err']:.1e} "
+              f"{r[f'{name}_c1']:>+11.2e} +- {r[f'{name}_c1_err']:.1e}")
+    print(f"\nb_sm = {r['b_sm']:.4f} +- {r['b_sm_err']:.4f} (from the e1 component: the PSF "
+          f"is sheared along e1)")
     print(f"CPU time {cpu:.0f} s, wall {time.time() - t0:.0f} s")
     for f in files:
         print(f"wrote {f}")

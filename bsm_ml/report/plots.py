@@ -39,18 +39,28 @@ def plot_scan(table, key: str, path, title: str = "") -> Path:
 
 
 def plot_binned(table, column: str, path, title: str = "") -> Path:
-    """b_sm and the residual c1 (b = 0, 1, bin b_sm, scalar b_sm) in bins of ``column``."""
+    """b_sm, the residual PSF-induced c1 and m in bins of ``column``.
+
+    The c panel shows c_psf1 (half the +eps/-eps difference) when the catalogue has PSF-sign
+    variants, else c1, for b = 1 and for the scalar b_sm. Bins whose m error exceeds 0.5 (too
+    few fields in the bin to measure a response) are left out of the m panel.
+    """
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    c_kind = "c_psf1" if table.get("c_psf1_b1") is not None and \
+        table["c_psf1_b1"].notna().any() else "c1"
     for label, t in table.groupby("label", sort=False):
         suffix = "" if label == "all" else f" ({label})"
         _errorbar(axes[0], t["mean"], t, "b_sm", label=f"b_sm{suffix}")
-        for col, name in (("c1_b1", "b = 1"), ("c1_bscalar", "scalar b_sm")):
+        for col, name in ((f"{c_kind}_b0", "b = 0"), (f"{c_kind}_b1", "b = 1"),
+                          (f"{c_kind}_bscalar", "scalar b_sm")):
             _errorbar(axes[1], t["mean"], t, col, label=name + suffix)
-        _errorbar(axes[2], t["mean"], t, "m_bsm", label=f"m (b_sm){suffix}")
+        ok = t["m_bsm_err"] < 0.5
+        _errorbar(axes[2], t["mean"][ok], t[ok], "m_bsm", label=f"m (b_sm){suffix}")
     axes[0].axhline(1.0, color="0.5", ls=":")
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
-    return _finish(fig, axes, column, ("b$_{sm}$", "c$_1$", "m"), title, path)
+    ylabel_c = "c$_{psf,1}$" if c_kind == "c_psf1" else "c$_1$"
+    return _finish(fig, axes, column, ("b$_{sm}$", ylabel_c, "m"), title, path)
 
 
 def _finish(fig, axes, xlabel: str, ylabels, title: str, path) -> Path:
