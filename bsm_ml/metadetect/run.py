@@ -194,7 +194,7 @@ def _sub_exposure(exposure: Exposure, ext) -> Exposure:
 
 def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: MetadetectConfig,
                   sigma_w: float, operator: MetacalOperator,
-                  unit_noise: np.ndarray) -> list[pd.DataFrame]:
+                  unit_noise: np.ndarray) -> list[dict]:
     """The catalogues of one cell's five images (positions in exposure pixels).
 
     The Kron photometry of a galaxy larger than the cell is truncated at the cell edge; the
@@ -226,12 +226,13 @@ def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: Metadetect
         shapes = measure_stamps(stamps, pixel_scale=cell_exp.pixel_scale,
                                 sigma_w_arcsec=sigma_w, centres=positions - origins,
                                 masks=stamp_masks)
-        cat = det.drop(columns=["x", "y"]).copy()
-        cat["x"] = shapes["x"].to_numpy() + origins[:, 0] + ext[2]
-        cat["y"] = shapes["y"].to_numpy() + origins[:, 1] + ext[0]
-        for col in shapes.columns:
-            if col not in ("x", "y", "flags"):
-                cat[col] = shapes[col].to_numpy()
+        # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
+        # measurement, so one DataFrame is built per exposure in run().
+        rec = {c: det[c].to_numpy() for c in det.columns if c not in ("x", "y", "flags")}
+        rec.update({c: shapes[c].to_numpy() for c in shapes.columns
+                    if c not in ("x", "y", "flags")})
+        rec["x"] = shapes["x"].to_numpy() + origins[:, 0] + ext[2]
+        rec["y"] = shapes["y"].to_numpy() + origins[:, 1] + ext[0]
         # sep's truncation flag refers to the cell's edge, which is not a property of the
         # galaxy and flips between sheared copies (it made 2% of the galaxies cross the cut
         # between 1p and 1m); keep it only where the stamp reaches the exposure's own edge.
@@ -240,11 +241,11 @@ def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: Metadetect
         h_exp, w_exp = exposure_shape
         off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
         det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
-        cat["flags"] = det_flags | shapes["flags"].to_numpy()
-        cat["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
+        rec["flags"] = det_flags | shapes["flags"].to_numpy()
+        rec["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
                                         sigma_w / cell_exp.pixel_scale)
-        cat["mcal_type"] = mcal_type
-        out.append(cat)
+        rec["mcal_type"] = np.full(len(det), mcal_type, dtype=object)
+        out.append(rec)
     return out
 
 
@@ -335,7 +336,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
                                    unit_noise[y0:y1, x0:x1]))
     if not parts:
         return empty_catalogue()
-    cat = pd.concat(parts, ignore_index=True)
+    cat = pd.DataFrame({k: np.concatenate([part[k] for part in parts]) for k in parts[0]})
     psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
                       image_pixel_scale=exposure.pixel_scale, sigma_w_arcsec=sigma_w)
     for key in ("psf_chi1", "psf_chi2", "psf_psm11", "psf_psm22", "psf_T_pix2",
