@@ -27,7 +27,7 @@ STEPS = {
 
 
 def profile_run(exposure, config):
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.process_time)  # CPU time, like the total
     t0 = time.process_time()
     prof.enable()
     cat = run(exposure, config=config, rng=np.random.default_rng(1))
