@@ -19,6 +19,7 @@ with gamma the MetaCalibration step (column ``mcal_step``, 0.01 if empty).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -243,12 +244,22 @@ def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
                          n=n[..., _NS, :])
 
 
+#: Replicates in which an estimate is undefined (e.g. a resample of few fields that holds no
+#: field sheared along one component) are left out of its bootstrap error, as long as at least
+#: this fraction of the replicates define it.
+MIN_DEFINED_REPLICATES = 0.9
+
+
 def _std(x: np.ndarray) -> np.ndarray:
     """Bootstrap standard deviation over the replicate axis 0 (replicate 0 is the estimate)."""
     if len(x) <= 2:
         return np.full(x.shape[1:], np.nan)
-    with np.errstate(invalid="ignore"):
-        return np.std(x[1:], axis=0, ddof=1)
+    rep = x[1:]
+    defined = np.isfinite(rep).mean(axis=0)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN, as wanted
+        std = np.nanstd(rep, axis=0, ddof=1)
+    return np.where(defined >= MIN_DEFINED_REPLICATES, std, np.nan)
 
 
 @dataclasses.dataclass
