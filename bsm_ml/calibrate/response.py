@@ -251,14 +251,20 @@ MIN_DEFINED_REPLICATES = 0.9
 
 
 def _std(x: np.ndarray) -> np.ndarray:
-    """Bootstrap standard deviation over the replicate axis 0 (replicate 0 is the estimate)."""
+    """Bootstrap error over the replicate axis 0 (replicate 0 is the estimate).
+
+    Half the 16-84 percentile range of the replicates: the standard deviation for a Gaussian
+    distribution, but not dominated by the rare resample of a few fields whose response is
+    near zero (which makes the plain standard deviation of a ratio estimator meaningless).
+    """
     if len(x) <= 2:
         return np.full(x.shape[1:], np.nan)
     rep = x[1:]
     defined = np.isfinite(rep).mean(axis=0)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN, as wanted
-        std = np.nanstd(rep, axis=0, ddof=1)
+        lo, hi = np.nanpercentile(rep, [15.865, 84.135], axis=0)
+    std = 0.5 * (hi - lo)
     return np.where(defined >= MIN_DEFINED_REPLICATES, std, np.nan)
 
 
