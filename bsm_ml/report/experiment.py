@@ -189,6 +189,8 @@ def analyse(exp: Experiment, dirs: dict, *, seed: int = 0) -> tuple[pd.DataFrame
         bst = boost(cat, selection=selection, n_boot=exp.n_boot, rng=rng)
         row.update(_flatten("", bst.to_dict()))
         for name, b in (("b0", 0.0), ("b1", 1.0), ("bsm", bst.b_sm)):
+            if not np.isfinite(b):  # no PSF anisotropy: b_sm is undefined
+                continue
             res = bias(cat, b=b, selection=selection, n_boot=exp.n_boot,
                        rng=np.random.default_rng(seed)).to_dict()
             keep = ("m", "m1", "m2", "c1", "c2", "c_psf1", "c_psf2", "R", "N")
