@@ -25,17 +25,21 @@ def _errorbar(ax, x, table, col, **kw):
 
 
 def plot_scan(table, key: str, path, title: str = "") -> Path:
-    """m, c1 and b_sm against the scanned ``key`` for b = 0, 1 and b_sm."""
+    """m, the PSF-induced c_psf1 (or c1 without PSF-sign variants) and b_sm against ``key``."""
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     x = table[key].astype(float)
+    c_kind = "c_psf1" if "b0_c_psf1" in table and table["b0_c_psf1"].notna().any() else "c1"
     for prefix, label, colour in _B_STYLES:
+        if f"{prefix}_m" not in table:
+            continue
         _errorbar(axes[0], x, table, f"{prefix}_m", label=label, color=colour)
-        _errorbar(axes[1], x, table, f"{prefix}_c1", label=label, color=colour)
+        _errorbar(axes[1], x, table, f"{prefix}_{c_kind}", label=label, color=colour)
     _errorbar(axes[2], x, table, "b_sm", color="C2", label="b_sm")
     axes[0].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhline(1.0, color="C0", ls=":", label="KSB (b = 1)")
-    return _finish(fig, axes, key, ("m", "c$_1$", "b$_{sm}$"), title, path)
+    ylabel_c = "c$_{psf,1}$" if c_kind == "c_psf1" else "c$_1$"
+    return _finish(fig, axes, key, ("m", ylabel_c, "b$_{sm}$"), title, path)
 
 
 def plot_binned(table, column: str, path, title: str = "") -> Path:
