@@ -11,6 +11,8 @@ An experiment is a YAML file (``training/experiments/NAME.yaml``)::
     selection: {}                    # calibrate Selection keys
     scan: {key: psf_e1, values: [0.0, 0.05, 0.1]}   # optional: one sub-run per value
     bins: {mag_w: 6}                 # optional: b_sm, m, c in quantile bins of columns
+    baseline_b: 1.14                 # optional: also m and c with this fixed b ("bbase"), e.g.
+                                     # the b_sm of a baseline run applied to a perturbed one
     n_boot: 300
 
 The unit of work is one field: it is simulated in memory, every matched variant is run through
@@ -65,6 +67,7 @@ class Experiment:
     scan: dict | None = None
     bins: dict = dataclasses.field(default_factory=dict)
     n_boot: int = 300
+    baseline_b: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "experiment") -> "Experiment":
@@ -188,7 +191,10 @@ def analyse(exp: Experiment, dirs: dict, *, seed: int = 0) -> tuple[pd.DataFrame
             row[exp.scan["key"]] = value
         bst = boost(cat, selection=selection, n_boot=exp.n_boot, rng=rng)
         row.update(_flatten("", bst.to_dict()))
-        for name, b in (("b0", 0.0), ("b1", 1.0), ("bsm", bst.b_sm)):
+        corrections = [("b0", 0.0), ("b1", 1.0), ("bsm", bst.b_sm)]
+        if exp.baseline_b is not None:
+            corrections.append(("bbase", float(exp.baseline_b)))
+        for name, b in corrections:
             if not np.isfinite(b):  # no PSF anisotropy: b_sm is undefined
                 continue
             res = bias(cat, b=b, selection=selection, n_boot=exp.n_boot,

@@ -1,0 +1,19 @@
+name: psf_model_e1
+description: "Euclid-like grid, eps_PSF = 0.05: change of m and c with a PSF-model ellipticity error Delta e1 (correction uses the wrong PSF)"
+sim:
+  setup: euclid
+  layout: grid
+  image_size: 600
+  psf_e1: 0.05
+  shear: 0.01
+  shear_angle_deg: [0.0, 45.0]
+  variants: [shear_sign, rotation, psf_sign]
+  n_fields: 16
+  seed: 43
+scan:
+  key: psf_model_delta_e1
+  values: [-0.01, -0.005, 0.0, 0.005, 0.01]
+baseline_b: 1.137
+quick:
+  n_fields: 2
+n_boot: 300
