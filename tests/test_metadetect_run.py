@@ -158,3 +158,8 @@ def test_scalar_and_model_boost_agree_and_correction_is_applied():
 def test_bad_config_is_named():
     with pytest.raises(ValueError, match="unknown key"):
         MetadetectConfig.from_dict({"cel_size": 3})
+
+
+def test_public_entry_point_is_the_function():
+    import bsm_ml.metadetect as md
+    assert callable(md.run) and md.run is run
