@@ -81,7 +81,7 @@ def mcal_shears(step: float) -> dict:
             "2p": (0.0, step), "2m": (0.0, -step)}
 
 
-def _shear_matrix(g1: float, g2: float) -> np.ndarray:
+def shear_matrix(g1: float, g2: float) -> np.ndarray:
     """GalSim's shear matrix S (x, y order): a profile sheared by g is f(S^-1 x)."""
     g2sq = g1 * g1 + g2 * g2
     return np.array([[1 + g1, g2], [g2, 1 - g1]]) / np.sqrt(1 - g2sq)
@@ -298,7 +298,7 @@ class MetacalOperator:
         lk = _lanczos_k(qx * p)[None, :] * _lanczos_k(qy * p)[:, None]
         den = self._psf_dft(qy, qx) * (_lanczos_k(qx * self.psf_pixel_scale)[None, :]
                                        * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
-        sinv = np.linalg.inv(_shear_matrix(*self.shears[mcal_type]))
+        sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
         num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY, sinv[1, 0] * QX + sinv[1, 1] * QY)
         # Regularised division: exact where |P^| >> psf_kmin, smoothly zero where the PSF
         # carries no signal (a sharp cut there would ring in real space).
@@ -345,7 +345,7 @@ class MetacalOperator:
             return np.ascontiguousarray(coeffs[:shape[0] * s:s, :shape[1] * s:s])
         # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
         # fine-grid node m sits at m / s - c.
-        sinv = np.linalg.inv(_shear_matrix(*self.shears[mcal_type]))
+        sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
         m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
         c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
         offset = s * c - m_yx @ c
@@ -400,7 +400,7 @@ class MetacalOperator:
             delta = np.zeros((n, n))
             delta[c, c + off] = 1.0
             h = np.abs(self.apply(delta, t))
-            sx, sy = _shear_matrix(*self.shears[t]) @ np.array([off, 0.0])
+            sx, sy = shear_matrix(*self.shears[t]) @ np.array([off, 0.0])
             big = h > self.mask_threshold * h.max()
             radius = max(radius, float(np.hypot(x[big] - sx, y[big] - sy).max()))
         return radius

@@ -27,7 +27,7 @@ from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_cata
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import correct, measure_psf, measure_stamps
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect, stamp_size
-from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
+from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate, shear_matrix
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
 
@@ -92,14 +92,10 @@ class MetadetectConfig:
 
 
 def _unshear(x, y, g1, g2, xc, yc):
-    """Map positions in a sheared image back through the shear about (xc, yc).
-
-    A GalSim shear g maps x -> A x with A = (1 - |g|^2)^(-1/2) [[1 + g1, g2], [g2, 1 - g1]];
-    its inverse is the same with -g.
-    """
-    norm = 1.0 / np.sqrt(1.0 - g1 * g1 - g2 * g2)
-    dx, dy = x - xc, y - yc
-    return (xc + norm * ((1 - g1) * dx - g2 * dy), yc + norm * (-g2 * dx + (1 + g1) * dy))
+    """Map positions in a sheared image back through the MetaCalibration shear about (xc, yc)."""
+    inverse = np.linalg.inv(shear_matrix(g1, g2))
+    dx, dy = inverse @ np.stack([x - xc, y - yc])
+    return xc + dx, yc + dy
 
 
 def cells(shape, cell_size: int, buffer: int):
