@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from bsm_ml.catalog import FLAGS
-from bsm_ml.metadetect.detect import DETECT_COLUMNS, cut_stamps, detect, stamp_size
+from bsm_ml.metadetect.detect import (DETECT_COLUMNS, cut_stamps, detect, detect_arrays,
+                                      stamp_size)
 
 # The module (the package namespace exports the function of the same name).
 detect_mod = importlib.import_module("bsm_ml.metadetect.detect")
@@ -106,6 +107,9 @@ def test_empty_image_gives_empty_table_with_all_columns():
     table = detect(np.zeros((64, 64)), 1.0, pixel_scale=0.1, zero_point=30.0)
     assert len(table) == 0 and list(table.columns) == list(DETECT_COLUMNS)
     assert dict(table.dtypes.astype(str)) == DETECT_COLUMNS
+    arrays = detect_arrays(np.zeros((64, 64)), 1.0, pixel_scale=0.1, zero_point=30.0)
+    assert {c: str(v.dtype) for c, v in arrays.items()} == DETECT_COLUMNS
+    assert all(v.shape == (0,) for v in arrays.values())
 
 
 def test_bad_noise_is_an_error():

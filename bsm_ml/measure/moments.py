@@ -32,7 +32,7 @@ import pandas as pd
 
 from bsm_ml.catalog import FLAGS
 
-__all__ = ["measure_stamps", "weighted_moments", "find_centroids", "ksb_tensors",
+__all__ = ["measure_stamps", "measure_stamp_arrays", "weighted_moments", "find_centroids", "ksb_tensors",
            "SHAPE_FLAGS", "MEASURE_COLUMNS"]
 
 #: Flag bits that make the shape columns NaN (any of them set -> chi, T, P^sm, P^sh, flux_w NaN).
@@ -205,6 +205,22 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
                    core_nsigma: float = 2.0) -> pd.DataFrame:
     """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3).
 
+    The table of :func:`measure_stamp_arrays` (same parameters and flags) as a DataFrame.
+    """
+    return pd.DataFrame(measure_stamp_arrays(
+        stamps, pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w_arcsec, centres=centres,
+        masks=masks, centroid_tol_pix=centroid_tol_pix, max_iter=max_iter,
+        max_shift_pix=max_shift_pix, edge_nsigma=edge_nsigma, core_nsigma=core_nsigma))
+
+
+def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres=None,
+                         masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
+                         max_shift_pix: float = 3.0, edge_nsigma: float = 4.0,
+                         core_nsigma: float = 2.0) -> dict:
+    """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3), as a dict
+    of arrays (MetaDetection calls this per cell and type; small DataFrames cost more than the
+    moments).
+
     Parameters
     ----------
     stamps : (N, ny, nx) array, sky-subtracted image units.
@@ -223,7 +239,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
 
     Returns
     -------
-    pandas.DataFrame, one row per stamp: ``x``, ``y`` (centroid, stamp pixels, 0-based,
+    dict of arrays in ``MEASURE_COLUMNS`` order, one entry per stamp: ``x``, ``y`` (centroid, stamp pixels, 0-based,
     x = column), ``chi1``, ``chi2``, ``T_pix2`` (S[W r^2] / S[W], pixel^2), ``psm11``,
     ``psm22``, ``psm12``, ``psm21`` (P^sm_ab, pixel^-2), ``psh11``, ``psh22``, ``psh12``,
     ``psh21`` (P^sh_ab), ``flux_w`` (S[W I] / (1 - T_pix2 / (2 s^2)), image units: the total
@@ -278,7 +294,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
         for a, b in ((0, 0), (1, 1), (0, 1), (1, 0)):
             out[f"{name}{a + 1}{b + 1}"] = tensor[:, a, b]
     out["flux_w"] = q["flux_w"]
-    df = pd.DataFrame({k: np.where(nan_rows, np.nan, v) if k not in ("x", "y") else v
-                       for k, v in out.items()})
-    df["flags"] = flags
-    return df[list(MEASURE_COLUMNS)]
+    out = {k: np.where(nan_rows, np.nan, v) if k not in ("x", "y") else v
+           for k, v in out.items()}
+    out["flags"] = flags
+    return {k: out[k] for k in MEASURE_COLUMNS}

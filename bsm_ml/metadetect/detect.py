@@ -25,8 +25,8 @@ import pandas as pd
 
 from bsm_ml.catalog import FLAGS
 
-__all__ = ["DetectConfig", "DETECT_COLUMNS", "detect", "cut_stamps", "stamp_size",
-           "gaussian_kernel"]
+__all__ = ["DetectConfig", "DETECT_COLUMNS", "detect", "detect_arrays", "cut_stamps",
+           "stamp_size", "gaussian_kernel"]
 
 #: Columns of the detection table (x, y, flux, ... feed the catalogue of the same names).
 DETECT_COLUMNS = {
@@ -73,8 +73,8 @@ def gaussian_kernel(fwhm_pix: float) -> np.ndarray:
     return k / k.sum()
 
 
-def _empty_table() -> pd.DataFrame:
-    return pd.DataFrame({c: pd.Series(dtype=t) for c, t in DETECT_COLUMNS.items()})
+def _empty_arrays() -> dict:
+    return {c: np.empty(0, dtype=t) for c, t in DETECT_COLUMNS.items()}
 
 
 def _noise_map(noise, shape) -> np.ndarray:
@@ -128,6 +128,20 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
            mask: np.ndarray | None = None, config: DetectConfig | None = None) -> pd.DataFrame:
     """Detect objects with sep and measure their AUTO photometry (method.md section 5).
 
+    The table of :func:`detect_arrays` as a DataFrame (same parameters).
+    """
+    return pd.DataFrame(detect_arrays(image, noise, pixel_scale=pixel_scale,
+                                      zero_point=zero_point, mask=mask, config=config))
+
+
+def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
+                  mask: np.ndarray | None = None, config: DetectConfig | None = None) -> dict:
+    """Detect objects with sep and measure their AUTO photometry (method.md section 5).
+
+    A dict of numpy arrays rather than a DataFrame: MetaDetection calls this for every cell
+    and type, thousands of times per exposure, and building a small DataFrame costs more than
+    the detection.
+
     Parameters
     ----------
     image : (ny, nx) array
@@ -145,9 +159,10 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
 
     Returns
     -------
-    DataFrame with columns ``DETECT_COLUMNS`` (x, y 0-based, x = column; flux, flux_err in image
-    units; snr = flux / flux_err; flags = FLAGS bits; sep_flags = sep's own bits), one row per
-    detection; empty (with all columns) when nothing is detected.
+    dict from the names of ``DETECT_COLUMNS`` to arrays of its dtypes (x, y 0-based,
+    x = column; flux, flux_err in image units; snr = flux / flux_err; flags = FLAGS bits;
+    sep_flags = sep's own bits), one entry per detection; arrays of length 0 when nothing is
+    detected.
     """
     import sep
     cfg = config or DetectConfig()
@@ -184,7 +199,7 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
             pixstack = min(4 * pixstack, 2 * data.size)
     n = len(objs)
     if n == 0:
-        return _empty_table()
+        return _empty_arrays()
     x = objs["x"].astype(np.float64)
     y = objs["y"].astype(np.float64)
     a = objs["a"].astype(np.float64)
@@ -217,13 +232,13 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
         mag = np.where(flux > 0, zero_point - 2.5 * np.log10(np.where(flux > 0, flux, 1.0)),
                        np.nan)
         snr = flux / ferr
-    table = pd.DataFrame({
+    table = {
         "x": objs["x"], "y": objs["y"], "flux": flux, "flux_err": ferr, "mag": mag, "snr": snr,
         "r_half_arcsec": rhalf * pixel_scale, "flags": flags, "sep_flags": sflags,
         "a": objs["a"], "b": objs["b"], "theta": objs["theta"], "kron_radius": kronrad,
         "npix": objs["npix"], "peak": objs["peak"],
-    })
-    return table.astype(DETECT_COLUMNS)
+    }
+    return {c: np.asarray(table[c], dtype=t) for c, t in DETECT_COLUMNS.items()}
 
 
 def _duplicates(x, y, flux, dist) -> np.ndarray:

@@ -25,8 +25,8 @@ from scipy.spatial import cKDTree
 
 from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
 from bsm_ml.exposure import Exposure
-from bsm_ml.measure import correct, measure_psf, measure_stamps
-from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect, stamp_size
+from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
+from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate, shear_matrix
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
@@ -207,59 +207,62 @@ def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: Metadetect
     out = []
     for mcal_type in MCAL_TYPES:
         image = mc.images[mcal_type]
-        det = detect(image, np.sqrt(mc.noise_variance[mcal_type]),
-                     pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
-                     mask=mc.mask, config=cfg.detect)
-        if len(det) == 0:
+        det = detect_arrays(image, np.sqrt(mc.noise_variance[mcal_type]),
+                            pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
+                            mask=mc.mask, config=cfg.detect)
+        if len(det["x"]) == 0:
             continue
         g1, g2 = operator.shears[mcal_type]
-        ux, uy = _unshear(det["x"].to_numpy(), det["y"].to_numpy(), g1, g2, xc, yc)
-        det = det[owns(ux + ext[2], uy + ext[0])].reset_index(drop=True)
-        if len(det) == 0:
+        ux, uy = _unshear(det["x"], det["y"], g1, g2, xc, yc)
+        keep = owns(ux + ext[2], uy + ext[0])
+        if not keep.any():
             continue
-        positions = det[["x", "y"]].to_numpy()
-        stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
-        shapes = measure_stamps(stamps, pixel_scale=cell_exp.pixel_scale,
-                                sigma_w_arcsec=sigma_w, centres=positions - origins,
-                                masks=stamp_masks)
         # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
         # measurement, so one DataFrame is built per exposure in run().
-        rec = {c: det[c].to_numpy() for c in det.columns if c not in ("x", "y", "flags")}
-        rec.update({c: shapes[c].to_numpy() for c in shapes.columns
-                    if c not in ("x", "y", "flags")})
-        rec["x"] = shapes["x"].to_numpy() + origins[:, 0] + ext[2]
-        rec["y"] = shapes["y"].to_numpy() + origins[:, 1] + ext[0]
+        det = {c: v[keep] for c, v in det.items()}
+        positions = np.column_stack([det["x"], det["y"]])
+        stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
+        shapes = measure_stamp_arrays(stamps, pixel_scale=cell_exp.pixel_scale,
+                                      sigma_w_arcsec=sigma_w, centres=positions - origins,
+                                      masks=stamp_masks)
+        rec = {c: v for c, v in det.items() if c not in ("x", "y", "flags")}
+        rec.update({c: v for c, v in shapes.items() if c not in ("x", "y", "flags")})
+        rec["x"] = shapes["x"] + origins[:, 0] + ext[2]
+        rec["y"] = shapes["y"] + origins[:, 1] + ext[0]
         # sep's truncation flag refers to the cell's edge, which is not a property of the
         # galaxy and flips between sheared copies (it made 2% of the galaxies cross the cut
         # between 1p and 1m); keep it only where the stamp reaches the exposure's own edge.
-        det_flags = det["flags"].to_numpy() & ~np.int64(FLAGS["IMAGE_EDGE"])
+        det_flags = det["flags"] & ~np.int64(FLAGS["IMAGE_EDGE"])
         x_exp, y_exp = origins[:, 0] + ext[2], origins[:, 1] + ext[0]
         h_exp, w_exp = exposure_shape
         off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
         det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
-        rec["flags"] = det_flags | shapes["flags"].to_numpy()
+        rec["flags"] = det_flags | shapes["flags"]
         rec["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
                                         sigma_w / cell_exp.pixel_scale)
-        rec["mcal_type"] = np.full(len(det), mcal_type, dtype=object)
+        rec["mcal_type"] = np.full(len(det["x"]), mcal_type, dtype=object)
         out.append(rec)
     return out
 
 
-def fixed_weight_snr(shapes: pd.DataFrame, noise_variance, s_pix: float) -> np.ndarray:
+def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
     """S/N of the fixed-weight flux: S[W I] / (sigma sqrt(S[W^2])), with S[W^2] = pi s^2.
 
     S[W I] = flux_w (1 - T/(2 s^2)) (the inverse of the flux_w definition). Unlike sep's Kron
     S/N it changes continuously with the image, so galaxies do not jump across an S/N cut
     between sheared copies (method.md 11). ``noise_variance`` is the per-pixel variance of the
-    image (scalar, or a map sampled at the rounded centroid).
+    image (scalar, or a map sampled at the rounded centroid). ``shapes``: the columns of
+    ``measure_stamps`` (a DataFrame or a dict of arrays).
     """
-    sum_wi = shapes["flux_w"].to_numpy() * (1.0 - shapes["T_pix2"].to_numpy() / (2 * s_pix**2))
+    flux_w, T_pix2, x, y = (np.asarray(shapes[c], dtype=float) for c in ("flux_w", "T_pix2",
+                                                                          "x", "y"))
+    sum_wi = flux_w * (1.0 - T_pix2 / (2 * s_pix**2))
     if np.ndim(noise_variance) == 0:
         var = float(noise_variance)
     else:
         h, w = np.shape(noise_variance)
-        iy = np.clip(np.round(shapes["y"].to_numpy()).astype(int), 0, h - 1)
-        ix = np.clip(np.round(shapes["x"].to_numpy()).astype(int), 0, w - 1)
+        iy = np.clip(np.round(y).astype(int), 0, h - 1)
+        ix = np.clip(np.round(x).astype(int), 0, w - 1)
         var = np.asarray(noise_variance)[iy, ix]
     return sum_wi / (np.sqrt(var * np.pi) * s_pix)
 
@@ -276,10 +279,11 @@ def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> li
     good = exposure.good_pixels()
     noise = np.sqrt(exposure.variance) if np.ndim(exposure.variance) == 0 else \
         np.sqrt(np.where(good, exposure.variance, np.inf))
-    det = detect(np.where(good, exposure.image, 0.0), noise, pixel_scale=exposure.pixel_scale,
-                 zero_point=exposure.zero_point, mask=~good, config=cfg.detect)
+    det = detect_arrays(np.where(good, exposure.image, 0.0), noise,
+                        pixel_scale=exposure.pixel_scale, zero_point=exposure.zero_point,
+                        mask=~good, config=cfg.detect)
     keep = np.isfinite(det["x"]) & np.isfinite(det["y"]) & (det["snr"] >= cfg.seed_snr_min)
-    seeds = det.loc[keep, ["x", "y"]].to_numpy()
+    seeds = np.column_stack([det["x"][keep], det["y"][keep]])
     if len(seeds) == 0:
         return []
     tree = cKDTree(seeds)
