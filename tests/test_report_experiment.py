@@ -32,7 +32,7 @@ def test_tiny_experiment_runs_resumes_and_reports_errors(tmp_path):
     assert again.pop("_cpu_s") == 0.0
     from bsm_ml.report.experiment import recorded_cpu_seconds
     assert recorded_cpu_seconds(dirs) > 0
-    table, binned = analyse(exp, dirs)
+    table, binned, slopes = analyse(exp, dirs)
     row = table.iloc[0]
     for key in ("b_sm", "b0_c1", "b1_c1", "bsm_c1", "b0_m", "bsm_m"):
         assert np.isfinite(row[key]) and np.isfinite(row[f"{key}_err"]) and row[f"{key}_err"] > 0
@@ -43,6 +43,34 @@ def test_tiny_experiment_runs_resumes_and_reports_errors(tmp_path):
     files = write_results(exp, table, binned, tmp_path / "out", quick=False, cpu_s=1.0,
                           command="test")
     assert all(f.exists() for f in files)
+
+
+def test_scan_with_a_reference_gives_paired_changes_and_tolerances(tmp_path):
+    """A PSF-model ellipticity error Delta e1 = +0.01 (same galaxies and noise as the reference
+    Delta e1 = 0): the correction subtracts too much leakage along e1, so c1 falls, and the
+    paired error of that change is far below the error of c1 itself."""
+    spec = {**TINY, "name": "tiny_scan", "bins": {},
+            "sim": {**TINY["sim"], "psf_e1": 0.05},
+            "scan": {"key": "psf_model_delta_e1", "values": [0.0, 0.01]},
+            "reference": 0.0, "tolerances": {"c1": 7.6e-5}}
+    exp = Experiment.from_dict(spec)
+    dirs = run_experiment(exp, run_dir=tmp_path / "run", progress=False)
+    dirs.pop("_cpu_s")
+    table, _, slopes = analyse(exp, dirs)
+    moved = table.iloc[1]
+    assert table.iloc[0]["d_b1_c1"] == 0.0
+    assert moved["d_b1_c1"] < -5 * moved["d_b1_c1_err"]
+    assert moved["d_b1_c1_err"] < 0.2 * moved["b1_c1_err"]
+    row = slopes[(slopes.b == "b1") & (slopes.estimate == "c1")].iloc[0]
+    assert row["slope"] == pytest.approx(moved["d_b1_c1"] / 0.01)
+    assert row["tolerance"] == pytest.approx(7.6e-5 / abs(row["slope"]))
+    files = write_results(exp, table, {}, tmp_path / "out", quick=False, cpu_s=1.0,
+                          command="test", slopes=slopes)
+    import json
+    meta = json.loads(files[1].read_text())
+    assert meta["reference"] == 0.0 and len(meta["slopes"]) == len(slopes)
+    with pytest.raises(ValueError, match="reference"):
+        Experiment.from_dict({**spec, "reference": 0.5})
 
 
 def test_bad_experiment_keys_are_named(tmp_path):

@@ -5,12 +5,13 @@ images. See method.md sections 5 (selection, response, shear), 6 (matched varian
 (the boost).
 """
 
-from bsm_ml.calibrate.bias import BiasResult, bias
+from bsm_ml.calibrate.bias import BiasResult, bias, paired_bias_replicates
 from bsm_ml.calibrate.boost import BoostResult, boost, boost_in_bins
 from bsm_ml.calibrate.response import (ShearResponse, corrected_chi, mcal_step,
                                        reduce_catalogue, shear_response)
 from bsm_ml.calibrate.selection import Selection, select
 
 __all__ = ["Selection", "select", "corrected_chi", "mcal_step", "reduce_catalogue",
-           "ShearResponse", "shear_response", "BiasResult", "bias", "BoostResult", "boost",
+           "ShearResponse", "shear_response", "BiasResult", "bias", "paired_bias_replicates",
+           "BoostResult", "boost",
            "boost_in_bins"]

@@ -34,10 +34,11 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.response import _NS, _std, reduce_catalogue, shear_from_sums
+from bsm_ml.calibrate.response import (_NS, _std, bootstrap_weights, reduce_catalogue,
+                                       shear_from_sums)
 from bsm_ml.calibrate.selection import Selection
 
-__all__ = ["BiasResult", "bias", "bias_from_sums"]
+__all__ = ["BiasResult", "bias", "bias_from_sums", "paired_bias_replicates"]
 
 
 def _pooled(sums: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -169,3 +170,34 @@ def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boo
     b_label = "stored" if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
                       n_boot=n_boot, b=b_label)
+
+
+def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(), n_boot: int,
+                           rng: np.random.Generator, source: str = "catalogue") -> list:
+    """Bootstrap replicates of m, c, ... for catalogues made from the same fields, resampled
+    with the same field counts.
+
+    For the points of a scan that re-uses the galaxies and the noise (a PSF-model error, say),
+    the difference of two points' replicates gives the error of the *change*, in which shape
+    and pixel noise cancel; the error of each point alone does not. ``b``: one boost for all
+    catalogues (as in :func:`bias`) or a list with one per catalogue. Returns, per catalogue,
+    a dict from the names of ``_ESTIMATES`` to arrays (1 + n_boot,) (index 0 the estimate).
+    Raises ValueError if the catalogues do not hold the same fields and variant classes.
+    """
+    bs = list(b) if isinstance(b, (list, tuple)) else [b] * len(cats)
+    sums = [reduce_catalogue(c, b=bi, selection=selection, source=f"{source}[{i}]")
+            for i, (c, bi) in enumerate(zip(cats, bs))]
+    ref = sums[0]
+    for i, s in enumerate(sums[1:], start=1):
+        if not np.array_equal(s.fields, ref.fields):
+            diff = sorted(set(s.fields) ^ set(ref.fields))
+            raise ValueError(f"{source}[{i}] and {source}[0] hold different fields "
+                             f"(e.g. {diff[:5]}): paired differences need the same fields")
+        if not s.classes.equals(ref.classes):
+            raise ValueError(f"{source}[{i}] and {source}[0] hold different variant classes")
+    weights = bootstrap_weights(ref.n_fields, n_boot, rng)
+    out = []
+    for s in sums:
+        est = bias_from_sums(s.resampled(weights=weights), s.classes, s.step)
+        out.append({k: est[k][..., 0] for k in _ESTIMATES})
+    return out

@@ -125,17 +125,34 @@ class CatalogueSums:
     def n_fields(self) -> int:
         return len(self.fields)
 
-    def resampled(self, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    def resampled(self, n_boot: int = 0, rng: np.random.Generator | None = None, *,
+                  weights: np.ndarray | None = None) -> np.ndarray:
         """Sums over fields: index 0 the full sample, 1..n_boot bootstrap resamples of fields.
 
         Returns an array (1 + n_boot, n_classes, 5, n_bins, 9). Fields are drawn with
         replacement (multinomial counts), so matched variants of a field stay together.
+        ``weights`` (from :func:`bootstrap_weights`) replaces the draw, so that catalogues of
+        the same fields (e.g. the points of a scan made from the same galaxies and noise) are
+        resampled identically and their differences get paired errors.
         """
-        n = self.n_fields
-        weights = np.ones((1, n))
-        if n_boot > 0:
-            weights = np.vstack([weights, rng.multinomial(n, np.full(n, 1.0 / n), size=n_boot)])
+        if weights is None:
+            weights = bootstrap_weights(self.n_fields, n_boot, rng)
+        if weights.shape[1] != self.n_fields:
+            raise ValueError(f"bootstrap weights for {weights.shape[1]} fields, the sums have "
+                             f"{self.n_fields}")
         return np.tensordot(weights, self.data, axes=(1, 0))
+
+
+def bootstrap_weights(n_fields: int, n_boot: int, rng: np.random.Generator | None) -> np.ndarray:
+    """(1 + n_boot, n_fields) field counts: row 0 all ones (the estimate), then multinomial
+    resamples with replacement."""
+    weights = np.ones((1, n_fields))
+    if n_boot > 0:
+        if rng is None:
+            raise ValueError("n_boot > 0 needs an explicit numpy Generator (rng)")
+        weights = np.vstack([weights, rng.multinomial(n_fields, np.full(n_fields, 1.0 / n_fields),
+                                                      size=n_boot)])
+    return weights
 
 
 def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),

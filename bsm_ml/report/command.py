@@ -44,10 +44,10 @@ def run(args) -> int:
                           backend=args.backend, scheduler=args.scheduler)
     cpu_now = dirs.pop("_cpu_s")
     cpu = recorded_cpu_seconds(dirs)  # every finished field, this call or an earlier one
-    table, binned = analyse(exp, dirs)
+    table, binned, slopes = analyse(exp, dirs)
     command = _command_line(args)
     files = write_results(exp, table, binned, args.out, quick=args.quick, cpu_s=cpu,
-                          command=command)
+                          command=command, slopes=slopes)
     cols = [c for c in ("label", "b_sm", "b_sm_err", "b0_m", "b0_m_err", "b1_m", "b1_m_err",
                         "bsm_m", "bsm_m_err", "b0_c1", "b1_c1", "bsm_c1", "bsm_c1_err", "n")
             if c in table]

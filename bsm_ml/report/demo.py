@@ -33,7 +33,7 @@ def run(args) -> int:
     dirs = run_experiment(exp, run_dir=args.output / "catalogues", jobs=args.jobs)
     dirs.pop("_cpu_s")
     cpu = recorded_cpu_seconds(dirs)
-    table, binned = analyse(exp, dirs)
+    table, binned, _ = analyse(exp, dirs)
     files = write_results(exp, table, binned, args.output, quick=False, cpu_s=cpu,
                           command="bsm-ml demo")
     r = table.iloc[0]

@@ -13,7 +13,17 @@ An experiment is a YAML file (``training/experiments/NAME.yaml``)::
     bins: {mag_w: 6}                 # optional: b_sm, m, c in quantile bins of columns
     baseline_b: 1.14                 # optional: also m and c with this fixed b ("bbase"), e.g.
                                      # the b_sm of a baseline run applied to a perturbed one
+    reference: 0.0                   # optional scan value: changes of m and c against it
+    tolerances: {c1: 7.6e-5, m: 3.0e-4}  # optional: limits on those changes -> tolerances
     n_boot: 300
+
+With ``reference``, every point of the scan must hold the same fields (the same galaxies and
+noise: only the scanned quantity differs). The changes ``d_<b>_<est>`` (est = m, c1, c_psf1,
+...; b = b0, b1, bbase: fixed boosts, so the change is the scanned effect alone) are then
+measured with every point resampled by the same field counts, so shape and pixel noise cancel
+in them. Their slope against the scanned value (least squares through the reference, per
+bootstrap replicate) and, for each limit in ``tolerances``, the scanned error that keeps the
+change within the limit (limit / |slope|) go into the JSON under ``slopes``.
 
 The unit of work is one field: it is simulated in memory, every matched variant is run through
 MetaDetection with b = 1, and its catalogue is written atomically to
@@ -38,7 +48,9 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins
+from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins, paired_bias_replicates
+from bsm_ml.calibrate.bias import _ESTIMATES
+from bsm_ml.calibrate.response import _std
 from bsm_ml.catalog import read_catalogue, write_catalogue
 from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
 from bsm_ml.metadetect.run import run as metadetect_exposure
@@ -68,6 +80,8 @@ class Experiment:
     bins: dict = dataclasses.field(default_factory=dict)
     n_boot: int = 300
     baseline_b: float | None = None
+    reference: float | None = None
+    tolerances: dict = dataclasses.field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "experiment") -> "Experiment":
@@ -79,6 +93,14 @@ class Experiment:
         exp = cls(**d)
         if exp.scan is not None and (set(exp.scan) != {"key", "values"} or not exp.scan["values"]):
             raise ValueError(f"{source}: scan must be {{key: NAME, values: [...]}}")
+        if exp.reference is not None and (exp.scan is None
+                                          or exp.reference not in exp.scan["values"]):
+            raise ValueError(f"{source}: reference {exp.reference!r} must be one of the scan "
+                             "values")
+        unknown_tol = set(exp.tolerances) - set(_ESTIMATES)
+        if unknown_tol:
+            raise ValueError(f"{source}: tolerances for unknown estimate(s) "
+                             f"{sorted(unknown_tol)}; known {list(_ESTIMATES)}")
         MetadetectConfig.from_dict(exp.metadetect)
         Selection.from_dict(exp.selection)
         for quick in (False, True):  # validate both sizes before any work starts
@@ -179,8 +201,10 @@ def _flatten(prefix: str, result: dict) -> dict:
     return out
 
 
-def analyse(exp: Experiment, dirs: dict, *, seed: int = 0) -> tuple[pd.DataFrame, dict]:
-    """m, c at b = 0, 1, b_sm per scan point (table), and b_sm etc. in bins (dict of tables)."""
+def analyse(exp: Experiment, dirs: dict, *, seed: int = 0):
+    """(table, binned, slopes): m, c at b = 0, 1, b_sm per scan point, with the changes against
+    the ``reference`` point if there is one; b_sm etc. in bins (dict of tables); the slopes and
+    tolerances of the changes (empty without a reference)."""
     selection = Selection.from_dict(exp.selection)
     rows, binned = [], {}
     for label, value in exp.scan_points():
@@ -208,11 +232,47 @@ def analyse(exp: Experiment, dirs: dict, *, seed: int = 0) -> tuple[pd.DataFrame
                               rng=np.random.default_rng(seed))
             t.insert(0, "label", label)
             binned.setdefault(column, []).append(t)
-    return pd.DataFrame(rows), {k: pd.concat(v, ignore_index=True) for k, v in binned.items()}
+    table = pd.DataFrame(rows)
+    slopes = pd.DataFrame()
+    if exp.reference is not None:
+        table, slopes = _paired_changes(exp, dirs, table, selection, seed)
+    return table, {k: pd.concat(v, ignore_index=True) for k, v in binned.items()}, slopes
+
+
+def _paired_changes(exp: Experiment, dirs: dict, table: pd.DataFrame, selection: Selection,
+                    seed: int):
+    """Changes of m and c against the reference point, with paired bootstrap errors, and their
+    slopes and tolerances (module docstring)."""
+    points = exp.scan_points()
+    values = np.array([v for _, v in points], dtype=float)
+    ref = [v for _, v in points].index(exp.reference)
+    cats = [read_catalogue(dirs[label]) for label, _ in points]
+    fixed = [("b0", 0.0), ("b1", 1.0)] + ([("bbase", float(exp.baseline_b))]
+                                          if exp.baseline_b is not None else [])
+    dx = values - values[ref]
+    slopes = []
+    for name, b in fixed:
+        reps = paired_bias_replicates(cats, b=b, selection=selection, n_boot=exp.n_boot,
+                                      rng=np.random.default_rng(seed))
+        for est in _ESTIMATES:
+            d = np.stack([r[est] - reps[ref][est] for r in reps])     # (points, 1 + n_boot)
+            table[f"d_{name}_{est}"] = d[:, 0]
+            table[f"d_{name}_{est}_err"] = [float(_std(di)) for di in d]
+            slope = (dx[:, None] * d).sum(axis=0) / (dx**2).sum()
+            row = {"b": name, "estimate": est, "slope": float(slope[0]),
+                   "slope_err": float(_std(slope))}
+            if est in exp.tolerances:
+                limit = float(exp.tolerances[est])
+                row["limit"] = limit
+                row["tolerance"] = limit / abs(row["slope"]) if row["slope"] else np.inf
+                # The tolerance if the slope is one error steeper than measured.
+                row["tolerance_1sigma"] = limit / (abs(row["slope"]) + row["slope_err"])
+            slopes.append(row)
+    return table, pd.DataFrame(slopes)
 
 
 def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *, quick: bool,
-                  cpu_s: float, command: str) -> list[Path]:
+                  cpu_s: float, command: str, slopes: pd.DataFrame | None = None) -> list[Path]:
     """Tables (CSV + JSON) and figures (PNG) under ``out_dir``; returns the files written."""
     from bsm_ml.report.plots import plot_binned, plot_scan
 
@@ -226,6 +286,9 @@ def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *
             "n_fields_per_point": int(exp.sim_configs(quick)[table["label"].iloc[0]].get(
                 "n_fields", 4)),
             "results": json.loads(table.to_json(orient="records"))}
+    if slopes is not None and len(slopes):
+        meta["reference"] = exp.reference
+        meta["slopes"] = json.loads(slopes.to_json(orient="records"))
     _write_text_atomic(files[1], json.dumps(meta, indent=1))
     if exp.scan is not None and len(table) > 1:
         files.append(plot_scan(table, exp.scan["key"], out_dir / f"{stem}.png",
