@@ -48,3 +48,26 @@ def test_bad_input(tmp_path, cat_path, capsys):
     assert main(["train", str(cat_path), "--model", "gbt", "--features", "mag_w,chi_par",
                  "-o", str(tmp_path / "m")]) == 2
     assert "chi_par" in capsys.readouterr().err
+
+
+def test_train_with_psf_sign_truth_on_several_catalogues(tmp_path, capsys):
+    """--truth psf-sign: each catalogue's PSF-sign variants give the per-galaxy truth, so a
+    simulation model may use chi_par; the truth is simulation-only."""
+    from synthetic import synthetic_catalogue
+    paths = []
+    for i in range(2):
+        cat = synthetic_catalogue(np.random.default_rng(700 + i), 6, 300, b_true=1.2,
+                                  variants=("rotation", "psf_sign"))
+        paths.append(tmp_path / f"sim{i}.parquet")
+        write_catalogue(cat, paths[-1])
+    model_path = tmp_path / "model"
+    assert main(["train", *map(str, paths), "--model", "gbt", "--mode", "simulation",
+                 "--truth", "psf-sign", "-o", str(model_path)]) == 0
+    model = load(model_path)
+    assert model.metrics_["simulation_truth"] is True and "chi_par" in model.features_
+    # Truth removes the shape noise: the scalar b_sm is 1.2 to about the variant noise.
+    assert model.metrics_["b_sm_scalar"] == pytest.approx(1.2, abs=0.01)
+    capsys.readouterr()
+    assert main(["train", str(paths[0]), "--model", "gbt", "--truth", "psf-sign",
+                 "-o", str(model_path)]) != 0
+    assert "--mode simulation" in capsys.readouterr().err

@@ -14,10 +14,11 @@ from .compare import CompareReport, compare, compare_models
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
 from .store import ModelFormatError, load, save
+from .truth import psf_sign_truth
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
            "GBTBoost", "NNBoost", "save", "load", "ModelFormatError",
-           "compare", "compare_models", "CompareReport"]
+           "compare", "compare_models", "CompareReport", "psf_sign_truth"]
 
 
 def __getattr__(name):

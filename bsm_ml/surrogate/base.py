@@ -98,6 +98,8 @@ class BoostModel(BaseEstimator):
         self.data_hash_ = data_hash(F, t, s)
         self._fit_features(F, t, s)
         self.metrics_ = self._metrics(F, t, s, n_dropped)
+        # Whether t was the per-galaxy PSF-induced polarisation (simulation truth) or chi_par.
+        self.metrics_["simulation_truth"] = has_truth
         return self
 
     def _split(self, n):

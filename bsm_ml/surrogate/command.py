@@ -1,10 +1,12 @@
 """The ``bsm-ml train`` and ``bsm-ml predict`` verbs (method.md 8).
 
-    bsm-ml train CAT --model gbt|nn [--mode data|simulation] -o MODEL
+    bsm-ml train CAT [CAT ...] --model gbt|nn [--mode data|simulation] [--truth psf-sign]
+                 -o MODEL
     bsm-ml predict MODEL CAT -o CAT2
 
-``train`` fits b_sm(x) on the noshear rows of CAT passing the science selection, saves the
-model and prints the training metrics: scalar b_sm and the residual additive bias in quantile
+``train`` fits b_sm(x) on the noshear rows of the catalogues passing the science selection
+(``--truth psf-sign``: simulations only, with the per-galaxy PSF truth of each catalogue's
+PSF-sign variants, bsm_ml.surrogate.truth), saves the model and prints the training metrics: scalar b_sm and the residual additive bias in quantile
 bins of each feature (chi^2 of the scalar and of the model). ``predict`` applies a model to
 every row of CAT (all five mcal types) and writes CAT2 with ``b_sm_pred``, ``b_sm`` set to it,
 and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a`` (section 3).
@@ -27,12 +29,16 @@ def run(args) -> int:
 
 
 def _add_train_arguments(parser):
-    parser.add_argument("catalogue", help="catalogue (Parquet) to train on")
+    parser.add_argument("catalogue", nargs="+",
+                        help="catalogue(s) (Parquet file or directory of parts) to train on")
     parser.add_argument("--model", choices=("gbt", "nn"), required=True,
                         help="gradient-boosted trees or neural network")
     parser.add_argument("--mode", choices=("data", "simulation"), default="data",
                         help="data: no truth, chi_par features refused (default); simulation: "
                              "may use chi_par and the truth columns chi_round1, chi_round2")
+    parser.add_argument("--truth", choices=("none", "psf-sign"), default="none",
+                        help="psf-sign: per-galaxy truth chi_round from the PSF-sign variants "
+                             "of each catalogue (simulations; needs --mode simulation)")
     parser.add_argument("--features", default=None,
                         help="comma-separated feature names (default: the mode's default)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -65,7 +71,15 @@ def format_metrics(metrics) -> str:
 def run_train(args) -> int:
     from ..catalog import read_catalogue
     from . import save
-    cat = read_catalogue(args.catalogue)
+    import pandas as pd
+
+    if args.truth == "psf-sign" and args.mode != "simulation":
+        raise ValueError("--truth psf-sign is simulation truth: use it with --mode simulation")
+    cats = [read_catalogue(path) for path in args.catalogue]
+    if args.truth == "psf-sign":
+        from .truth import psf_sign_truth
+        cats = [psf_sign_truth(c) for c in cats]
+    cat = pd.concat(cats, ignore_index=True) if len(cats) > 1 else cats[0]
     features = None if args.features is None else \
         [f.strip() for f in args.features.split(",") if f.strip()]
     if args.model == "gbt":
