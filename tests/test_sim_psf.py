@@ -1,11 +1,14 @@
 """Simulated PSFs: ellipticity convention, effective-PSF image (pixel exactly once), errors."""
 
+import dataclasses
+
 import galsim
 import numpy as np
 import pytest
 
 from bsm_ml.exposure import psf_centroid_offset
-from bsm_ml.sim.psf import PSF_GSPARAMS, PSFSpec, effective_psf_image, psf_wing_bound
+from bsm_ml.sim.psf import (PSF_GSPARAMS, PSFSpec, draw_finite, effective_psf_image,
+                            psf_wing_bound)
 from bsm_ml.sim.scene import SETUPS
 
 E1, E2 = 0.03, -0.04
@@ -119,3 +122,28 @@ def test_bad_psf_parameters():
         PSFSpec("airy", size_scale=-1)
     with pytest.raises(ValueError, match="oversampling"):
         effective_psf_image(PSFSpec("airy").galsim(), 0.1, 0, 11)
+
+
+def test_airy_whose_fft_grid_hits_galsims_nan_ring_is_redrawn():
+    # This sheared, dilated Airy puts one FFT grid point of GalSim's (2.8) drawing of the
+    # effective PSF on the NaN ring of the obscured Airy's Fourier profile: all pixels NaN.
+    spec = PSFSpec("airy", e1=0.05344038207709803, e2=-0.054646401822298726,
+                   size_scale=0.9981211186530321)
+    pixel, oversampling, stamp = 0.1, 5, 33
+    eff = galsim.Convolve(spec.galsim(), galsim.Pixel(pixel))
+    n, scale = stamp * oversampling + 1 - (stamp * oversampling) % 2, pixel / oversampling
+    plain = eff.drawImage(nx=n, ny=n, scale=scale, method="no_pixel").array
+    if np.isfinite(plain).all():
+        pytest.skip("this GalSim draws the case without NaN; nothing to redraw")
+    img = draw_finite(eff, galsim.ImageD(n, n, scale=scale), method="no_pixel").array
+    # Independent: a dilation 1e-6 larger moves the ring off the grid points and changes the
+    # image by ~1e-6 of its peak.
+    nearby = dataclasses.replace(spec, size_scale=spec.size_scale * (1 + 1e-6))
+    ref = galsim.Convolve(nearby.galsim(), galsim.Pixel(pixel)).drawImage(
+        nx=n, ny=n, scale=scale, method="no_pixel").array
+    assert np.isfinite(ref).all()
+    np.testing.assert_allclose(img, ref, rtol=0, atol=1e-5 * ref.max())
+    psf_img = effective_psf_image(spec.galsim(), pixel, oversampling, stamp)
+    # A fresh profile: GalSim keeps what a drawing at other GSParams computed on the object.
+    ref_img = effective_psf_image(nearby.galsim(), pixel, oversampling, stamp)
+    np.testing.assert_allclose(psf_img, ref_img, rtol=0, atol=1e-5 * ref_img.max())

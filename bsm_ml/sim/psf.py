@@ -26,7 +26,8 @@ import dataclasses
 import galsim
 import numpy as np
 
-__all__ = ["PSF_KINDS", "PSFSpec", "effective_psf_image", "psf_wing_bound", "PSF_GSPARAMS"]
+__all__ = ["PSF_KINDS", "PSFSpec", "effective_psf_image", "draw_finite", "psf_wing_bound",
+           "PSF_GSPARAMS"]
 
 PSF_KINDS = ("airy", "moffat", "double_moffat", "gaussian")
 
@@ -158,9 +159,31 @@ def effective_psf_image(psf: galsim.GSObject, pixel_scale: float, oversampling: 
     n += 1 - n % 2
     eff = galsim.Convolve(psf, galsim.Pixel(pixel_scale, gsparams=PSF_GSPARAMS),
                           gsparams=PSF_GSPARAMS)
-    img = eff.drawImage(nx=n, ny=n, scale=pixel_scale / oversampling, method="no_pixel",
-                        dtype=np.float64).array
+    img = draw_finite(eff, galsim.ImageD(n, n, scale=pixel_scale / oversampling),
+                      method="no_pixel").array
     return img / img.sum()
+
+
+def draw_finite(profile: galsim.GSObject, image: galsim.Image, **kwargs) -> galsim.Image:
+    """``profile.drawImage(image=image, **kwargs)``, redrawn where GalSim returns NaN pixels.
+
+    GalSim's (2.8) obscured Airy has NaN Fourier values in a narrow ring (for obscuration 0.3 at
+    |k| = 0.47697 of the cut-off, relative width ~1e-8); a sheared and dilated Airy puts an FFT
+    grid point in it about once in a few hundred PSFs (seen for e = (0.0534, -0.0546), size
+    scale 0.998), and the whole drawing is NaN. A larger FFT does not help (its grid contains
+    the old points), so the profile is redrawn dilated by 1 + 1e-7, 1e-6, then 1e-5 (R^2 changed
+    by at most 2e-5, below GalSim's 1e-5-of-the-peak drawing accuracy of the PSF at
+    PSF_GSPARAMS), which moves the ring off the grid. Raises ValueError if all stay non-finite.
+    """
+    profile.drawImage(image=image, **kwargs)
+    for nudge in (1e-7, 1e-6, 1e-5):
+        if np.isfinite(image.array).all():
+            return image
+        profile.dilate(1 + nudge).drawImage(image=image, **kwargs)
+    if not np.isfinite(image.array).all():
+        raise ValueError(f"GalSim drew non-finite pixels for {profile!r}, also dilated by up "
+                         "to 1 + 1e-5")
+    return image
 
 
 def psf_wing_bound(spec: PSFSpec, pixel_scale: float, r_max_arcsec: float):

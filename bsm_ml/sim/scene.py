@@ -38,7 +38,7 @@ import pandas as pd
 
 from ..exposure import Exposure
 from .population import Population
-from .psf import PSFSpec, effective_psf_image, psf_wing_bound
+from .psf import PSFSpec, draw_finite, effective_psf_image, psf_wing_bound
 
 __all__ = ["Setup", "SETUPS", "VARIANTS", "GSPARAMS_TIERS", "gsparams_index", "SERSIC_TRUNC", "STAMP_TOLERANCE",
            "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
@@ -244,8 +244,8 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
         gal = _unit_sersic(n, gs).dilate(r_h).withFlux(flux)
         gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
         stamp = galsim.ImageD(bounds, scale=pixel_scale)
-        galsim.Convolve(gal, psfs[tier], gsparams=gs).drawImage(
-            image=stamp, center=galsim.PositionD(x, y), method="auto")
+        draw_finite(galsim.Convolve(gal, psfs[tier], gsparams=gs), stamp,
+                    center=galsim.PositionD(x, y), method="auto")
         image[overlap] += stamp[overlap]
     return image.array
 
