@@ -17,7 +17,8 @@ __all__ = [
     "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "FLAGS", "CatalogueError",
     "empty_catalogue", "validate_catalogue", "read_catalogue", "write_catalogue",
     "catalogue_parts",
-    "require_columns",
+    "require_columns", "DERIVED_COLUMNS", "nearest_neighbour_arcsec", "psf_chi_abs",
+    "with_derived_columns",
 ]
 
 MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
@@ -177,3 +178,43 @@ def read_catalogue(path) -> pd.DataFrame:
             raise CatalogueError(f"{part}: not a readable Parquet catalogue ({err})") from err
     non_empty = [f for f in frames if len(f)] or frames[:1]
     return validate_catalogue(pd.concat(non_empty, ignore_index=True), str(path))
+
+
+def nearest_neighbour_arcsec(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
+    """Distance in arcsec from each detection to the nearest other detection of the same
+    exposure and mcal type (all detections, before any selection: a faint neighbour blends too).
+
+    Computed per mcal type on that type's own positions, so a selection on it is made in every
+    sheared image on its own measurement and the response includes the selection (method.md 5).
+    A detection alone in its image gets +inf.
+    """
+    from scipy.spatial import cKDTree
+
+    require_columns(cat, ("exposure_id", "mcal_type", "x", "y", "pixel_scale"), source)
+    out = np.full(len(cat), np.inf)
+    xy = cat[["x", "y"]].to_numpy(dtype=float)
+    scale = cat["pixel_scale"].to_numpy(dtype=float)
+    for rows in cat.groupby(["exposure_id", "mcal_type"], sort=False).indices.values():
+        if len(rows) > 1:
+            dist, _ = cKDTree(xy[rows]).query(xy[rows], k=2)
+            out[rows] = dist[:, 1] * scale[rows]
+    return out
+
+
+def psf_chi_abs(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
+    """|chi_PSF| = hypot(psf_chi1, psf_chi2): the measured PSF polarisation's modulus (the
+    same in both PSF-sign variants, so a bin keeps them together)."""
+    require_columns(cat, ("psf_chi1", "psf_chi2"), source)
+    return np.hypot(cat["psf_chi1"].to_numpy(float), cat["psf_chi2"].to_numpy(float))
+
+
+#: Columns computed from a catalogue on request (name -> function of the catalogue).
+DERIVED_COLUMNS = {"nn_dist_arcsec": nearest_neighbour_arcsec, "psf_chi_abs": psf_chi_abs}
+
+
+def with_derived_columns(cat: pd.DataFrame, columns, source: str = "catalogue") -> pd.DataFrame:
+    """``cat`` with those of ``columns`` that are DERIVED_COLUMNS and not yet present added."""
+    missing = [c for c in columns if c in DERIVED_COLUMNS and c not in cat.columns]
+    if not missing:
+        return cat
+    return cat.assign(**{c: DERIVED_COLUMNS[c](cat, source) for c in missing})

@@ -19,6 +19,8 @@ COMMANDS = {
                    "MetaDetection + KSB catalogues (five mcal types) from exposure FITS files"),
     "train": ("bsm_ml.surrogate.command", "train a b_sm(x) model (trees or network) on a catalogue"),
     "predict": ("bsm_ml.surrogate.command", "apply a b_sm(x) model: per-row b_sm, corrected chi"),
+    "evaluate": ("bsm_ml.surrogate.evaluate_command",
+                 "b_sm(x) models vs the scalar b_sm on held-out fields: c_psf in bins, Delta m"),
     "compare": ("bsm_ml.surrogate.compare_command", "data-trained vs simulation-trained b_sm(x): Delta b, p-value, c"),
     "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
     "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),

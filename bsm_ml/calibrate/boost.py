@@ -39,7 +39,7 @@ from bsm_ml.calibrate.bias import bias_from_sums
 from bsm_ml.calibrate.response import (CHI1, CHI2, N, S1, S2, _NS, _std, reduce_catalogue)
 from bsm_ml.calibrate.selection import Selection, select
 
-__all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins"]
+__all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins", "bin_rows"]
 
 
 #: A component whose mean P^sm p is below this fraction of the larger one, or below the
@@ -177,6 +177,39 @@ def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int 
                        n_fields=sums.n_fields, n_boot=n_boot)
 
 
+def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = Selection(),
+             source: str = "catalogue"):
+    """The bin of every row in ``column``: (values, index, edges, selected noshear mask).
+
+    ``bins``: an int gives that many quantile bins of the selected noshear rows' values, the
+    outer bins open (sheared rows beyond the noshear range stay in); a sequence gives the edges
+    (rows outside [edges[0], edges[-1]) get index -1, as do rows with a non-finite value).
+    Raises CatalogueError if a selected row's value is not finite.
+    """
+    require_columns(cat, (column,), source)
+    values = cat[column].to_numpy(dtype=float, na_value=np.nan)
+    mask = select(cat, selection)
+    if not np.isfinite(values[mask]).all():
+        raise CatalogueError(f"{source}: column {column!r} is not finite in "
+                             f"{int((~np.isfinite(values[mask])).sum())} selected row(s)")
+    noshear = mask & (cat["mcal_type"].to_numpy(dtype=object) == "noshear")
+    if np.ndim(bins) == 0:
+        n_bins = int(bins)
+        if n_bins < 1 or not noshear.any():
+            raise ValueError(f"bins of {column!r}: need >= 1 bin and selected noshear rows, "
+                             f"got bins={bins}, {int(noshear.sum())} rows")
+        edges = np.quantile(values[noshear], np.linspace(0, 1, n_bins + 1))
+        index = np.searchsorted(edges[1:-1], values, side="right")
+    else:
+        edges = np.asarray(bins, float)
+        if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
+            raise ValueError(f"bins of {column!r}: bin edges must increase, got {bins!r}")
+        n_bins = edges.size - 1
+        index = np.searchsorted(edges, values, side="right") - 1
+        index[(index >= n_bins) | ~np.isfinite(values)] = -1
+    return values, np.where(np.isfinite(values), index, -1), edges, noshear
+
+
 def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
                   selection: Selection = Selection(), n_boot: int = 200,
                   rng: np.random.Generator, source: str = "catalogue") -> pd.DataFrame:
@@ -196,29 +229,9 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     ``c1_bscalar``, ``c2_bscalar`` (the scalar b_sm of all binned rows), ``c_psf*`` likewise,
     ``m_b0``, ``m_bsm``, each with an ``_err`` column.
     """
-    require_columns(cat, (column,), source)
-    values = cat[column].to_numpy(dtype=float, na_value=np.nan)
-    mask = select(cat, selection)
-    if not np.isfinite(values[mask]).all():
-        raise CatalogueError(f"{source}: column {column!r} is not finite in "
-                             f"{int((~np.isfinite(values[mask])).sum())} selected row(s)")
-    noshear = mask & (cat["mcal_type"].to_numpy(dtype=object) == "noshear")
-    if np.ndim(bins) == 0:
-        n_bins = int(bins)
-        if n_bins < 1 or not noshear.any():
-            raise ValueError(f"boost_in_bins: need >= 1 bin and selected noshear rows, got "
-                             f"bins={bins}, {int(noshear.sum())} rows")
-        edges = np.quantile(values[noshear], np.linspace(0, 1, n_bins + 1))
-        index = np.searchsorted(edges[1:-1], values, side="right")
-    else:
-        edges = np.asarray(bins, float)
-        if edges.ndim != 1 or edges.size < 2 or np.any(np.diff(edges) <= 0):
-            raise ValueError(f"boost_in_bins: bin edges must increase, got {bins!r}")
-        n_bins = edges.size - 1
-        index = np.searchsorted(edges, values, side="right") - 1
-        index[(index >= n_bins) | ~np.isfinite(values)] = -1
-    index = np.where(np.isfinite(values), index, -1)
-
+    values, index, edges, noshear = bin_rows(cat, column, bins, selection=selection,
+                                             source=source)
+    n_bins = edges.size - 1
     sums = reduce_catalogue(cat, b=0.0, selection=selection, bin_index=index, n_bins=n_bins,
                             source=source)
     resampled = sums.resampled(n_boot, rng)

@@ -11,6 +11,8 @@ An experiment is a YAML file (``training/experiments/NAME.yaml``)::
     selection: {}                    # calibrate Selection keys
     scan: {key: psf_e1, values: [0.0, 0.05, 0.1]}   # optional: one sub-run per value
     bins: {mag_w: 6}                 # optional: b_sm, m, c in quantile bins of columns
+                                     # (catalogue or bsm_ml.catalog.DERIVED_COLUMNS, e.g.
+                                     # nn_dist_arcsec, the distance to the nearest detection)
     baseline_b: 1.14                 # optional: also m and c with this fixed b ("bbase"), e.g.
                                      # the b_sm of a baseline run applied to a perturbed one
     reference: 0.0                   # optional scan value: changes of m and c against it
@@ -51,7 +53,7 @@ import yaml
 from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins, paired_bias_replicates
 from bsm_ml.calibrate.bias import _ESTIMATES
 from bsm_ml.calibrate.response import _std
-from bsm_ml.catalog import read_catalogue, write_catalogue
+from bsm_ml.catalog import read_catalogue, with_derived_columns, write_catalogue
 from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
 from bsm_ml.metadetect.run import run as metadetect_exposure
 from bsm_ml.parallel import map_units
@@ -208,7 +210,7 @@ def analyse(exp: Experiment, dirs: dict, *, seed: int = 0):
     selection = Selection.from_dict(exp.selection)
     rows, binned = [], {}
     for label, value in exp.scan_points():
-        cat = read_catalogue(dirs[label])
+        cat = with_derived_columns(read_catalogue(dirs[label]), exp.bins, str(dirs[label]))
         rng = np.random.default_rng(seed)
         row = {"label": label}
         if exp.scan is not None:

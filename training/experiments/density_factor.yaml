@@ -15,6 +15,7 @@ scan:
   key: density_factor
   values: [0.5, 1.0, 1.5, 2.0]
 baseline_b: 1.137
+bins: {nn_dist_arcsec: 5}     # blending: distance to the nearest detection
 quick:
   n_fields: 2
 n_boot: 300

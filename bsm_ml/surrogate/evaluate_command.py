@@ -1,0 +1,87 @@
+"""The ``bsm-ml evaluate`` verb: b_sm(x) models against the scalar b_sm on held-out simulated
+fields (bsm_ml/surrogate/evaluate.py).
+
+    bsm-ml evaluate CAT MODEL [MODEL ...] [--scalar-b B] [--bins mag_w:5,r_half_arcsec:5,...]
+                    [-o OUT_DIR] [--n-boot N]
+
+CAT needs the five mcal types and matched shear-sign and PSF-sign variants (e.g. the
+``surrogate_holdout`` experiment's catalogue). Each model predicts b for every row; the scalar
+(default: the first model's training b_sm_scalar) is the reference of the changes. Prints m, c
+and c_psf per boost with the paired changes against the scalar, and chi^2 of c_psf over the bins
+of each column; ``-o`` writes evaluate_overall.csv, evaluate_bins.csv, evaluate.json and
+evaluate.png.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..calibrate.selection import add_selection_arguments, selection_from_args
+
+DEFAULT_BINS = "mag_w:5,r_half_arcsec:5,noise_sigma:4,psf_chi_abs:4"
+
+
+def add_arguments(parser):
+    parser.add_argument("catalogue", help="held-out catalogue (Parquet file or directory)")
+    parser.add_argument("models", nargs="+", help="model files written by `bsm-ml train`")
+    parser.add_argument("--scalar-b", type=float, default=None,
+                        help="the scalar b_sm to compare with (default: the first model's "
+                             "training b_sm_scalar)")
+    parser.add_argument("--bins", default=DEFAULT_BINS,
+                        help=f"column:n_bins,... quantile bins (default {DEFAULT_BINS})")
+    parser.add_argument("--n-boot", type=int, default=200,
+                        help="bootstrap resamples of fields (default 200)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("-o", "--output", metavar="OUT_DIR", help="write tables and figure here")
+    add_selection_arguments(parser)
+
+
+def parse_bins(text: str) -> dict:
+    """'mag_w:5,snr_w:4' -> {'mag_w': 5, 'snr_w': 4}."""
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        column, _, n = item.partition(":")
+        try:
+            out[column] = int(n)
+        except ValueError:
+            raise ValueError(f"--bins: {item!r} is not COLUMN:N_BINS") from None
+    return out
+
+
+def run(args) -> int:
+    import pandas as pd
+
+    from ..catalog import read_catalogue
+    from . import load
+    from .evaluate import evaluate_boosts, plot_evaluation
+
+    models = {Path(p).stem: load(p) for p in args.models}
+    scalar = (args.scalar_b if args.scalar_b is not None
+              else float(next(iter(models.values())).metrics_["b_sm_scalar"]))
+    cat = read_catalogue(args.catalogue)
+    b_rows = {f"scalar {scalar:.4f}": scalar}
+    b_rows.update({name: m.predict(cat) for name, m in models.items()})
+    overall, binned = evaluate_boosts(cat, b_rows, bins=parse_bins(args.bins),
+                                      selection=selection_from_args(args), n_boot=args.n_boot,
+                                      seed=args.seed, source=args.catalogue)
+    with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):
+        print(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
+                       "c_psf2_err", "c1", "c2"]].to_string(index=False))
+        chi = binned.groupby(["column", "b"], sort=False)[["chi2", "dof", "p_chi2"]].first()
+        print("\nc_psf over the bins of each column (chi2 = sum (c_psf / err)^2):")
+        print(chi.to_string())
+    if args.output:
+        out = Path(args.output)
+        out.mkdir(parents=True, exist_ok=True)
+        overall.to_csv(out / "evaluate_overall.csv", index=False)
+        binned.to_csv(out / "evaluate_bins.csv", index=False)
+        meta = {"catalogue": str(args.catalogue), "models": list(map(str, args.models)),
+                "scalar_b": scalar, "n_boot": args.n_boot, "command": " ".join(sys.argv),
+                "overall": json.loads(overall.to_json(orient="records")),
+                "bins": json.loads(binned.to_json(orient="records"))}
+        (out / "evaluate.json").write_text(json.dumps(meta, indent=1))
+        plot_evaluation(binned, overall, out / "evaluate.png")
+        print(f"wrote {out}/evaluate_overall.csv, evaluate_bins.csv, evaluate.json, evaluate.png")
+    return 0
