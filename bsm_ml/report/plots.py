@@ -15,6 +15,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 M_REQUIREMENT = 2e-3
 C_REQUIREMENT = 5.2e-5
+#: Limits on the changes a perturbation may cause (issue 6: PSF-model errors).
+DELTA_M_TOLERANCE = 3e-4
+C_TOLERANCE = 7.6e-5
 _B_STYLES = (("b0", "b = 0 (no correction)", "C3"), ("b1", "b = 1 (KSB)", "C0"),
              ("bsm", "b = b_sm", "C2"))
 
@@ -25,8 +28,16 @@ def _errorbar(ax, x, table, col, **kw):
 
 
 def plot_scan(table, key: str, path, title: str = "") -> Path:
-    """m, the PSF-induced c_psf1 (or c1 without PSF-sign variants) and b_sm against ``key``."""
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    """m, the PSF-induced c_psf1 (or c1 without PSF-sign variants) and b_sm against ``key``.
+
+    With changes against a reference point (columns ``d_<b>_<est>``, experiment.py), a second
+    row shows Delta m, Delta c1 and Delta c_psf1 at the fixed boosts with their paired errors,
+    the requirement bands on the changes (|Delta m| < 3e-4, |c| < 7.6e-5) shaded.
+    """
+    paired = "d_b0_m" in table
+    fig, grid = plt.subplots(2 if paired else 1, 3, figsize=(13, 7.4 if paired else 3.8),
+                             squeeze=False)
+    axes = grid[0]
     x = table[key].astype(float)
     c_kind = "c_psf1" if "b0_c_psf1" in table and table["b0_c_psf1"].notna().any() else "c1"
     for prefix, label, colour in _B_STYLES:
@@ -39,6 +50,19 @@ def plot_scan(table, key: str, path, title: str = "") -> Path:
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhline(1.0, color="C0", ls=":", label="KSB (b = 1)")
     ylabel_c = "c$_{psf,1}$" if c_kind == "c_psf1" else "c$_1$"
+    if paired:
+        styles = _B_STYLES[:2] + (("bbase", "b = baseline b_sm", "C2"),)
+        for ax, est, band in zip(grid[1], ("m", "c1", "c_psf1"),
+                                 (DELTA_M_TOLERANCE, C_TOLERANCE, C_TOLERANCE)):
+            for prefix, label, colour in styles:
+                if f"d_{prefix}_{est}" in table:
+                    _errorbar(ax, x, table, f"d_{prefix}_{est}", label=label, color=colour)
+            ax.axhspan(-band, band, color="0.9")
+        for ax, ylabel in zip(grid[1], (r"$\Delta$m", r"$\Delta$c$_1$",
+                                        r"$\Delta$c$_{psf,1}$")):
+            ax.set_xlabel(key + " (paired changes)")
+            ax.set_ylabel(ylabel)
+            ax.legend(fontsize=7)
     return _finish(fig, axes, key, ("m", ylabel_c, "b$_{sm}$"), title, path)
 
 
