@@ -1,6 +1,12 @@
 """Time per exposure of MetaDetection + KSB, split by step, on one core.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_metadetect.py [--size 1000]
+        [--repeat N]
+
+``--repeat N`` also times N plain runs (no profiler; the minimum is printed), which is what to
+compare between code versions: run this script with PYTHONPATH pointing at each checkout in
+turn, on the same seeded exposure (``--time-only`` skips the profiled runs, for a checkout
+whose stage functions have other names).
 
 A Euclid-like exposure (Airy PSF, eps = 0.1, random layout with the full population) is run
 through ``bsm_ml.metadetect.run`` under cProfile; the step times are the cumulative times of the
@@ -20,9 +26,9 @@ from bsm_ml.sim import SimConfig, simulate_field
 
 STEPS = {
     "metacal (5 types, incl. noise fix)": "metacalibrate",
-    "sep detection + photometry": "detect",
+    "sep detection + photometry": "detect_arrays",
     "stamps": "cut_stamps",
-    "KSB moments": "measure_stamps",
+    "KSB moments": "measure_stamp_arrays",
 }
 
 
@@ -44,17 +50,30 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=1000)
     ap.add_argument("--cell-size", type=int, default=200)
+    ap.add_argument("--repeat", type=int, default=0, help="plain timed runs (default 0)")
+    ap.add_argument("--time-only", action="store_true", help="no profiled runs")
     args = ap.parse_args()
     cfg = SimConfig.from_dict({"setup": "euclid", "layout": "random", "image_size": args.size,
                                "psf_e1": 0.1, "variants": [], "n_fields": 1, "seed": 5})
     field_id, seed, fcfg = cfg.field_configs()[0]
     exposure = simulate_field(fcfg, np.random.default_rng(seed), field_id, seed=seed)[0]
     md = {"cell_size": args.cell_size}
-    run(exposure, config=md, rng=np.random.default_rng(0))  # warm-up: kernels, imports
+    cat = run(exposure, config=md, rng=np.random.default_rng(0))  # warm-up: kernels, imports
+    n_gal = int(exposure.meta.get("n_galaxies", len(exposure.truth)))
+    if args.repeat:
+        times = []
+        for _ in range(args.repeat):
+            t0 = time.process_time()
+            run(exposure, config=md, rng=np.random.default_rng(1))
+            times.append(time.process_time() - t0)
+        print(f"exposure {args.size}x{args.size}, {n_gal} galaxies, {len(cat)} detections: "
+              f"plain run min {min(times):.2f} CPU-s of {args.repeat} "
+              f"({', '.join(f'{t:.2f}' for t in times)})")
+    if args.time_only:
+        return
     cat, total, steps = profile_run(exposure, md)
     _, total_nofix, steps_nofix = profile_run(exposure, {**md, "fixnoise": False})
     n_det = len(cat)
-    n_gal = int(exposure.meta.get("n_galaxies", len(exposure.truth)))
     print(f"exposure {args.size}x{args.size}, {n_gal} simulated galaxies, "
           f"{n_det} detections over the 5 catalogues, cells {args.cell_size}")
     print(f"total (under cProfile)          {total:7.2f} CPU-s")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..calibrate.selection import add_selection_arguments, selection_from_args
 
-DEFAULT_BINS = "mag_w:5,r_half_arcsec:5,noise_sigma:4,psf_chi_abs:4"
+DEFAULT_BINS = "mag_w:5,T_pix2:5,noise_sigma:4,psf_chi_abs:4"
 
 
 def add_arguments(parser):
