@@ -71,3 +71,16 @@ def test_train_with_psf_sign_truth_on_several_catalogues(tmp_path, capsys):
     assert main(["train", str(paths[0]), "--model", "gbt", "--truth", "psf-sign",
                  "-o", str(model_path)]) != 0
     assert "--mode simulation" in capsys.readouterr().err
+
+
+def test_train_passes_estimator_parameters(tmp_path, cat_path, capsys):
+    model_path = tmp_path / "m.json"
+    assert main(["train", str(cat_path), "--model", "gbt", "--param", "min_samples_leaf=500",
+                 "--param", "max_leaf_nodes=4", "-o", str(model_path)]) == 0
+    model = load(model_path)
+    assert model.get_params()["min_samples_leaf"] == 500
+    assert model.get_params()["max_leaf_nodes"] == 4
+    capsys.readouterr()
+    assert main(["train", str(cat_path), "--model", "nn", "--param", "min_leaf=3", "-o",
+                 str(tmp_path / "n")]) == 2
+    assert "min_leaf" in capsys.readouterr().err

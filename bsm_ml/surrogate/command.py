@@ -42,8 +42,27 @@ def _add_train_arguments(parser):
     parser.add_argument("--features", default=None,
                         help="comma-separated feature names (default: the mode's default)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="an estimator parameter (GBTBoost / NNBoost), e.g. "
+                             "min_samples_leaf=200 for a small catalogue; repeatable")
     parser.add_argument("-o", "--output", required=True, help="model file to write")
     add_selection_arguments(parser)
+
+
+def parse_params(items, model_class) -> dict:
+    """['min_samples_leaf=200', ...] -> {'min_samples_leaf': 200}; values parsed as YAML
+    scalars (numbers, booleans, lists). Unknown names raise ValueError naming them."""
+    import yaml
+
+    known = set(model_class().get_params()) - {"mode", "features", "random_state"}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in known:
+            raise ValueError(f"--param {item!r}: expected NAME=VALUE with NAME one of "
+                             f"{sorted(known)}")
+        out[name] = yaml.safe_load(value)
+    return out
 
 
 def _add_predict_arguments(parser):
@@ -86,8 +105,8 @@ def run_train(args) -> int:
         from .gbt import GBTBoost as Model
     else:
         from .nn import NNBoost as Model
-    model = Model(mode=args.mode, features=features, random_state=args.seed).fit(
-        cat, selection=selection_from_args(args))
+    model = Model(mode=args.mode, features=features, random_state=args.seed,
+                  **parse_params(args.param, Model)).fit(cat, selection=selection_from_args(args))
     save(model, args.output)
     print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "
           f"-> {args.output}")
