@@ -76,8 +76,11 @@ def test_train_with_psf_sign_truth_on_several_catalogues(tmp_path, capsys):
 def test_train_passes_estimator_parameters(tmp_path, cat_path, capsys):
     model_path = tmp_path / "m.json"
     assert main(["train", str(cat_path), "--model", "gbt", "--param", "min_samples_leaf=500",
-                 "--param", "max_leaf_nodes=4", "-o", str(model_path)]) == 0
+                 "--param", "max_leaf_nodes=4", "-o", str(model_path), "--card"]) == 0
     model = load(model_path)
+    card = (tmp_path / "m.json.md").read_text()
+    assert "min_samples_leaf=500" in card and "'min_samples_leaf': 500" in card
+    assert model.data_hash_ in card and "chi2 scalar" in card
     assert model.get_params()["min_samples_leaf"] == 500
     assert model.get_params()["max_leaf_nodes"] == 4
     capsys.readouterr()

@@ -15,6 +15,8 @@ and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a`` (sect
 from __future__ import annotations
 
 import sys
+import time
+from pathlib import Path
 
 from ..calibrate.selection import add_selection_arguments, selection_from_args
 
@@ -46,7 +48,38 @@ def _add_train_arguments(parser):
                         help="an estimator parameter (GBTBoost / NNBoost), e.g. "
                              "min_samples_leaf=200 for a small catalogue; repeatable")
     parser.add_argument("-o", "--output", required=True, help="model file to write")
+    parser.add_argument("--card", action="store_true",
+                        help="also write the model card OUTPUT.md (command, training data, "
+                             "features, parameters, metrics; add the limits by hand)")
     add_selection_arguments(parser)
+
+
+def model_card(model, args, cat, cpu_s: float) -> str:
+    """The Markdown model card of a freshly trained model (what `--card` writes)."""
+    from .features import FEATURE_SCHEMA
+    fields = cat["field_id"].nunique() if "field_id" in cat else "?"
+    setups = sorted(map(str, cat["setup"].unique())) if "setup" in cat else ["?"]
+    params = {k: v for k, v in model.get_params().items() if k not in ("mode", "features")}
+    lines = [f"# Model card: {Path(args.output).name}", "",
+             f"- kind: {model.kind}; mode: {model.mode}; simulation truth: "
+             f"{bool(model.metrics_.get('simulation_truth'))} (`--truth {args.truth}`)",
+             f"- command: `bsm-ml {' '.join(args.argv)}`",
+             f"- training CPU time: {cpu_s:.0f} s",
+             f"- training catalogue(s): {', '.join(map(str, args.catalogue))}: {fields} fields, "
+             f"set-up(s) {', '.join(setups)}, {model.metrics_['n_train']} noshear rows used "
+             f"({model.metrics_['n_dropped']} dropped)",
+             f"- feature schema: {FEATURE_SCHEMA['name']} v{FEATURE_SCHEMA['version']}; "
+             f"features: {', '.join(model.features_)}",
+             f"- parameters: {params}",
+             f"- data hash (sha256 of the training arrays): `{model.data_hash_}`",
+             "", "## Training metrics", "", "```", format_metrics(model.metrics_), "```", ""]
+    if model.mode == "simulation":
+        lines.append("Simulation mode: the model may use chi_par and was trained against the "
+                     "per-galaxy truth; apply it only to data like its training simulations.")
+    else:
+        lines.append("Data mode: no truth, no chi_par feature (method.md 8).")
+    lines.append("")
+    return "\n".join(lines)
 
 
 def parse_params(items, model_class) -> dict:
@@ -105,12 +138,18 @@ def run_train(args) -> int:
         from .gbt import GBTBoost as Model
     else:
         from .nn import NNBoost as Model
+    t0 = time.process_time()
     model = Model(mode=args.mode, features=features, random_state=args.seed,
                   **parse_params(args.param, Model)).fit(cat, selection=selection_from_args(args))
+    cpu_s = time.process_time() - t0
     save(model, args.output)
     print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "
-          f"-> {args.output}")
+          f"-> {args.output} ({cpu_s:.0f} CPU-s)")
     print(format_metrics(model.metrics_))
+    if args.card:
+        card = Path(str(args.output) + ".md")
+        card.write_text(model_card(model, args, cat, cpu_s))
+        print(f"model card -> {card}")
     return 0
 
 

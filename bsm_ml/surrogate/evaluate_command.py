@@ -15,7 +15,6 @@ evaluate.png.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from ..calibrate.selection import add_selection_arguments, selection_from_args
@@ -78,7 +77,8 @@ def run(args) -> int:
         overall.to_csv(out / "evaluate_overall.csv", index=False)
         binned.to_csv(out / "evaluate_bins.csv", index=False)
         meta = {"catalogue": str(args.catalogue), "models": list(map(str, args.models)),
-                "scalar_b": scalar, "n_boot": args.n_boot, "command": " ".join(sys.argv),
+                "scalar_b": scalar, "n_boot": args.n_boot,
+                "command": "bsm-ml " + " ".join(args.argv),
                 "overall": json.loads(overall.to_json(orient="records")),
                 "bins": json.loads(binned.to_json(orient="records"))}
         (out / "evaluate.json").write_text(json.dumps(meta, indent=1))
