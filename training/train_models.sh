@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The shipped b_sm(x) models (models/) and their held-out evaluation (docs/results.md 13).
+#
+#   bsm-ml experiment surrogate_train --jobs 2          # Euclid-like training fields
+#   bsm-ml experiment surrogate_train_ground --jobs 2   # ground-based training fields
+#   bsm-ml experiment surrogate_holdout --jobs 2        # Euclid-like held-out fields
+#   bsm-ml experiment ground --jobs 2                   # ground-based matched fields (held out)
+#   training/train_models.sh
+#
+# Simulation mode with the per-galaxy truth of the PSF-sign variants (--truth psf-sign).
+# min_samples_leaf = 200: about 1% of the ~15,000 training rows (the default 2000 is for 1e6).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${RUNS:-runs}
+mkdir -p models docs/figures/surrogate_holdout docs/figures/surrogate_ground
+for setup in euclid ground; do
+  if [ $setup = euclid ]; then train=$RUNS/surrogate_train/all; else train=$RUNS/surrogate_train_ground/all; fi
+  bsm-ml train "$train" --model gbt --mode simulation --truth psf-sign \
+      --param min_samples_leaf=200 -o models/${setup}_gbt.json --card
+  bsm-ml train "$train" --model nn --mode simulation --truth psf-sign \
+      -o models/${setup}_nn.safetensors --card
+done
+bsm-ml evaluate $RUNS/surrogate_holdout/all models/euclid_gbt.json models/euclid_nn.safetensors \
+    -o docs/figures/surrogate_holdout
+bsm-ml evaluate $RUNS/ground/all models/ground_gbt.json models/ground_nn.safetensors \
+    --bins mag_w:5,T_pix2:5 -o docs/figures/surrogate_ground
