@@ -1,10 +1,12 @@
 """Held-out evaluation of per-row boosts against a scalar (bsm_ml.surrogate.evaluate)."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.surrogate.evaluate import evaluate_boosts
+from bsm_ml.surrogate.features import psf_frame
 from synthetic import expected_response, synthetic_catalogue
 
 
@@ -14,8 +16,11 @@ def _b_true(props):
 
 @pytest.fixture(scope="module")
 def held_out():
-    cat = synthetic_catalogue(np.random.default_rng(11), n_fields=24, n_per_field=300,
-                              b_true=_b_true, psf_e=(0.08, -0.04), m_true=0.0)
+    # PSF ellipticities pointing every way: the sky-frame leakages of the fields cancel.
+    rng = np.random.default_rng(11)
+    psf_e = rng.uniform(-0.08, 0.08, (24, 2))
+    cat = synthetic_catalogue(rng, n_fields=24, n_per_field=300, b_true=_b_true, psf_e=psf_e,
+                              m_true=0.0)
     b_true = np.nan_to_num(_b_true({"mag_w": cat["mag_w"].to_numpy()}))
     overall, binned = evaluate_boosts(cat, {"scalar": 1.0, "true": b_true},
                                       bins={"mag_w": 5, "r_half_arcsec": 4}, n_boot=200,
@@ -27,27 +32,33 @@ def test_the_true_boost_leaves_no_pattern_and_the_scalar_does(held_out):
     cat, overall, binned = held_out
     mag = binned[binned["column"] == "mag_w"]
     true, scalar = mag[mag["b"] == "true"], mag[mag["b"] == "scalar"]
-    assert (true["dof"] == 10).all()
+    assert (true["dof"] == 5).all()
     assert true["p_chi2"].iloc[0] > 1e-3
     assert scalar["p_chi2"].iloc[0] < 1e-6
-    # The true boost nulls c_psf overall within 3 sigma.
-    t = overall.set_index("b").loc["true"]
-    assert abs(t["c_psf1"]) < 3 * t["c_psf1_err"] and abs(t["c_psf2"]) < 3 * t["c_psf2_err"]
+    # The true boost nulls c_par overall within 3 sigma; the scalar b = 1 over-corrects (the
+    # mean b_true of the selected galaxies is below 1), which the PSF frame sees and the sky
+    # frame (orientations mixed) hardly does.
+    t, sc = overall.set_index("b").loc["true"], overall.set_index("b").loc["scalar"]
+    assert abs(t["c_par"]) < 3 * t["c_par_err"] and abs(t["c_perp"]) < 3 * t["c_perp_err"]
+    assert sc["c_par"] < -10 * sc["c_par_err"]
+    assert abs(sc["c_psf1"]) / sc["c_psf1_err"] < abs(sc["c_par"]) / sc["c_par_err"] / 3
 
 
 def test_binned_leakage_of_the_scalar_matches_the_model(held_out):
     # Independent computation from the model of synthetic.py: in a bin, the scalar b leaves
-    # c_psf,a = <(b_true - b) P^sm_aa p_a> / R over the bin's selected noshear rows (+e PSF).
+    # c_par = <(b_true - b) s> / R over the bin's selected noshear rows, s = P^sm |p| along
+    # the PSF (features.psf_frame).
     cat, _, binned = held_out
     rows = binned[(binned["column"] == "mag_w") & (binned["b"] == "scalar")]
-    ns = select(cat, Selection()) & (cat["mcal_type"] == "noshear").to_numpy() & (
-        cat["psf_sign"] == 1).to_numpy()
+    ns = select(cat, Selection()) & (cat["mcal_type"] == "noshear").to_numpy()
     sub = cat[ns]
-    lead = (_b_true({"mag_w": sub["mag_w"].to_numpy()}) - 1.0) * sub["psm11"] * sub["p1"]
+    _, _, s = psf_frame(*(sub[c].to_numpy() for c in ("chi1", "chi2", "psm11", "psm22", "p1",
+                                                      "p2")))
+    lead = pd.Series((_b_true({"mag_w": sub["mag_w"].to_numpy()}) - 1.0) * s)
     edges = np.r_[-np.inf, rows["hi"].to_numpy()[:-1], np.inf]
     idx = np.searchsorted(edges[1:-1], sub["mag_w"].to_numpy(), side="right")
     expected = lead.groupby(idx).mean().to_numpy() / expected_response()
-    assert np.all(np.abs(rows["c_psf1"].to_numpy() - expected) < 3 * rows["c_psf1_err"] + 1e-5)
+    assert np.all(np.abs(rows["c_par"].to_numpy() - expected) < 3 * rows["c_par_err"] + 1e-5)
 
 
 def test_changes_are_paired(held_out):
@@ -57,15 +68,22 @@ def test_changes_are_paired(held_out):
     # is far below the error of m itself (shape noise cancels).
     assert abs(t["d_m"]) < 3 * t["d_m_err"] + 1e-12
     assert t["d_m_err"] < 0.2 * t["m_err"]
-    assert overall.set_index("b").loc["scalar", "d_c_psf1"] == 0.0
+    assert overall.set_index("b").loc["scalar", "d_c_par"] == 0.0
 
 
 def test_bad_boosts_are_named():
-    cat = synthetic_catalogue(np.random.default_rng(2), n_fields=4, n_per_field=50)
+    cat = synthetic_catalogue(np.random.default_rng(2), n_fields=4, n_per_field=50,
+                              flag_fraction=0.05)
     with pytest.raises(ValueError, match="'model'.*shape"):
         evaluate_boosts(cat, {"model": np.ones(3)}, bins={})
-    with pytest.raises(ValueError, match="'model'.*non-finite"):
+    with pytest.raises(ValueError, match="'model'.*not finite in [0-9]+ selected"):
         evaluate_boosts(cat, {"model": np.full(len(cat), np.nan)}, bins={})
+    # NaN only where the selection drops the rows (flagged galaxies) is fine.
+    flagged = cat["flags"].to_numpy() != 0
+    assert flagged.any()
+    b = np.where(flagged, np.nan, 1.0)
+    overall, _ = evaluate_boosts(cat, {"one": 1.0, "model": b}, bins={}, n_boot=20)
+    assert overall.set_index("b").loc["model", "d_c_par"] == pytest.approx(0.0, abs=1e-15)
 
 
 def test_evaluate_command_writes_tables_and_figure(tmp_path, capsys):
@@ -84,12 +102,46 @@ def test_evaluate_command_writes_tables_and_figure(tmp_path, capsys):
                  "mag_w,r_half_arcsec", "-o", str(model)]) == 0
     out = tmp_path / "eval"
     assert main(["evaluate", str(tmp_path / "test.parquet"), str(model), "--bins",
-                 "mag_w:4,psf_chi_abs:1", "--n-boot", "50", "-o", str(out)]) == 0
+                 "mag_w:4,psf_chi_abs:1", "--n-boot", "50", "--truth", "-o", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "c_psf over the bins" in printed and "gbt" in printed
+    assert "c_par over the bins" in printed and "gbt" in printed
     meta = json.loads((out / "evaluate.json").read_text())
     assert [r["b"] for r in meta["overall"]][1] == "gbt"
     assert (out / "evaluate.png").stat().st_size > 0
+    assert (out / "evaluate_truth.png").stat().st_size > 0 and "truth_bins" in meta
+    assert "per-galaxy residual with the PSF-sign truth" in printed
     assert main(["evaluate", str(tmp_path / "test.parquet"), str(model), "--bins",
                  "mag_w"]) == 2
     assert "COLUMN:N_BINS" in capsys.readouterr().err
+
+
+def test_clustered_errors_reduce_to_the_row_errors_for_one_row_per_cluster():
+    from bsm_ml.surrogate.evaluate import _clustered_bins
+    from bsm_ml.surrogate.loss import binned_null_chi2
+    rng = np.random.default_rng(5)
+    x, r = rng.uniform(size=2000), rng.normal(0, 1, 2000)
+    ours = _clustered_bins(x, r, np.arange(2000), 4)
+    rows = binned_null_chi2(x, r, 4)
+    np.testing.assert_allclose(ours["c"], rows["c"], rtol=1e-12)
+    np.testing.assert_allclose(ours["sigma"], rows["sigma"] * np.sqrt((rows["n"] - 1) / rows["n"]),
+                               rtol=1e-12)
+    # Ten identical copies of each row: the clustered error is the error of the distinct rows.
+    copies = _clustered_bins(np.repeat(x, 10), np.repeat(r, 10), np.repeat(np.arange(2000), 10),
+                             4)
+    np.testing.assert_allclose(copies["sigma"], ours["sigma"], rtol=1e-10)
+
+
+class _TrueBoost:
+    def predict(self, cat):
+        return _b_true({"mag_w": cat["mag_w"].to_numpy()})
+
+
+def test_truth_residuals_pass_the_true_boost_and_fail_the_scalar(held_out):
+    from bsm_ml.surrogate.evaluate import truth_residuals
+    cat, _, _ = held_out
+    overall, binned = truth_residuals(cat, {"scalar": 1.0, "true": _TrueBoost()},
+                                      bins={"mag_w": 5}, response=expected_response())
+    p = binned.groupby("b")["p"].first()
+    assert p["true"] > 1e-3 and p["scalar"] < 1e-10
+    t = overall.set_index("b").loc["true"]
+    assert abs(t["c_truth"]) < 3 * t["c_truth_err"]

@@ -88,7 +88,7 @@ from ..calibrate.selection import Selection
 from ..catalog import MCAL_TYPES
 from .base import BoostModel, data_hash
 from .features import (FEATURES, TRUTH_COLUMNS, check_features, feature_table, null_target,
-                       psf_frame, training_rows)
+                       psf_frame_view, training_rows)
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
            "studentised_null", "plot_b", "plot_significance", "MIN_FIELDS"]
@@ -241,22 +241,6 @@ def studentised_null(reps, n_mc: int, rng: np.random.Generator,
 
 
 # -- additive bias ----------------------------------------------------------------------------
-def _psf_frame_view(cat: pd.DataFrame) -> pd.DataFrame:
-    """The catalogue with (chi1, chi2) replaced by (chi_par, chi_perp) and the correction
-    vector by (s, 0): reduced like any catalogue, its chi_corr1 is chi_par - b s (the
-    rotation is linear, so sums and means rotate with it). Only its noshear means are used;
-    the response is frame independent and comes from the sky-frame reduction."""
-    cols = [cat[c].to_numpy(float) for c in ("chi1", "chi2", "psm11", "psm22", "p1", "p2")]
-    chi_par, chi_perp, s = psf_frame(*cols)
-    norm = np.hypot(cols[4], cols[5])
-    view = cat.copy()
-    view["chi1"], view["chi2"] = chi_par, chi_perp
-    with np.errstate(invalid="ignore", divide="ignore"):
-        view["psm11"] = np.where(norm > 0, s / norm, 0.0)
-    view["p1"], view["p2"], view["psm22"] = norm, 0.0, 1.0
-    return view
-
-
 def additive_bias(cat: pd.DataFrame, b_rows: dict, *, selection: Selection = Selection(),
                   n_boot: int = 200, seed: int = 0) -> pd.DataFrame:
     """Residual additive bias of ``cat`` for each per-row boost in ``b_rows`` (name -> array
@@ -265,7 +249,7 @@ def additive_bias(cat: pd.DataFrame, b_rows: dict, *, selection: Selection = Sel
     Returns one row per name (and ``"<last> - <first>"``) with c1, c2, c_par, R and their
     bootstrap errors over fields (``n_boot`` resamples, the same for every b).
     """
-    view = _psf_frame_view(cat)
+    view = psf_frame_view(cat)
     reps = {}
     for name, b in b_rows.items():
         sky = reduce_catalogue(cat, b=b, selection=selection, source="data catalogue")

@@ -5,13 +5,19 @@ boost -- the scalar b_sm of the training set and the per-row predictions of the 
 five mcal types -- corrects the same catalogue, and the estimators of ``bsm_ml.calibrate.bias``
 are computed:
 
-- overall: m, c1, c2 and c_psf1, c_psf2 (the PSF-induced additive bias, from the PSF-sign
-  difference: the quantity b is fixed by);
-- in quantile bins of catalogue columns (magnitude, size, noise, PSF ellipticity, ...): c_psf
-  per bin, with chi^2 = sum over bins and both components of (c_psf / error)^2 against
-  2 x n_bins degrees of freedom. A boost that is right everywhere gives chi^2 ~ dof; a scalar
-  b_sm where the true boost varies with the column leaves a pattern (too little correction in
-  some bins, too much in others) that the chi^2 sees even when the overall c_psf is zero.
+- overall: m, c1, c2, c_psf1, c_psf2 (sky frame; c_psf from the PSF-sign difference) and
+  c_par, c_perp: the mean corrected polarisation along and across each galaxy's PSF
+  anisotropy (``features.psf_frame_view``) over all variants, divided by the response. The
+  PSF-induced bias is along the PSF, with the same sign whatever the PSF's orientation, so
+  c_par measures it on fields whose PSF ellipticities point every way (in the sky frame
+  their leakages cancel); in a +e / -e pair the frame turns by 90 degrees, so the intrinsic
+  shape enters chi_par with opposite signs and cancels, like the shear in the +g / -g pair.
+- in quantile bins of catalogue columns (magnitude, size, noise, PSF ellipticity, ...): the
+  same per bin, with chi^2 = sum over bins of (c_par / error)^2 against n_bins degrees of
+  freedom (bins treated as independent: they hold different galaxies). A boost that is right
+  everywhere gives chi^2 ~ dof; a scalar b_sm where the true boost varies with the column
+  leaves a pattern (too little correction in some bins, too much in others) that the chi^2
+  sees even when the overall c_par is zero.
 - changes against the first boost (the scalar): Delta m, Delta c_psf overall and per bin.
 
 Errors are bootstrap errors over fields (``bsm_ml.calibrate.response``) with ONE set of field
@@ -28,24 +34,36 @@ from scipy import stats
 
 from ..calibrate.bias import bias_from_sums
 from ..calibrate.boost import bin_rows
-from ..calibrate.response import _std, bootstrap_weights, reduce_catalogue
-from ..calibrate.selection import Selection
+from ..calibrate.response import (_NS, _std, bootstrap_weights, reduce_catalogue,
+                                  shear_from_sums)
+from ..calibrate.selection import Selection, select
 from ..catalog import with_derived_columns
+from .features import psf_frame_view
 
-__all__ = ["evaluate_boosts", "plot_evaluation", "ESTIMATES"]
+__all__ = ["evaluate_boosts", "truth_residuals", "plot_evaluation", "plot_truth", "ESTIMATES"]
 
 #: The estimators reported per boost (and per bin).
-ESTIMATES = ("m", "c1", "c2", "c_psf1", "c_psf2")
+ESTIMATES = ("m", "c1", "c2", "c_psf1", "c_psf2", "c_par", "c_perp", "R")
 
 
-def _replicates(cat, b, selection, weights, fields, bin_index=None, n_bins=1, source=""):
+def _replicates(cat, view, b, selection, weights, fields, bin_index=None, n_bins=1,
+                source=""):
+    """Replicates (1 + n_boot, n_bins) of ESTIMATES; ``view`` is ``psf_frame_view(cat)``."""
     sums = reduce_catalogue(cat, b=b, selection=selection, bin_index=bin_index, n_bins=n_bins,
                             source=source)
-    if not np.array_equal(sums.fields, fields):
-        raise ValueError(f"{source}: a binning or boost left out whole fields; the paired "
-                         "errors need every field in every reduction")
+    par = reduce_catalogue(view, b=b, selection=selection, bin_index=bin_index, n_bins=n_bins,
+                           source=source)
+    for s in (sums, par):
+        if not np.array_equal(s.fields, fields):
+            raise ValueError(f"{source}: a binning or boost left out whole fields; the paired "
+                             "errors need every field in every reduction")
     est = bias_from_sums(sums.resampled(weights=weights), sums.classes, sums.step)
-    return {k: est[k] for k in ESTIMATES}, sums
+    out = {k: est[k] for k in ESTIMATES if k in est}
+    # The response is frame independent: the sky-frame one divides the PSF-frame means.
+    mean = shear_from_sums(par.resampled(weights=weights).sum(axis=-4), par.step).mean
+    out["c_par"] = mean[..., _NS, :, 0] / est["R"]
+    out["c_perp"] = mean[..., _NS, :, 1] / est["R"]
+    return out
 
 
 def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
@@ -66,19 +84,23 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
     (overall, binned): ``overall`` one row per boost with ESTIMATES, their ``_err``, and
     ``d_<est>``, ``d_<est>_err`` (change against the first boost, paired errors); ``binned``
     one row per (column, bin, boost) with ``lo``, ``hi``, ``mean``, ``n`` and the same
-    quantities, plus per (column, boost) ``chi2`` and ``dof`` of c_psf over the bins and its
+    quantities, plus per (column, boost) ``chi2`` and ``dof`` of c_par over the bins and its
     ``p_chi2`` (repeated on the column's rows).
     """
     if not b_rows:
         raise ValueError("evaluate_boosts: no boosts given")
+    selected = select(cat, selection)
     for name, b in b_rows.items():
         if np.ndim(b) and np.shape(b) != (len(cat),):
             raise ValueError(f"evaluate_boosts: boost {name!r} has shape {np.shape(b)}, the "
                              f"catalogue {len(cat)} rows")
-        if not np.all(np.isfinite(b)):
-            raise ValueError(f"evaluate_boosts: boost {name!r} has non-finite values "
-                             "(non-finite features?)")
+        # Rows the selection drops (flagged measurements) may have no features and no b.
+        bad = ~np.isfinite(np.broadcast_to(b, (len(cat),))) & selected
+        if bad.any():
+            raise ValueError(f"evaluate_boosts: boost {name!r} is not finite in "
+                             f"{int(bad.sum())} selected row(s) (non-finite features?)")
     cat = with_derived_columns(cat, bins, source)
+    view = psf_frame_view(cat)
     names = list(b_rows)
     first = reduce_catalogue(cat, b=b_rows[names[0]], selection=selection, source=source)
     weights = bootstrap_weights(first.n_fields, n_boot, np.random.default_rng(seed))
@@ -96,7 +118,7 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
         return rows
 
     overall = {name: {k: v[..., 0] for k, v in _replicates(
-        cat, b, selection, weights, first.fields, source=source)[0].items()}
+        cat, view, b, selection, weights, first.fields, source=source).items()}
         for name, b in b_rows.items()}
     overall = pd.DataFrame(table(overall, {}))
 
@@ -109,8 +131,8 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
         mean = (np.bincount(index[noshear & (index >= 0)],
                             weights=values[noshear & (index >= 0)], minlength=n_bins)
                 / np.maximum(counts, 1))
-        reps = {name: _replicates(cat, b, selection, weights, first.fields, index, n_bins,
-                                  source)[0] for name, b in b_rows.items()}
+        reps = {name: _replicates(cat, view, b, selection, weights, first.fields, index, n_bins,
+                                  source) for name, b in b_rows.items()}
         for j in range(n_bins):
             rows = table({name: {k: v[..., j] for k, v in r.items()}
                           for name, r in reps.items()},
@@ -119,19 +141,19 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
             binned += rows
     binned = pd.DataFrame(binned)
     if len(binned):
-        pulls = ((binned["c_psf1"] / binned["c_psf1_err"]) ** 2
-                 + (binned["c_psf2"] / binned["c_psf2_err"]) ** 2)
+        pulls = (binned["c_par"] / binned["c_par_err"]) ** 2
         grouped = pulls.groupby([binned["column"], binned["b"]])
         binned["chi2"] = grouped.transform("sum")
-        binned["dof"] = 2 * grouped.transform("size")
+        binned["dof"] = grouped.transform("size")
         binned["p_chi2"] = stats.chi2.sf(binned["chi2"], binned["dof"])
     return overall, binned
 
 
 def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
                     allocation: float = 5.2e-5, title: str | None = None) -> None:
-    """c_psf1 and c_psf2 per bin of every column for each boost (1-sigma error bars), with the
-    shape-measurement allocation |c| < ``allocation`` shaded; chi^2 / dof in the legend."""
+    """c_par and c_perp (along and across the PSF) per bin of every column for each boost
+    (1-sigma error bars), the shape-measurement allocation |c| < ``allocation`` shaded;
+    chi^2 / dof of c_par in the legend."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -142,7 +164,7 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
     names = list(overall["b"])
     for k, column in enumerate(columns):
         t = binned[binned["column"] == column]
-        for row, est in enumerate(("c_psf1", "c_psf2")):
+        for row, est in enumerate(("c_par", "c_perp")):
             ax = axes[row, k]
             ax.axhspan(-allocation, allocation, color="0.85", lw=0)
             ax.axhline(0, color="0.5", lw=0.6)
@@ -151,7 +173,7 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
                 shift = (i - (len(names) - 1) / 2) * 0.03 * (u["mean"].max() - u["mean"].min())
                 ax.errorbar(u["mean"] + shift, u[est], u[est + "_err"], fmt="o-", ms=3,
                             capsize=2, color=f"C{i}",
-                            label=f"{name}: chi2 {u['chi2'].iloc[0]:.0f}/{u['dof'].iloc[0]}")
+                            label=f"{name}: chi2 {u['chi2'].iloc[0]:.1f}/{u['dof'].iloc[0]}")
             ax.set_xlabel(column)
             if k == 0:
                 ax.set_ylabel(est)
@@ -161,6 +183,107 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
     d = "; ".join(f"{n} - {ref}: dm = {r['d_m']:.1e} +- {r['d_m_err']:.1e}"
                   for n, r in overall.set_index("b").iloc[1:].iterrows())
     fig.suptitle((title or "held-out residual PSF leakage") + (f"\n{d}" if d else ""),
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _clustered_bins(values, r, clusters, n_bins):
+    """Mean of ``r`` in quantile bins of ``values`` with errors clustered by ``clusters``.
+
+    The variance of a bin mean is sum over clusters of (sum of r - c in the cluster)^2 / n^2,
+    so rows that share a cluster (the variants of one galaxy, the galaxies of one field) count
+    as correlated. Edges as in loss.binned_null_chi2 (repeated quantiles merged)."""
+    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, n_bins + 1)))
+    if edges.size < 2:  # a constant column: one bin
+        edges = np.repeat(edges, 2)
+    n_bins = len(edges) - 1
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)
+    n = np.bincount(idx, minlength=n_bins).astype(float)
+    c = np.bincount(idx, weights=r, minlength=n_bins) / np.maximum(n, 1)
+    code, _ = pd.factorize(clusters)
+    dev = np.zeros((code.max() + 1, n_bins))
+    np.add.at(dev, (code, idx), r - c[idx])
+    sigma = np.sqrt((dev**2).sum(axis=0)) / np.maximum(n, 1)
+    chi2 = float(np.sum((c / sigma) ** 2))
+    return {"edges": edges, "c": c, "sigma": sigma, "n": n, "chi2": chi2, "ndof": n_bins,
+            "p": float(stats.chi2.sf(chi2, n_bins))}
+
+
+def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: float,
+                    selection: Selection = Selection(), source: str = "catalogue"):
+    """Per-galaxy residual PSF leakage of each boost with the simulation truth of the PSF-sign
+    variants (``truth.psf_sign_truth``): r = t - b s along the PSF, t = (chi - chi_round)_par
+    (features.null_target), over the selected noshear rows with a matched pair, in shear units
+    (divided by ``response``).
+
+    The intrinsic shape, the shear and the pixel noise the pair shares cancel in t, so this is
+    the null condition itself, measured galaxy by galaxy on fields no model saw: far more
+    precise than the catalogue-level c_par, whose bins are noisy because galaxies migrate
+    between bins from variant to variant. ``boosts``: name -> float or a model with
+    ``predict(catalogue)``.
+
+    Errors are clustered by field (the rows of a field, among them the four shear-sign and
+    rotated variants of each galaxy, are correlated; treating rows as independent gave chi^2
+    several times larger on the held-out set).
+
+    Returns (overall, binned): ``overall`` per boost the mean residual ``c_truth`` and its error,
+    ``n``; ``binned`` per (column, boost, bin) ``c``, ``sigma``, ``n``, ``lo``, ``hi`` and the
+    column's ``chi2``, ``ndof``, ``p``.
+    """
+    from .features import null_target, training_rows
+    from .truth import psf_sign_truth
+
+    rows = psf_sign_truth(cat)
+    rows = with_derived_columns(rows, bins, source)
+    t, s, _ = null_target(rows)
+    keep = training_rows(rows, selection) & rows["psf_pair"].to_numpy() & np.isfinite(t) & \
+        np.isfinite(s)
+    if not keep.any():
+        raise ValueError(f"{source}: no selected noshear row has a PSF-sign pair")
+    overall, binned = [], []
+    for name, boost in boosts.items():
+        b = np.broadcast_to(boost, len(rows)) if np.ndim(boost) == 0 and not hasattr(
+            boost, "predict") else boost.predict(rows)
+        r = (t - b * s)[keep] / response
+        fields = rows["field_id"].to_numpy()[keep]
+        one = _clustered_bins(np.zeros(r.size), r, fields, 1)
+        overall.append({"b": name, "c_truth": float(one["c"][0]),
+                        "c_truth_err": float(one["sigma"][0]), "n": int(r.size)})
+        for column, n_bins in bins.items():
+            res = _clustered_bins(rows[column].to_numpy(float)[keep], r, fields, n_bins)
+            for j in range(res["ndof"]):
+                binned.append({"column": column, "b": name, "bin": j, "lo": res["edges"][j],
+                               "hi": res["edges"][j + 1], "c": res["c"][j],
+                               "sigma": res["sigma"][j], "n": int(res["n"][j]),
+                               "chi2": res["chi2"], "ndof": res["ndof"], "p": res["p"]})
+    return pd.DataFrame(overall), pd.DataFrame(binned)
+
+
+def plot_truth(binned: pd.DataFrame, path, *, allocation: float = 5.2e-5,
+               title: str | None = None) -> None:
+    """The per-galaxy residual with the PSF-sign truth (``truth_residuals``) per bin of every
+    column for each boost, field-clustered 1-sigma errors, the allocation shaded."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = list(dict.fromkeys(binned["column"]))
+    fig, axes = plt.subplots(1, len(columns), figsize=(3.3 * len(columns), 3.2), squeeze=False,
+                             sharey=True)
+    for ax, column in zip(axes[0], columns):
+        t = binned[binned["column"] == column]
+        ax.axhspan(-allocation, allocation, color="0.85", lw=0)
+        ax.axhline(0, color="0.5", lw=0.6)
+        for i, (name, u) in enumerate(t.groupby("b", sort=False)):
+            x = 0.5 * (u["lo"] + u["hi"])
+            ax.errorbar(x, u["c"], u["sigma"], fmt="o-", ms=3, capsize=2, color=f"C{i}",
+                        label=f"{name}: chi2 {u['chi2'].iloc[0]:.1f}/{u['ndof'].iloc[0]}")
+        ax.set_xlabel(column)
+        ax.legend(fontsize=6)
+    axes[0, 0].set_ylabel("<t - b s> / R (truth)")
+    fig.suptitle(title or "held-out per-galaxy residual PSF leakage (PSF-sign truth)",
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

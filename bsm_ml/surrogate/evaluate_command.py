@@ -1,15 +1,16 @@
 """The ``bsm-ml evaluate`` verb: b_sm(x) models against the scalar b_sm on held-out simulated
 fields (bsm_ml/surrogate/evaluate.py).
 
-    bsm-ml evaluate CAT MODEL [MODEL ...] [--scalar-b B] [--bins mag_w:5,r_half_arcsec:5,...]
+    bsm-ml evaluate CAT MODEL [MODEL ...] [--scalar-b B] [--bins mag_w:5,T_pix2:5,...] [--truth]
                     [-o OUT_DIR] [--n-boot N]
 
 CAT needs the five mcal types and matched shear-sign and PSF-sign variants (e.g. the
 ``surrogate_holdout`` experiment's catalogue). Each model predicts b for every row; the scalar
 (default: the first model's training b_sm_scalar) is the reference of the changes. Prints m, c
-and c_psf per boost with the paired changes against the scalar, and chi^2 of c_psf over the bins
-of each column; ``-o`` writes evaluate_overall.csv, evaluate_bins.csv, evaluate.json and
-evaluate.png.
+and c_psf per boost, c_par along the PSF, with the paired changes against the scalar, and chi^2
+of c_par over the bins of each column; ``--truth`` adds the per-galaxy residual with the
+PSF-sign truth (evaluate.truth_residuals). ``-o`` writes evaluate_overall.csv, evaluate_bins.csv,
+evaluate.json and evaluate.png (with --truth also evaluate_truth_bins.csv, evaluate_truth.png).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def add_arguments(parser):
     parser.add_argument("--n-boot", type=int, default=200,
                         help="bootstrap resamples of fields (default 200)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--truth", action="store_true",
+                        help="also the per-galaxy residual with the PSF-sign truth (simulations)")
     parser.add_argument("-o", "--output", metavar="OUT_DIR", help="write tables and figure here")
     add_selection_arguments(parser)
 
@@ -54,7 +57,7 @@ def run(args) -> int:
 
     from ..catalog import read_catalogue
     from . import load
-    from .evaluate import evaluate_boosts, plot_evaluation
+    from .evaluate import evaluate_boosts, plot_evaluation, plot_truth, truth_residuals
 
     models = {Path(p).stem: load(p) for p in args.models}
     scalar = (args.scalar_b if args.scalar_b is not None
@@ -65,12 +68,24 @@ def run(args) -> int:
     overall, binned = evaluate_boosts(cat, b_rows, bins=parse_bins(args.bins),
                                       selection=selection_from_args(args), n_boot=args.n_boot,
                                       seed=args.seed, source=args.catalogue)
+    truth = None
+    if args.truth:
+        R = float(overall["R"].iloc[0])  # the response barely depends on b
+        boosts = {f"scalar {scalar:.4f}": scalar, **models}
+        truth = truth_residuals(cat, boosts, bins=parse_bins(args.bins), response=R,
+                                selection=selection_from_args(args), source=args.catalogue)
     with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):
         print(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
-                       "c_psf2_err", "c1", "c2"]].to_string(index=False))
+                       "c_psf2_err", "c_par", "c_par_err", "d_c_par", "d_c_par_err",
+                       "c_perp", "c_perp_err"]].to_string(index=False))
         chi = binned.groupby(["column", "b"], sort=False)[["chi2", "dof", "p_chi2"]].first()
-        print("\nc_psf over the bins of each column (chi2 = sum (c_psf / err)^2):")
+        print("\nc_par over the bins of each column (chi2 = sum (c_par / err)^2):")
         print(chi.to_string())
+        if truth is not None:
+            print("\nper-galaxy residual with the PSF-sign truth, c_truth = <t - b s> / R:")
+            print(truth[0].to_string(index=False))
+            print(truth[1].groupby(["column", "b"], sort=False)[["chi2", "ndof", "p"]]
+                  .first().to_string())
     if args.output:
         out = Path(args.output)
         out.mkdir(parents=True, exist_ok=True)
@@ -81,6 +96,11 @@ def run(args) -> int:
                 "command": "bsm-ml " + " ".join(args.argv),
                 "overall": json.loads(overall.to_json(orient="records")),
                 "bins": json.loads(binned.to_json(orient="records"))}
+        if truth is not None:
+            truth[1].to_csv(out / "evaluate_truth_bins.csv", index=False)
+            plot_truth(truth[1], out / "evaluate_truth.png")
+            meta["truth_overall"] = json.loads(truth[0].to_json(orient="records"))
+            meta["truth_bins"] = json.loads(truth[1].to_json(orient="records"))
         (out / "evaluate.json").write_text(json.dumps(meta, indent=1))
         plot_evaluation(binned, overall, out / "evaluate.png")
         print(f"wrote {out}/evaluate_overall.csv, evaluate_bins.csv, evaluate.json, evaluate.png")

@@ -42,7 +42,7 @@ from ..catalog import require_columns
 __all__ = [
     "FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "CHI_PAR_FEATURES", "TRUTH_COLUMNS",
     "check_features", "psf_frame", "feature_table", "training_rows",
-    "null_target",
+    "null_target", "psf_frame_view",
 ]
 
 #: feature name -> (meaning and units, selects on the galaxy's own chi_par?)
@@ -124,6 +124,22 @@ def psf_frame(chi1, chi2, psm11, psm22, p1, p2):
     chi_perp = -chi1 * sin2 + chi2 * cos2
     s = np.where(safe, psm11 * p1 * cos2 + psm22 * p2 * sin2, 0.0)
     return np.asarray(chi_par, float), np.asarray(chi_perp, float), np.asarray(s, float)
+
+
+def psf_frame_view(cat: pd.DataFrame) -> pd.DataFrame:
+    """The catalogue with (chi1, chi2) replaced by (chi_par, chi_perp) and the correction
+    vector by (s, 0): reduced like any catalogue, its chi_corr1 is chi_par - b s (the
+    rotation is linear, so sums and means rotate with it). Only its noshear means are used;
+    the response is frame independent and comes from the sky-frame reduction."""
+    cols = [cat[c].to_numpy(float) for c in ("chi1", "chi2", "psm11", "psm22", "p1", "p2")]
+    chi_par, chi_perp, s = psf_frame(*cols)
+    norm = np.hypot(cols[4], cols[5])
+    view = cat.copy()
+    view["chi1"], view["chi2"] = chi_par, chi_perp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        view["psm11"] = np.where(norm > 0, s / norm, 0.0)
+    view["p1"], view["p2"], view["psm22"] = norm, 0.0, 1.0
+    return view
 
 
 def _frame_of(cat: pd.DataFrame):
