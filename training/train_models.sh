@@ -21,6 +21,6 @@ for setup in euclid ground; do
       -o models/${setup}_nn.safetensors --card
 done
 bsm-ml evaluate $RUNS/surrogate_holdout/all models/euclid_gbt.json models/euclid_nn.safetensors \
-    -o docs/figures/surrogate_holdout
+    --truth -o docs/figures/surrogate_holdout
 bsm-ml evaluate $RUNS/ground/all models/ground_gbt.json models/ground_nn.safetensors \
-    --bins mag_w:5,T_pix2:5 -o docs/figures/surrogate_ground
+    --bins mag_w:5,T_pix2:5 --truth -o docs/figures/surrogate_ground
