@@ -1,0 +1,32 @@
+"""The models in models/ load (schema checked) and predict finite boosts of a sane size."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bsm_ml.surrogate import load
+from synthetic import synthetic_catalogue
+
+MODELS = sorted(p for p in (Path(__file__).parent.parent / "models").glob("*")
+                if p.suffix in (".json", ".safetensors"))
+
+
+def test_models_are_shipped_with_cards():
+    assert {p.name for p in MODELS} >= {"euclid_gbt.json", "euclid_nn.safetensors",
+                                        "ground_gbt.json", "ground_nn.safetensors"}
+    for p in MODELS:
+        assert Path(str(p) + ".md").exists(), f"{p.name} has no model card"
+
+
+@pytest.mark.parametrize("path", MODELS, ids=lambda p: p.name)
+def test_shipped_model_predicts(path):
+    model = load(path)
+    assert model.mode == "simulation" and model.metrics_["simulation_truth"]
+    cat = synthetic_catalogue(np.random.default_rng(1), n_fields=2, n_per_field=100)
+    good = cat["flags"].to_numpy() == 0
+    b = model.predict(cat)[good]
+    assert np.isfinite(b).all()
+    # The trees and the network start from the training scalar b_sm (~1.04-1.15) and move by
+    # tenths, also on these synthetic galaxies (outside the training population).
+    assert 0.3 < np.median(b) < 2.5
