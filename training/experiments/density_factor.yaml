@@ -9,7 +9,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 8                 # 8 x 4 points x 8 variants: ~1700 CPU-s
+  n_fields: 8                 # 8 x 4 points x 8 variants, ~2000 CPU-s
   seed: 42
 scan:
   key: density_factor
