@@ -13,6 +13,7 @@ sim:
 scan:
   key: noise_factor
   values: [0.8, 1.0, 1.25, 1.5]
+reference: 1.0                # the same galaxies at every point: paired changes against f_noise = 1
 baseline_b: 1.137            # b_sm of euclid_grid_eps_sw02 at eps_PSF = 0.05 (docs/results.md)
 quick:
   n_fields: 2
