@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from bsm_ml.report.psf_weight import ellipticity_from_chi, psf_ellipticity_vs_weight
+from bsm_ml.measure import ellipticity_from_chi
+from bsm_ml.report.psf_weight import psf_ellipticity_vs_weight
 
 
 def test_sheared_gaussian_matches_the_analytic_weighted_polarisation():

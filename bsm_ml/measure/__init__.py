@@ -7,9 +7,10 @@
 - :func:`correct`: chi_corr = chi - b P^sm_aa p_a.
 """
 
-from bsm_ml.measure.ksb import correct, measure_psf, p_gamma
+from bsm_ml.measure.ksb import correct, ellipticity_from_chi, measure_psf, p_gamma
 from bsm_ml.measure.moments import (MEASURE_COLUMNS, SHAPE_FLAGS, measure_stamp_arrays,
                                     measure_stamps)
 
-__all__ = ["measure_stamps", "measure_stamp_arrays", "measure_psf", "correct", "p_gamma", "MEASURE_COLUMNS",
+__all__ = ["measure_stamps", "measure_stamp_arrays", "measure_psf", "correct", "p_gamma",
+           "ellipticity_from_chi", "MEASURE_COLUMNS",
            "SHAPE_FLAGS"]

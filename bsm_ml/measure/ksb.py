@@ -11,7 +11,8 @@ import numpy as np
 
 from bsm_ml.measure.moments import measure_stamps
 
-__all__ = ["measure_psf", "correct", "p_gamma"]
+__all__ = ["measure_psf", "correct", "p_gamma", "ellipticity_from_chi",
+           "ellipticity_modulus"]
 
 
 def measure_psf(psf_image, *, psf_pixel_scale: float, image_pixel_scale: float,
@@ -105,3 +106,17 @@ def p_gamma(psh, psm, psf_psh, psf_psm):
     second order in the PSF anisotropy (< 4e-4 relative in the shears for PSF e = 0.06).
     """
     return np.asarray(psh) - np.asarray(psm) @ np.linalg.solve(psf_psm, psf_psh)
+
+
+def ellipticity_modulus(chi):
+    """|e| = |chi| / (1 + sqrt(1 - |chi|^2)) of a polarisation modulus |chi| (method.md 2), the
+    inverse of |chi| = 2 |e| / (1 + |e|^2)."""
+    return chi / (1.0 + np.sqrt(1.0 - chi * chi))
+
+
+def ellipticity_from_chi(chi1, chi2):
+    """Shear-like ellipticity (e1, e2) of a polarisation (chi1, chi2) (method.md 2)."""
+    chi = np.hypot(chi1, chi2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        factor = np.where(chi > 0, ellipticity_modulus(chi) / chi, 0.5)
+    return chi1 * factor, chi2 * factor

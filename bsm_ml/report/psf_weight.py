@@ -17,18 +17,11 @@ import dataclasses
 
 import numpy as np
 
-from bsm_ml.measure import measure_psf
+from bsm_ml.measure import ellipticity_from_chi, measure_psf
 from bsm_ml.sim.psf import effective_psf_image
 from bsm_ml.sim.scene import SETUPS
 
-__all__ = ["psf_ellipticity_vs_weight", "ellipticity_from_chi"]
-
-
-def ellipticity_from_chi(chi1, chi2):
-    """Shear-like ellipticity (e1, e2) of a polarisation (chi1, chi2) (method.md 2)."""
-    chi = np.hypot(chi1, chi2)
-    factor = 1.0 / (1.0 + np.sqrt(1.0 - chi**2))
-    return chi1 * factor, chi2 * factor
+__all__ = ["psf_ellipticity_vs_weight"]
 
 
 def psf_ellipticity_vs_weight(setup: str, sigmas_arcsec, *, e1: float = 0.05, e2: float = 0.0,

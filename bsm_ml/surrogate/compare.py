@@ -89,6 +89,7 @@ from ..catalog import MCAL_TYPES
 from .base import BoostModel, data_hash
 from .features import (FEATURES, TRUTH_COLUMNS, check_features, feature_table, null_target,
                        psf_frame_view, training_rows)
+from .loss import quantile_bins
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
            "studentised_null", "plot_b", "plot_significance", "MIN_FIELDS"]
@@ -180,15 +181,14 @@ class _Bins:
         index, counts = [], []
         for j, name in enumerate(names):
             x = F[:, j]
-            e = np.unique(np.quantile(x, np.linspace(0.0, 1.0, n_bins + 1)))
-            nb = max(len(e) - 1, 1)
-            idx = np.clip(np.searchsorted(e, x, side="right") - 1, 0, nb - 1)
+            e, idx = quantile_bins(x, n_bins)
+            nb = len(e) - 1
             n = np.bincount(idx, minlength=nb)
             mean = np.bincount(idx, weights=x, minlength=nb) / np.maximum(n, 1)
             s_mean = np.bincount(idx, weights=s, minlength=nb) / np.maximum(n, 1)
             index.append(idx)
             counts.append(nb)
-            rows += [{"feature": name, "bin": k, "lo": e[k], "hi": e[min(k + 1, len(e) - 1)],
+            rows += [{"feature": name, "bin": k, "lo": e[k], "hi": e[k + 1],
                       "mean": mean[k], "n": int(n[k]), "s_mean": s_mean[k]}
                      for k in range(nb)]
         return cls(index=index, n_bins=counts, weight=np.asarray(s, float),

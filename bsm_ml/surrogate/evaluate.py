@@ -38,7 +38,9 @@ from ..calibrate.response import (_NS, _std, bootstrap_weights, reduce_catalogue
                                   shear_from_sums)
 from ..calibrate.selection import Selection, select
 from ..catalog import with_derived_columns
+from .compare import _pyplot
 from .features import psf_frame_view
+from .loss import quantile_bins
 
 __all__ = ["evaluate_boosts", "truth_residuals", "plot_evaluation", "plot_truth", "ESTIMATES"]
 
@@ -154,9 +156,7 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
     """c_par and c_perp (along and across the PSF) per bin of every column for each boost
     (1-sigma error bars), the shape-measurement allocation |c| < ``allocation`` shaded;
     chi^2 / dof of c_par in the legend."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     columns = list(dict.fromkeys(binned["column"]))
     fig, axes = plt.subplots(2, len(columns), figsize=(3.3 * len(columns), 5.2),
@@ -194,12 +194,9 @@ def _clustered_bins(values, r, clusters, n_bins):
 
     The variance of a bin mean is sum over clusters of (sum of r - c in the cluster)^2 / n^2,
     so rows that share a cluster (the variants of one galaxy, the galaxies of one field) count
-    as correlated. Edges as in loss.binned_null_chi2 (repeated quantiles merged)."""
-    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, n_bins + 1)))
-    if edges.size < 2:  # a constant column: one bin
-        edges = np.repeat(edges, 2)
+    as correlated. Bins as in loss.binned_null_chi2 (loss.quantile_bins)."""
+    edges, idx = quantile_bins(values, n_bins)
     n_bins = len(edges) - 1
-    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)
     n = np.bincount(idx, minlength=n_bins).astype(float)
     c = np.bincount(idx, weights=r, minlength=n_bins) / np.maximum(n, 1)
     code, _ = pd.factorize(clusters)
@@ -265,9 +262,7 @@ def plot_truth(binned: pd.DataFrame, path, *, allocation: float = 5.2e-5,
                title: str | None = None) -> None:
     """The per-galaxy residual with the PSF-sign truth (``truth_residuals``) per bin of every
     column for each boost, field-clustered 1-sigma errors, the allocation shaded."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     columns = list(dict.fromkeys(binned["column"]))
     fig, axes = plt.subplots(1, len(columns), figsize=(3.3 * len(columns), 3.2), squeeze=False,

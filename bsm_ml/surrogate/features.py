@@ -38,6 +38,7 @@ import pandas as pd
 
 from ..calibrate.selection import Selection, select
 from ..catalog import require_columns
+from ..measure.ksb import ellipticity_modulus
 
 __all__ = [
     "FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "CHI_PAR_FEATURES", "TRUTH_COLUMNS",
@@ -162,8 +163,7 @@ def feature_table(cat: pd.DataFrame, features=tuple(FEATURES)) -> np.ndarray:
             elif name == "T_ratio":
                 v = col["T_pix2"] / col["psf_T_pix2"]
             elif name == "psf_e":
-                c = np.hypot(col["psf_chi1"], col["psf_chi2"])
-                v = c / (1.0 + np.sqrt(1.0 - c * c))
+                v = ellipticity_modulus(np.hypot(col["psf_chi1"], col["psf_chi2"]))
             elif name == "chi_par":
                 v = frame[0]
             elif name == "abs_chi_perp":

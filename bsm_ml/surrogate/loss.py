@@ -22,7 +22,7 @@ import numpy as np
 from scipy import stats
 
 __all__ = ["null_scalar", "leaf_target", "group_null_loss", "group_null_loss_torch",
-           "binned_null_chi2"]
+           "binned_null_chi2", "quantile_bins"]
 
 
 def null_scalar(t, s) -> float:
@@ -61,6 +61,21 @@ def group_null_loss_torch(r, groups, var, n_groups: int):
     return torch.sum(num[use] ** 2 / den[use])
 
 
+def quantile_bins(values, n_bins: int):
+    """(edges, index): ``n_bins`` quantile bins of ``values`` and the bin of every value.
+
+    Repeated edges (features with few distinct values, e.g. exposure-level ones) are merged,
+    so there may be fewer bins; a constant column is one bin with edges (v, v). The outer
+    edges are the extremes and every value is in a bin.
+    """
+    values = np.asarray(values, float)
+    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, n_bins + 1)))
+    if edges.size < 2:
+        edges = np.repeat(edges, 2)
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
+    return edges, idx
+
+
 def binned_null_chi2(values, r, n_bins: int = 20) -> dict:
     """Residual additive bias in ``n_bins`` quantile bins of ``values``: the test of the null
     condition in one feature.
@@ -72,9 +87,8 @@ def binned_null_chi2(values, r, n_bins: int = 20) -> dict:
     ``sigma``, ``n`` and scalars ``chi2``, ``ndof``, ``p``.
     """
     values, r = np.asarray(values, float), np.asarray(r, float)
-    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, n_bins + 1)))
-    n_bins = max(len(edges) - 1, 1)
-    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)
+    edges, idx = quantile_bins(values, n_bins)
+    n_bins = len(edges) - 1
     n = np.bincount(idx, minlength=n_bins).astype(float)
     if np.any(n < 2):
         raise ValueError(f"binned_null_chi2: a quantile bin has fewer than 2 rows (n={n})")
