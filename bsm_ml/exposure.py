@@ -155,6 +155,22 @@ class Exposure:
             return np.full(self.image.shape, self.variance)
         return self.variance
 
+    def cutout(self, y0: int, y1: int, x0: int, x1: int) -> "Exposure":
+        """The sub-image [y0:y1, x0:x1] with the same PSF, noise and metadata (views, no copy).
+
+        Not validated again: every check of a valid exposure holds for its cutouts, and
+        MetaDetection takes hundreds of them per exposure (the PSF checks cost more than the
+        slicing).
+        """
+        var = self.variance
+        out = object.__new__(Exposure)
+        out.__dict__.update(self.__dict__)
+        out.image = self.image[y0:y1, x0:x1]
+        out.variance = var if np.ndim(var) == 0 else var[y0:y1, x0:x1]
+        out.mask = None if self.mask is None else self.mask[y0:y1, x0:x1]
+        out.truth = None
+        return out
+
     # -- validation ---------------------------------------------------------------------
     def validate(self, source: str = "Exposure") -> None:
         """Raise ExposureError naming the problem; ``source`` (e.g. a file name) prefixes it."""

@@ -90,3 +90,24 @@ def test_weight_map_zero_weight_becomes_mask(tmp_path):
                   psf]).writeto(tmp_path / "obs.fits")
     e = read_exposure(tmp_path / "obs.fits")
     assert e.mask[2, 3] != 0 and e.mask.sum() == 1
+
+
+def test_cutout_is_a_view_with_the_same_psf_and_noise():
+    rng = np.random.default_rng(5)
+    image = rng.standard_normal((40, 50))
+    variance = rng.uniform(1, 2, size=image.shape)
+    mask = np.zeros(image.shape, dtype=int)
+    mask[12, 20] = 1
+    psf = np.zeros((5, 5))
+    psf[2, 2] = 1.0
+    exp = Exposure(image=image, psf_image=psf, psf_pixel_scale=0.1, pixel_scale=0.1,
+                   variance=variance, mask=mask, meta={"field_id": "f"})
+    cut = exp.cutout(10, 30, 15, 40)
+    fresh = Exposure(image=image[10:30, 15:40], psf_image=psf, psf_pixel_scale=0.1,
+                     pixel_scale=0.1, variance=variance[10:30, 15:40], mask=mask[10:30, 15:40],
+                     meta={"field_id": "f"})
+    for name in ("image", "variance", "mask", "psf_image"):
+        np.testing.assert_array_equal(getattr(cut, name), getattr(fresh, name))
+    assert np.shares_memory(cut.image, exp.image)
+    assert cut.meta == fresh.meta and cut.shape == (20, 25)
+    assert exp.cutout(0, 5, 0, 5).variance.shape == (5, 5)

@@ -193,3 +193,33 @@ def test_bad_input_gives_clear_errors():
                                  pixel_scale=PIX, variance=-1.0, mask=None)
     with pytest.raises(MetacalError, match="variance"):
         metacalibrate(fake, fixnoise=False)
+
+
+@pytest.mark.parametrize("order", [3, 5])
+def test_spline_resampler_matches_scipy_map_coordinates(order):
+    """The sparse B-spline resampler against scipy's own spline evaluation (periodic grid)."""
+    from scipy import ndimage
+
+    from bsm_ml.metadetect.metacal import spline_resampler
+    rng = np.random.default_rng(3)
+    coeffs = rng.standard_normal((40, 52))
+    coords = np.stack([rng.uniform(-3, 43, 400), rng.uniform(-3, 55, 400)])
+    expected = ndimage.map_coordinates(coeffs, coords, order=order, mode="grid-wrap",
+                                       prefilter=False)
+    got = spline_resampler(coords, coeffs.shape, order) @ coeffs.ravel()
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_apply_all_equals_apply_one_by_one():
+    """Several images through one transform per image and one sparse product per type give
+    what each image gives on its own."""
+    psf = _psf_image(OPTICS, PIX / 5, 101)
+    op = MetacalOperator(psf, PIX / 5, PIX, step=STEP)
+    rng = np.random.default_rng(4)
+    images = [rng.standard_normal((61, 61)), rng.standard_normal((61, 61))]
+    together = op.apply_all(images)
+    for image, out in zip(images, together):
+        for t in MCAL_TYPES:
+            np.testing.assert_allclose(out[t], op.apply(image, t), rtol=0, atol=1e-13)
+    with pytest.raises(MetacalError, match="one shape"):
+        op.apply_all([images[0], images[0][:-1]])

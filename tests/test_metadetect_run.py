@@ -163,3 +163,28 @@ def test_bad_config_is_named():
 def test_public_entry_point_is_the_function():
     import bsm_ml.metadetect as md
     assert callable(md.run) and md.run is run
+
+
+def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
+    """With a variance map, snr_w is S[W I] over the post-fix noise at the galaxy's own pixel
+    (method.md 11): the left and right halves differ in variance by 4x, and each galaxy
+    sits closer to the step than its stamp half-width plus cell buffer."""
+    from bsm_ml.metadetect.run import metacal_operator
+    rng = np.random.default_rng(12)
+    positions = np.array([[138.0, 100.0], [162.0, 100.0]])  # 1.2" either side of the step
+    img, psf = _field(rng, n=300, positions=positions)
+    variance = np.where(np.arange(300)[None, :] < 150, 1.0, 4.0) * np.ones((300, 1))
+    img += rng.normal(0, 1.0, img.shape) * np.sqrt(variance)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=variance, meta={"exposure_id": "v", "sigma_w_arcsec": 0.2})
+    cat = run(exp, rng=np.random.default_rng(1))
+    op = metacal_operator(exp, MetadetectConfig())
+    s_pix = 0.2 / SCALE
+    for (x, y), var in zip(positions, (1.0, 4.0)):
+        rows = cat[np.hypot(cat.x - x, cat.y - y) < 3]
+        assert len(rows) == 5
+        for _, r in rows.iterrows():
+            post_fix = 2 * op.noise_gain(r.mcal_type) * var
+            sum_wi = r.flux_w * (1 - r.T_pix2 / (2 * s_pix**2))
+            np.testing.assert_allclose(r.snr_w, sum_wi / (np.sqrt(post_fix * np.pi) * s_pix),
+                                       rtol=1e-10)

@@ -19,6 +19,7 @@ detection get ``FLAGS['SEP_DEBLEND_DUPLICATE']`` (method.md 11).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pandas as pd
@@ -71,6 +72,12 @@ def gaussian_kernel(fwhm_pix: float) -> np.ndarray:
     r = np.arange(-half, half + 1)
     k = np.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / (2 * sigma**2))
     return k / k.sum()
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_kernel(fwhm_pix: float) -> np.ndarray:
+    """gaussian_kernel for detect_arrays, which needs it thousands of times (not mutated)."""
+    return gaussian_kernel(fwhm_pix)
 
 
 def _empty_arrays() -> dict:
@@ -180,11 +187,12 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
     err = _noise_map(noise, data.shape)
     # Dense fields: sep's default sub-object limit (1024) overflows.
     sep.set_sub_object_limit(4096)
-    kernel = gaussian_kernel(cfg.kernel_fwhm_pix) if cfg.kernel_fwhm_pix > 0 else None
+    kernel = _cached_kernel(cfg.kernel_fwhm_pix) if cfg.kernel_fwhm_pix > 0 else None
     # sep allocates its pixel stack up front (~44 bytes per entry): 2 entries per pixel of a
     # whole 4000^2 exposure would be 1.4 GB. Start small and grow only if a dense field
-    # overflows it; the detections do not depend on the stack size.
-    pixstack = max(300000, data.size // 16)
+    # overflows it; the detections do not depend on the stack size. A small cell cannot need
+    # more than 2 entries per pixel, and allocating 300000 per call doubled its extraction time.
+    pixstack = min(max(300000, data.size // 16), 2 * data.size)
     while True:
         sep.set_extract_pixstack(pixstack)
         try:

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import numpy as np
 import scipy.fft as sfft
@@ -104,6 +105,43 @@ def _bspline_k(w: np.ndarray, order: int) -> np.ndarray:
     if order == 3:
         return (4.0 + 2.0 * np.cos(w)) / 6.0
     return (66.0 + 52.0 * np.cos(w) + 2.0 * np.cos(2.0 * w)) / 120.0
+
+
+def _bspline(x: np.ndarray, order: int) -> np.ndarray:
+    """The centred cardinal B-spline of ``order`` (3 or 5) at x (support |x| < (order + 1) / 2)."""
+    half = (order + 1) / 2
+    out = np.zeros_like(x, dtype=np.float64)
+    for k in range(order + 2):
+        out += (-1) ** k * math.comb(order + 1, k) * np.maximum(x + half - k, 0.0) ** order
+    return out / math.factorial(order)
+
+
+def spline_resampler(coords: np.ndarray, grid_shape, order: int):
+    """Sparse matrix evaluating a B-spline of ``order`` with coefficients on a periodic grid.
+
+    ``coords`` (2, N): fractional (row, column) positions in grid samples. The returned CSR
+    matrix M (N x grid size) gives the spline values M @ c.ravel() for coefficients c of
+    ``grid_shape``: what ``scipy.ndimage.map_coordinates(c, coords, order=order,
+    mode='grid-wrap', prefilter=False)`` computes, as one sparse product that applies to
+    many coefficient arrays at once (MetaCalibration resamples the image and the noise-fix
+    image of a cell at the same positions, and every cell of an exposure has the same shape).
+    """
+    import scipy.sparse as sp
+    fy, fx = grid_shape
+    n = coords.shape[1]
+    taps = np.arange(order + 1) - (order - 1) // 2             # offsets of the floor sample
+    weights, indices = [], []
+    for axis, size in ((0, fy), (1, fx)):
+        u = coords[axis]
+        base = np.floor(u).astype(np.int64)
+        weights.append(_bspline((u - base)[:, None] - taps[None, :], order))   # (N, taps)
+        indices.append((base[:, None] + taps[None, :]) % size)
+    wy, wx = weights
+    iy, ix = indices
+    data = (wy[:, :, None] * wx[:, None, :]).reshape(n, -1)
+    cols = (iy[:, :, None] * fx + ix[:, None, :]).reshape(n, -1)
+    rows = np.repeat(np.arange(n), data.shape[1])
+    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(n, fy * fx))
 
 
 def _check_psf(psf_image, psf_pixel_scale, pixel_scale) -> np.ndarray:
@@ -320,38 +358,93 @@ class MetacalOperator:
         self._kernels[key] = out
         return out
 
+    def inverse_shear(self, mcal_type: str) -> np.ndarray:
+        """S^-1 of a type's shear (x, y order), cached."""
+        key = ("sinv", mcal_type)
+        if key not in self._impulse:
+            self._impulse[key] = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
+        return self._impulse[key]
+
+    def _kept_modes(self, f: np.ndarray, padded) -> np.ndarray:
+        """The k-modes the kernels keep (|q| <= q_cut, the same for every type), gathered from
+        the rfft2 ``f`` of an image zero-padded to ``padded``."""
+        kern, _, gth = self._kernel(padded, "noshear")
+        spec = np.empty(kern.shape, dtype=np.complex128)
+        nd = gth["n_direct"]
+        spec[:, :nd] = f[gth["ky"][:, None], gth["kx_direct"][None, :]]
+        spec[:, nd:] = np.conj(f[gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
+        return spec
+
+    def _fine_coefficients(self, modes: np.ndarray, padded, mcal_type: str) -> np.ndarray:
+        """Q_t on the oversampled grid (B-spline coefficients for the sheared types) from an
+        image's :meth:`_kept_modes`."""
+        kern, ky_max, _ = self._kernel(padded, mcal_type)
+        spec = modes * kern
+        s = self.oversample
+        fy, fx = s * padded[0], s * padded[1]
+        z = np.zeros((fy, fx // 2 + 1), dtype=np.complex128)
+        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
+        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
+        return sfft.irfft2(z, s=(fy, fx))
+
+    def _resampler(self, shape, mcal_type: str):
+        """Sparse map from the fine coefficients to the output pixels of a sheared type."""
+        key = ("resample", tuple(shape), mcal_type)
+        if key not in self._kernels:
+            padded = self._padded_shape(shape)
+            s = self.oversample
+            # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
+            # fine-grid node m sits at m / s - c.
+            sinv = self.inverse_shear(mcal_type)
+            m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
+            c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
+            offset = s * c - m_yx @ c
+            jj, ii = np.indices(shape)
+            coords = m_yx @ np.stack([jj.ravel(), ii.ravel()]).astype(np.float64) \
+                + offset[:, None]
+            self._kernels[key] = spline_resampler(coords, (s * padded[0], s * padded[1]),
+                                                  self.spline_order)
+        return self._kernels[key]
+
+    def apply_all(self, images: list) -> list[dict]:
+        """MetaCalibration images of every type for several finite images of one shape.
+
+        Returns one ``{type: image}`` per input. Each input is Fourier transformed once for
+        all five types, and the sheared types resample all inputs in one sparse product.
+        """
+        images = [np.asarray(im, dtype=np.float64) for im in images]
+        shape = images[0].shape
+        if any(im.shape != shape for im in images):
+            raise MetacalError("apply_all: the images must have one shape")
+        padded = self._padded_shape(shape)
+        modes = [self._kept_modes(sfft.rfft2(im, s=padded), padded) for im in images]
+        s = self.oversample
+        out = [{} for _ in images]
+        for t in MCAL_TYPES:
+            coeffs = [self._fine_coefficients(m, padded, t) for m in modes]
+            if t == "noshear":
+                # Its output pixels are fine-grid nodes: no resampling.
+                for o, c in zip(out, coeffs):
+                    o[t] = np.ascontiguousarray(c[:shape[0] * s:s, :shape[1] * s:s])
+                continue
+            values = self._resampler(shape, t) @ np.stack([c.ravel() for c in coeffs], axis=1)
+            for o, v in zip(out, values.T):
+                o[t] = v.reshape(shape)
+        return out
+
     def apply(self, image: np.ndarray, mcal_type: str) -> np.ndarray:
         """MetaCalibration image of type ``mcal_type`` for a finite image (same shape, float64).
 
         No noise fix, no mask handling: see :func:`metacalibrate`.
         """
         image = np.asarray(image, dtype=np.float64)
-        shape = image.shape
-        padded = self._padded_shape(shape)
-        kern, ky_max, gth = self._kernel(padded, mcal_type)
-        f = sfft.rfft2(image, s=padded)
-        spec = np.empty(kern.shape, dtype=np.complex128)
-        nd = gth["n_direct"]
-        spec[:, :nd] = f[gth["ky"][:, None], gth["kx_direct"][None, :]]
-        spec[:, nd:] = np.conj(f[gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
-        spec *= kern
+        padded = self._padded_shape(image.shape)
+        modes = self._kept_modes(sfft.rfft2(image, s=padded), padded)
+        coeffs = self._fine_coefficients(modes, padded, mcal_type)
         s = self.oversample
-        fy, fx = s * padded[0], s * padded[1]
-        z = np.zeros((fy, fx // 2 + 1), dtype=np.complex128)
-        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
-        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
-        coeffs = sfft.irfft2(z, s=(fy, fx))
         if mcal_type == "noshear":
-            return np.ascontiguousarray(coeffs[:shape[0] * s:s, :shape[1] * s:s])
-        # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
-        # fine-grid node m sits at m / s - c.
-        sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
-        m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
-        c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
-        offset = s * c - m_yx @ c
-        return ndimage.affine_transform(coeffs, m_yx, offset=offset, output_shape=shape,
-                                        order=self.spline_order, mode="grid-wrap",
-                                        prefilter=False)
+            return np.ascontiguousarray(coeffs[:image.shape[0] * s:s, :image.shape[1] * s:s])
+        return (self._resampler(image.shape, mcal_type) @ coeffs.ravel()).reshape(image.shape)
 
     def impulse_response(self, mcal_type: str) -> np.ndarray:
         """Response to a unit pixel at the centre of a (4 pad + 1)^2 image (cached)."""
@@ -523,21 +616,22 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
     if not np.all(np.isfinite(var_map[good]) & (var_map[good] > 0)):
         raise MetacalError("variance must be positive and finite on unmasked pixels")
 
-    if method == "galsim":
-        def run(img):
-            return metacal_galsim_reference(img, operator)
-    else:
-        def run(img):
-            return {t: operator.apply(img, t) for t in MCAL_TYPES}
-
-    images = run(image)
+    inputs = [image]
     if fixnoise:
         if unit_noise is None:
             unit_noise = rng.standard_normal(image.shape)
         noise = unit_noise * np.sqrt(np.where(good, var_map, 0.0))
-        processed = run(np.ascontiguousarray(np.rot90(noise)))
+        inputs.append(np.ascontiguousarray(np.rot90(noise)))
+    if method == "galsim":
+        outputs = [metacal_galsim_reference(im, operator) for im in inputs]
+    elif image.shape[0] == image.shape[1]:
+        outputs = operator.apply_all(inputs)
+    else:
+        outputs = [operator.apply_all([im])[0] for im in inputs]
+    images = outputs[0]
+    if fixnoise:
         for t in MCAL_TYPES:
-            images[t] = images[t] + np.rot90(processed[t], k=-1)
+            images[t] = images[t] + np.rot90(outputs[1][t], k=-1)
 
     factor = 2.0 if fixnoise else 1.0
     scalar = np.ndim(variance) == 0

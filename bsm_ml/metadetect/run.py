@@ -91,9 +91,14 @@ class MetadetectConfig:
         return cfg
 
 
+@functools.lru_cache(maxsize=16)
+def _inverse_shear(g1: float, g2: float) -> np.ndarray:
+    return np.linalg.inv(shear_matrix(g1, g2))
+
+
 def _unshear(x, y, g1, g2, xc, yc):
     """Map positions in a sheared image back through the MetaCalibration shear about (xc, yc)."""
-    inverse = np.linalg.inv(shear_matrix(g1, g2))
+    inverse = _inverse_shear(g1, g2)
     dx, dy = inverse @ np.stack([x - xc, y - yc])
     return xc + dx, yc + dy
 
@@ -176,34 +181,24 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), key]))
 
 
-def _sub_exposure(exposure: Exposure, ext) -> Exposure:
-    y0, y1, x0, x1 = ext
-    var = exposure.variance
-    return Exposure(
-        image=exposure.image[y0:y1, x0:x1], psf_image=exposure.psf_image,
-        psf_pixel_scale=exposure.psf_pixel_scale, pixel_scale=exposure.pixel_scale,
-        variance=var if np.ndim(var) == 0 else var[y0:y1, x0:x1],
-        zero_point=exposure.zero_point,
-        mask=None if exposure.mask is None else exposure.mask[y0:y1, x0:x1],
-        meta=exposure.meta)
+#: Stamps measured per vectorised KSB call in :func:`run` (~4 MB of 21 x 21 stamps).
+_STAMPS_PER_BATCH = 2048
 
 
-def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: MetadetectConfig,
-                  sigma_w: float, operator: MetacalOperator,
-                  unit_noise: np.ndarray) -> list[dict]:
-    """The catalogues of one cell's five images (positions in exposure pixels).
-
-    The Kron photometry of a galaxy larger than the cell is truncated at the cell edge; the
-    science cut uses the fixed-weight flux and S/N, which the cell does not truncate.
+def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int,
+                 operator: MetacalOperator, unit_noise: np.ndarray) -> list[dict]:
+    """Detections and stamps of one cell's five images (positions in cell pixels).
 
     ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
-    exposure pixels, belong to this cell's core.
+    exposure pixels, belong to this cell's core. Each part holds the kept detections' sep
+    columns, their stamps (``size`` pixels) and what :func:`_measured_rows` needs; the moments
+    are measured later for all cells of the exposure at once (one vectorised call instead of
+    thousands of small ones).
     """
     mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
                        operator=operator, unit_noise=unit_noise)
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
-    size = stamp_size(sigma_w, cell_exp.pixel_scale, cfg.stamp_sigmas)
     out = []
     for mcal_type in MCAL_TYPES:
         image = mc.images[mcal_type]
@@ -217,32 +212,58 @@ def _measure_cell(cell_exp: Exposure, owns, ext, exposure_shape, cfg: Metadetect
         keep = owns(ux + ext[2], uy + ext[0])
         if not keep.any():
             continue
-        # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
-        # measurement, so one DataFrame is built per exposure in run().
         det = {c: v[keep] for c, v in det.items()}
         positions = np.column_stack([det["x"], det["y"]])
         stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
-        shapes = measure_stamp_arrays(stamps, pixel_scale=cell_exp.pixel_scale,
-                                      sigma_w_arcsec=sigma_w, centres=positions - origins,
-                                      masks=stamp_masks)
-        rec = {c: v for c, v in det.items() if c not in ("x", "y", "flags")}
-        rec.update({c: v for c, v in shapes.items() if c not in ("x", "y", "flags")})
-        rec["x"] = shapes["x"] + origins[:, 0] + ext[2]
-        rec["y"] = shapes["y"] + origins[:, 1] + ext[0]
-        # sep's truncation flag refers to the cell's edge, which is not a property of the
-        # galaxy and flips between sheared copies (it made 2% of the galaxies cross the cut
-        # between 1p and 1m); keep it only where the stamp reaches the exposure's own edge.
-        det_flags = det["flags"] & ~np.int64(FLAGS["IMAGE_EDGE"])
-        x_exp, y_exp = origins[:, 0] + ext[2], origins[:, 1] + ext[0]
-        h_exp, w_exp = exposure_shape
-        off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
-        det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
-        rec["flags"] = det_flags | shapes["flags"]
-        rec["snr_w"] = fixed_weight_snr(shapes, mc.noise_variance[mcal_type],
-                                        sigma_w / cell_exp.pixel_scale)
-        rec["mcal_type"] = np.full(len(det["x"]), mcal_type, dtype=object)
-        out.append(rec)
+        out.append(dict(det=det, stamps=stamps, stamp_masks=stamp_masks, origins=origins,
+                        centres=positions - origins, ext=ext, mcal_type=mcal_type,
+                        noise_variance=mc.noise_variance[mcal_type]))
     return out
+
+
+def _measured_rows(part: dict, shapes: dict, exposure_shape, size: int,
+                   s_pix: float) -> dict:
+    """Catalogue columns (arrays; positions in exposure pixels) of one part of
+    :func:`_detect_cell`, given the KSB measurement of its stamps.
+
+    The Kron photometry of a galaxy larger than the cell is truncated at the cell edge; the
+    science cut uses the fixed-weight flux and S/N, which the cell does not truncate.
+    """
+    det, origins, (y0, _, x0, _) = part["det"], part["origins"], part["ext"]
+    rec = {c: v for c, v in det.items() if c not in ("x", "y", "flags")}
+    rec.update({c: v for c, v in shapes.items() if c not in ("x", "y", "flags")})
+    x_cell, y_cell = shapes["x"] + origins[:, 0], shapes["y"] + origins[:, 1]
+    rec["x"], rec["y"] = x_cell + x0, y_cell + y0
+    # sep's truncation flag refers to the cell's edge, which is not a property of the
+    # galaxy and flips between sheared copies (it made 2% of the galaxies cross the cut
+    # between 1p and 1m); keep it only where the stamp reaches the exposure's own edge.
+    det_flags = det["flags"] & ~np.int64(FLAGS["IMAGE_EDGE"])
+    x_exp, y_exp = origins[:, 0] + x0, origins[:, 1] + y0
+    h_exp, w_exp = exposure_shape
+    off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
+    det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
+    rec["flags"] = det_flags | shapes["flags"]
+    rec["snr_w"] = fixed_weight_snr({**shapes, "x": x_cell, "y": y_cell},
+                                    part["noise_variance"], s_pix)
+    rec["mcal_type"] = np.full(len(det["x"]), part["mcal_type"], dtype=object)
+    return rec
+
+
+def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: float,
+                   sigma_w: float) -> list[dict]:
+    """KSB-measure the stamps of all parts in one vectorised call (method.md 3); rows per part.
+
+    Each stamp is measured on its own (the centroid iteration freezes converged stamps), so
+    the result does not depend on which stamps share the call.
+    """
+    shapes = measure_stamp_arrays(np.concatenate([p["stamps"] for p in parts]),
+                                  pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w,
+                                  centres=np.concatenate([p["centres"] for p in parts]),
+                                  masks=np.concatenate([p["stamp_masks"] for p in parts]))
+    bounds = np.cumsum([0] + [len(p["centres"]) for p in parts])
+    return [_measured_rows(p, {k: v[i0:i1] for k, v in shapes.items()}, exposure_shape, size,
+                           sigma_w / pixel_scale)
+            for p, i0, i1 in zip(parts, bounds[:-1], bounds[1:])]
 
 
 def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
@@ -329,13 +350,22 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     unit_noise = rng.standard_normal(exposure.shape)
     # The reconvolution PSF and its kernels are the same for every cell and type: build once.
     operator = metacal_operator(exposure, cfg)
-    parts = []
-    for owns, (y0, y1, x0, x1) in layout:
-        parts.extend(_measure_cell(_sub_exposure(exposure, (y0, y1, x0, x1)), owns,
-                                   (y0, y1, x0, x1), exposure.shape, cfg, sigma_w, operator,
-                                   unit_noise[y0:y1, x0:x1]))
+    size = stamp_size(sigma_w, exposure.pixel_scale, cfg.stamp_sigmas)
+    parts, pending, n_pending = [], [], 0
+    for i, (owns, (y0, y1, x0, x1)) in enumerate(layout):
+        new = _detect_cell(exposure.cutout(y0, y1, x0, x1), owns, (y0, y1, x0, x1), cfg, size,
+                           operator, unit_noise[y0:y1, x0:x1])
+        pending.extend(new)
+        n_pending += sum(len(p["centres"]) for p in new)
+        # Measure in batches, so the stamps of a large exposure need not all be in memory.
+        if pending and (i == len(layout) - 1 or n_pending >= _STAMPS_PER_BATCH):
+            parts.extend(_measure_parts(pending, exposure.shape, size, exposure.pixel_scale,
+                                        sigma_w))
+            pending, n_pending = [], 0
     if not parts:
         return empty_catalogue()
+    # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
+    # measurement, so one DataFrame is built per exposure.
     cat = pd.DataFrame({k: np.concatenate([part[k] for part in parts]) for k in parts[0]})
     psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
                       image_pixel_scale=exposure.pixel_scale, sigma_w_arcsec=sigma_w)
