@@ -9,13 +9,8 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation]
-  n_fields: 69               # the fields run in this session (each field seed is independent of n_fields)
+  n_fields: 4000             # sigma_m <= 2e-3 needs ~56x the 69 fields of the first run (each field seed is independent of n_fields)
   seed: 11
 quick:
   n_fields: 4
 n_boot: 300
-# These catalogues were made before sep's aperture-truncation flag was restricted to the
-# exposure edge (object cells made it fire at cell edges); tolerating IMAGE_EDGE is the same cut
-# for these grid galaxies, which sit >= 3" from the exposure edge (STAMP_EDGE still applies).
-selection:
-  flags: 1024
