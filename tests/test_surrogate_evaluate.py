@@ -110,6 +110,9 @@ def test_evaluate_command_writes_tables_and_figure(tmp_path, capsys):
     assert (out / "evaluate.png").stat().st_size > 0
     assert (out / "evaluate_truth.png").stat().st_size > 0 and "truth_bins" in meta
     assert "per-galaxy residual with the PSF-sign truth" in printed
+    response = pd.read_csv(out / "evaluate_response.csv")
+    assert list(response["b"]) == ["gbt"] and np.isfinite(response["dm1_pred"]).all()
+    assert meta["correction_response"][0]["b"] == "gbt"
     assert main(["evaluate", str(tmp_path / "test.parquet"), str(model), "--bins",
                  "mag_w"]) == 2
     assert "COLUMN:N_BINS" in capsys.readouterr().err
@@ -145,3 +148,48 @@ def test_truth_residuals_pass_the_true_boost_and_fail_the_scalar(held_out):
     assert p["true"] > 1e-3 and p["scalar"] < 1e-10
     t = overall.set_index("b").loc["true"]
     assert abs(t["c_truth"]) < 3 * t["c_truth_err"]
+
+
+@pytest.fixture(scope="module")
+def sheared_pairs():
+    rng = np.random.default_rng(31)
+    return synthetic_catalogue(rng, n_fields=16, n_per_field=300, shear=(0.01, 0.0),
+                               variants=("shear_sign", "rotation"), psf_e=(0.06, 0.0))
+
+
+def _s1(cat):
+    return (cat["psm11"] * cat["p1"]).to_numpy()
+
+
+def test_correction_response_of_a_boost_that_sees_the_true_shear(sheared_pairs):
+    """b = 1 + k g1 / |g|: D = k (g1 / |g|) s1 responds to the true shear only, so
+    T1 = k <s1> / (|g| R), M11 = 0 and Delta m1 = -T1 exactly (the response is unchanged)."""
+    from bsm_ml.surrogate.evaluate import correction_response
+    cat, k = sheared_pairs, 0.05
+    b = 1.0 + k * cat["true_g1"].to_numpy() / 0.01
+    out = correction_response(cat, {"scalar": 1.0, "cheat": b}, n_boot=100).iloc[0]
+    ns = select(cat, Selection()) & (cat["mcal_type"] == "noshear").to_numpy()
+    R = expected_response()
+    expected = k * np.mean(_s1(cat)[ns]) / 0.01 / R
+    assert abs(out["T1"] / expected - 1) < 0.05
+    assert abs(out["M1"]) < 1e-12 and abs(out["Mbar1"]) < 1e-12
+    assert np.isnan(out["T2"]) and np.isnan(out["dm2_pred"])     # no g2 variants
+    np.testing.assert_allclose(out["dm1"], -out["T1"], rtol=1e-6)
+    np.testing.assert_allclose(out["dm1_pred"], out["dm1"], rtol=1e-6)
+
+
+def test_correction_response_of_a_boost_that_responds_to_chi1(sheared_pairs):
+    """b = 1 + k chi1: MetaCalibration sees the response of D = k chi1 s1 as the true shear
+    does (M11 = T1 within errors), so only the mean-response term moves m1: Delta m1 ~
+    (M11 + M22) / 2 - T1 = -M11 / 2 (M22 = 0: chi1 does not respond to g2)."""
+    from bsm_ml.surrogate.evaluate import correction_response
+    cat, k = sheared_pairs, 0.5
+    b = 1.0 + k * np.nan_to_num(cat["chi1"].to_numpy())
+    out = correction_response(cat, {"scalar": 1.0, "chi": b}, n_boot=100).iloc[0]
+    assert abs(out["T1"] - out["M1"]) < 3 * np.hypot(out["T1_err"], out["M1_err"]) + 1e-6
+    m22 = 2 * out["Mbar1"] - out["M1"]
+    assert abs(m22) < 1e-3 * abs(out["M1"])
+    assert abs(out["M1"]) > 10 * out["M1_err"]
+    # First order in D: the prediction matches the exact change to O(M^2).
+    assert abs(out["dm1_pred"] - out["dm1"]) < 0.05 * abs(out["dm1"])
+    assert abs(out["dm1"] + 0.5 * out["M1"]) < 0.1 * abs(out["dm1"])

@@ -34,15 +34,16 @@ from scipy import stats
 
 from ..calibrate.bias import bias_from_sums
 from ..calibrate.boost import bin_rows
-from ..calibrate.response import (_NS, _std, bootstrap_weights, reduce_catalogue,
-                                  shear_from_sums)
+from ..calibrate.response import (_1M, _1P, _2M, _2P, _NS, E1, E2, G1, N, _std,
+                                  bootstrap_weights, reduce_catalogue, shear_from_sums)
 from ..calibrate.selection import Selection, select
 from ..catalog import with_derived_columns
 from .compare import _pyplot
 from .features import psf_frame_view
 from .loss import quantile_bins
 
-__all__ = ["evaluate_boosts", "truth_residuals", "plot_evaluation", "plot_truth", "ESTIMATES"]
+__all__ = ["evaluate_boosts", "correction_response", "truth_residuals", "plot_evaluation",
+           "plot_truth", "ESTIMATES"]
 
 #: The estimators reported per boost (and per bin).
 ESTIMATES = ("m", "c1", "c2", "c_psf1", "c_psf2", "c_par", "c_perp", "R")
@@ -149,6 +150,79 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
         binned["dof"] = grouped.transform("size")
         binned["p_chi2"] = stats.chi2.sf(binned["chi2"], binned["dof"])
     return overall, binned
+
+
+def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection = Selection(),
+                        n_boot: int = 200, seed: int = 0,
+                        source: str = "catalogue") -> pd.DataFrame:
+    """Where a boost's Delta m comes from: the shear response of its change to the correction.
+
+    Against the first boost b_0, a boost b changes every corrected polarisation by
+    D = (b - b_0) P^sm p (per row, per mcal type; ``b`` per row when it is a model). The
+    estimator of ``bsm_ml.calibrate.bias`` then changes by
+
+        Delta m_a ~ M - T_a,    M = (M_11 + M_22) / 2,
+
+    with T_a = (<D_a>_noshear(+g) - <D_a>_noshear(-g)) / (g_a(+) - g_a(-)) / R the response
+    of D to the true shear of the +-g variants, M_aa = (<D_a>_ap - <D_a>_am) / (2 step) / R the
+    response that MetaCalibration measures (both pooled over the variants sheared along a,
+    like the response of m_a), and R the response of b_0 (method.md 5). A correction that
+    MetaCalibration calibrates exactly has T_a = M_aa; m uses the mean response of the two
+    components, so a D with M_11 != M_22 also moves m_a.
+
+    Returns one row per boost after the first with, per component a: ``Ta``, ``Ma`` (M_aa),
+    ``Mbara`` (M), each divided by R, ``dma_pred`` and ``dma`` (the exact change of m_a), with
+    paired bootstrap errors over fields (``_err``, from ``seed``); NaN for a component without
+    +-g variants.
+    """
+    names = list(b_rows)
+    if len(names) < 2:
+        raise ValueError("correction_response: needs a reference boost and at least one more")
+    sums = {name: reduce_catalogue(cat, b=b, selection=selection, source=source)
+            for name, b in b_rows.items()}
+    ref = sums[names[0]]
+    weights = bootstrap_weights(ref.n_fields, n_boot, np.random.default_rng(seed))
+    ref_sums = ref.resampled(weights=weights)
+    ref_est = bias_from_sums(ref_sums, ref.classes, ref.step)
+    rows = []
+    for name in names[1:]:
+        data = sums[name].resampled(weights=weights)
+        if data.shape != ref_sums.shape:
+            raise ValueError(f"{source}: boost {name!r} selects other fields or classes")
+        est = bias_from_sums(data, ref.classes, ref.step)
+        d = ref_sums[..., E1:E2 + 1] - data[..., E1:E2 + 1]          # sums of D, (..., 2)
+        n = ref_sums[..., N]
+        row = {"b": name}
+        for a in (0, 1):
+            sign = ref.classes[f"g{a + 1}_sign"].to_numpy()
+            nan = np.full(len(ref_sums), np.nan)
+            row[f"dm{a + 1}"] = est[f"m{a + 1}"][..., 0] - ref_est[f"m{a + 1}"][..., 0]
+            if not ((sign > 0).any() and (sign < 0).any()):
+                for key in (f"T{a + 1}", f"M{a + 1}", f"Mbar{a + 1}", f"dm{a + 1}_pred"):
+                    row[key] = nan
+                continue
+            # The classes m_a uses, pooled as for its response.
+            sheared = sign != 0
+            R = shear_from_sums(ref_sums[:, sheared].sum(axis=1), ref.step).R[..., 0]
+            mean = (d[:, sheared].sum(axis=1)[..., 0, :]
+                    / n[:, sheared].sum(axis=1)[..., 0][..., None])       # (..., 5, 2)
+            m11 = (mean[:, _1P, 0] - mean[:, _1M, 0]) / (2 * ref.step) / R
+            m22 = (mean[:, _2P, 1] - mean[:, _2M, 1]) / (2 * ref.step) / R
+            g = {}
+            for label, keep in (("+", sign > 0), ("-", sign < 0)):
+                nk = n[:, keep, _NS, 0].sum(axis=1)
+                g[label] = (d[:, keep, _NS, 0, a].sum(axis=1) / nk,
+                            ref_sums[:, keep, _NS, 0, G1 + a].sum(axis=1) / nk)
+            row[f"T{a + 1}"] = (g["+"][0] - g["-"][0]) / (g["+"][1] - g["-"][1]) / R
+            row[f"M{a + 1}"] = (m11, m22)[a]
+            row[f"Mbar{a + 1}"] = 0.5 * (m11 + m22)
+            row[f"dm{a + 1}_pred"] = row[f"Mbar{a + 1}"] - row[f"T{a + 1}"]
+        out = {"b": name}
+        for key in ("T1", "M1", "Mbar1", "dm1_pred", "dm1", "T2", "M2", "Mbar2", "dm2_pred",
+                    "dm2"):
+            out[key], out[key + "_err"] = float(row[key][0]), float(_std(row[key]))
+        rows.append(out)
+    return pd.DataFrame(rows)
 
 
 def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,

@@ -8,9 +8,11 @@ CAT needs the five mcal types and matched shear-sign and PSF-sign variants (e.g.
 ``surrogate_holdout`` experiment's catalogue). Each model predicts b for every row; the scalar
 (default: the first model's training b_sm_scalar) is the reference of the changes. Prints m, c
 and c_psf per boost, c_par along the PSF, with the paired changes against the scalar, and chi^2
-of c_par over the bins of each column; ``--truth`` adds the per-galaxy residual with the
-PSF-sign truth (evaluate.truth_residuals). ``-o`` writes evaluate_overall.csv, evaluate_bins.csv,
-evaluate.json and evaluate.png (with --truth also evaluate_truth_bins.csv, evaluate_truth.png).
+of c_par over the bins of each column, and where each model's Delta m comes from
+(evaluate.correction_response); ``--truth`` adds the per-galaxy residual with the PSF-sign
+truth (evaluate.truth_residuals). ``-o`` writes evaluate_overall.csv, evaluate_bins.csv,
+evaluate_response.csv, evaluate.json and evaluate.png (with --truth also
+evaluate_truth_bins.csv, evaluate_truth.png).
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def run(args) -> int:
 
     from ..catalog import read_catalogue
     from . import load
-    from .evaluate import evaluate_boosts, plot_evaluation, plot_truth, truth_residuals
+    from .evaluate import (correction_response, evaluate_boosts, plot_evaluation, plot_truth,
+                           truth_residuals)
 
     models = {Path(p).stem: load(p) for p in args.models}
     scalar = (args.scalar_b if args.scalar_b is not None
@@ -68,6 +71,9 @@ def run(args) -> int:
     overall, binned = evaluate_boosts(cat, b_rows, bins=parse_bins(args.bins),
                                       selection=selection_from_args(args), n_boot=args.n_boot,
                                       seed=args.seed, source=args.catalogue)
+    # Where Delta m comes from (needs +-g variants; the first boost is the reference).
+    response = correction_response(cat, b_rows, selection=selection_from_args(args),
+                                   n_boot=args.n_boot, seed=args.seed, source=args.catalogue)
     truth = None
     if args.truth:
         R = float(overall["R"].iloc[0])  # the response barely depends on b
@@ -78,6 +84,9 @@ def run(args) -> int:
         print(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
                        "c_psf2_err", "c_par", "c_par_err", "d_c_par", "d_c_par_err",
                        "c_perp", "c_perp_err"]].to_string(index=False))
+        print("\nshear response of each model's change D to the correction (/ R), true (T) and "
+              "MetaCalibration's (M, Mbar = mean of the components); dm_pred = Mbar - T:")
+        print(response.to_string(index=False))
         chi = binned.groupby(["column", "b"], sort=False)[["chi2", "dof", "p_chi2"]].first()
         print("\nc_par over the bins of each column (chi2 = sum (c_par / err)^2):")
         print(chi.to_string())
@@ -91,11 +100,13 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         overall.to_csv(out / "evaluate_overall.csv", index=False)
         binned.to_csv(out / "evaluate_bins.csv", index=False)
+        response.to_csv(out / "evaluate_response.csv", index=False)
         meta = {"catalogue": str(args.catalogue), "models": list(map(str, args.models)),
                 "scalar_b": scalar, "n_boot": args.n_boot,
                 "command": "bsm-ml " + " ".join(args.argv),
                 "overall": json.loads(overall.to_json(orient="records")),
-                "bins": json.loads(binned.to_json(orient="records"))}
+                "bins": json.loads(binned.to_json(orient="records")),
+                "correction_response": json.loads(response.to_json(orient="records"))}
         if truth is not None:
             truth[1].to_csv(out / "evaluate_truth_bins.csv", index=False)
             plot_truth(truth[1], out / "evaluate_truth.png")
