@@ -223,3 +223,31 @@ def test_apply_all_equals_apply_one_by_one():
             np.testing.assert_allclose(out[t], op.apply(image, t), rtol=0, atol=1e-13)
     with pytest.raises(MetacalError, match="one shape"):
         op.apply_all([images[0], images[0][:-1]])
+
+
+def test_sheared_noise_level_responds_to_the_step_with_an_anisotropic_psf(euclid_noise):
+    """Measured on the pixels: with the e = 0.2 PSF the post-fix noise variance of 1p exceeds
+    that of 1m by ~3.6% (first order in step x eps_PSF; a true shear leaves the noise alone),
+    as the operator's noise gains predict; run.measurement_variance removes it from the
+    thresholds and S/N."""
+    from bsm_ml.metadetect.run import measurement_variance
+    sigma, fixed, _ = euclid_noise
+    inner = {t: fixed.images[t][40:-40, 40:-40] for t in ("1p", "1m", "2p", "2m")}
+
+    def ratio(a, b):
+        """var(a) / var(b) - 1 and its error from the scatter of 4 x 4 blocks."""
+        n = a.shape[0] // 4
+        blocks = [np.var(a[i * n:(i + 1) * n, j * n:(j + 1) * n])
+                  / np.var(b[i * n:(i + 1) * n, j * n:(j + 1) * n]) - 1
+                  for i in range(4) for j in range(4)]
+        return np.var(a) / np.var(b) - 1, np.std(blocks, ddof=1) / 4
+
+    measured, err = ratio(inner["1p"], inner["1m"])
+    predicted = fixed.noise_variance["1p"] / fixed.noise_variance["1m"] - 1
+    assert predicted > 0.03
+    assert abs(measured - predicted) < 3 * err, (measured, predicted, err)
+    assert err < 0.25 * predicted                       # the test resolves the effect
+    other, err2 = ratio(inner["2p"], inner["2m"])       # the PSF is sheared along e1 only
+    assert abs(other) < 3 * err2 + 0.1 * predicted
+    used = measurement_variance(fixed.noise_variance)
+    assert used["1p"] == used["1m"] and used["noshear"] == fixed.noise_variance["noshear"]

@@ -167,6 +167,7 @@ def test_public_entry_point_is_the_function():
 
 def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
     """With a variance map, snr_w is S[W I] over the post-fix noise at the galaxy's own pixel
+    (pair-averaged over the sheared types)
     (method.md 11): the left and right halves differ in variance by 4x, and each galaxy
     sits closer to the step than its stamp half-width plus cell buffer."""
     from bsm_ml.metadetect.run import metacal_operator
@@ -184,7 +185,11 @@ def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
         rows = cat[np.hypot(cat.x - x, cat.y - y) < 3]
         assert len(rows) == 5
         for _, r in rows.iterrows():
-            post_fix = 2 * op.noise_gain(r.mcal_type) * var
+            # The pair mean (run.measurement_variance): the PSF is anisotropic, so 1p and 1m
+            # differ in noise by ~0.9% and a per-type variance fails this at rtol 1e-10.
+            pair = {"1p": ("1p", "1m"), "1m": ("1p", "1m"), "2p": ("2p", "2m"),
+                    "2m": ("2p", "2m")}.get(r.mcal_type, (r.mcal_type,))
+            post_fix = 2 * np.mean([op.noise_gain(t) for t in pair]) * var
             sum_wi = r.flux_w * (1 - r.T_pix2 / (2 * s_pix**2))
             np.testing.assert_allclose(r.snr_w, sum_wi / (np.sqrt(post_fix * np.pi) * s_pix),
                                        rtol=1e-10)

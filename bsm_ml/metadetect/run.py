@@ -197,12 +197,13 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
     """
     mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
                        operator=operator, unit_noise=unit_noise)
+    noise_variance = measurement_variance(mc.noise_variance)
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
     out = []
     for mcal_type in MCAL_TYPES:
         image = mc.images[mcal_type]
-        det = detect_arrays(image, np.sqrt(mc.noise_variance[mcal_type]),
+        det = detect_arrays(image, np.sqrt(noise_variance[mcal_type]),
                             pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
                             mask=mc.mask, config=cfg.detect)
         if len(det["x"]) == 0:
@@ -217,7 +218,7 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
         stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
         out.append(dict(det=det, stamps=stamps, stamp_masks=stamp_masks, origins=origins,
                         centres=positions - origins, ext=ext, mcal_type=mcal_type,
-                        noise_variance=mc.noise_variance[mcal_type]))
+                        noise_variance=noise_variance[mcal_type]))
     return out
 
 
@@ -264,6 +265,25 @@ def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: fl
     return [_measured_rows(p, {k: v[i0:i1] for k, v in shapes.items()}, exposure_shape, size,
                            sigma_w / pixel_scale)
             for p, i0, i1 in zip(parts, bounds[:-1], bounds[1:])]
+
+
+def measurement_variance(noise_variance: dict) -> dict:
+    """The noise variance that detection thresholds and S/N use in each mcal type: the mean of
+    each sheared pair (1p with 1m, 2p with 2m), the noshear image's own.
+
+    With an anisotropic reconvolution PSF the post-fix noise of a sheared image depends on the
+    shear at first order (d ln var / d gamma_1 = 8.9 eps_PSF,1 for the Euclid-like Airy: the
+    shear moves the dilated target against the anisotropic PSF it divides by), while a true
+    shear leaves the noise alone. Thresholds and S/N relative to each image's own noise would
+    then respond to the MetaCalibration step but not to the true shear, and so would every
+    quantity that depends on them (detection footprints, Kron radii, r_half, the S/N cut and
+    models using them). The pair mean has no first-order dependence on the step.
+    """
+    out = dict(noise_variance)
+    for plus, minus in (("1p", "1m"), ("2p", "2m")):
+        mean = 0.5 * (noise_variance[plus] + noise_variance[minus])
+        out[plus] = out[minus] = mean
+    return out
 
 
 def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
