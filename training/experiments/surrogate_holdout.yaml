@@ -13,7 +13,7 @@ sim:
   shear_angle_deg: [0.0, 45.0]
   lens_positions: true
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 64
+  n_fields: 128
   seed: 72
 quick:
   n_fields: 2
