@@ -95,6 +95,7 @@ def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
     t, s, _ = null_target(sub)
     m = GBTBoost(learning_rate=1.0, max_iter=1, min_samples_leaf=2000).fit(cat)
     tr, _ = m._split(len(t))
+    assert m.metrics_["validation_split"] == "rows"
     assert m.baseline_ == pytest.approx(np.sum(t[tr]) / np.sum(s[tr]), rel=1e-12)
     F = feature_table(sub, m.features_)
     b = m.predict(F)
@@ -202,3 +203,29 @@ def test_nn_starts_at_the_scalar_and_leaves_no_files(small, tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path)
     NNBoost(max_epochs=1).fit(small[0])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_validation_split_takes_whole_groups():
+    """Early stopping is validated on whole fields (matched variants share galaxies and
+    field-level features), about validation_fraction of the rows, reproducibly."""
+    rng = np.random.default_rng(9)
+    groups = rng.integers(0, 40, 5000).astype(str)
+    m = GBTBoost(validation_fraction=0.2, random_state=3)
+    tr, va = m._split(len(groups), groups)
+    assert len(np.intersect1d(groups[tr], groups[va])) == 0
+    assert sorted(np.r_[tr, va]) == list(range(len(groups)))
+    assert 0.15 < len(va) / len(groups) < 0.3
+    again = m._split(len(groups), groups)
+    assert np.array_equal(again[1], va)
+    with pytest.raises(ValueError, match="at least 2 groups"):
+        m._split(10, np.zeros(10, dtype=str))
+    tr_rows, va_rows = m._split(len(groups))          # no groups: rows
+    assert abs(len(va_rows) - 1000) <= 1
+
+
+def test_validation_by_field_on_a_catalogue(small):
+    cat, _ = small
+    m = GBTBoost(max_iter=5, validation_by="field_id").fit(cat)
+    assert m.metrics_["validation_split"] == "groups"
+    with pytest.raises(ValueError, match="no_such_column"):
+        GBTBoost(max_iter=5, validation_by="no_such_column").fit(cat)

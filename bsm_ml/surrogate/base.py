@@ -13,6 +13,7 @@ from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
 
 from ..calibrate.selection import Selection
+from ..catalog import require_columns
 from .features import (CHI_PAR_FEATURES, FEATURE_SCHEMA, check_features, feature_table,
                        null_target, training_rows)
 from .loss import binned_null_chi2, null_scalar
@@ -63,8 +64,15 @@ class BoostModel(BaseEstimator):
     kind = None  # "gbt" or "nn", set by subclasses (the store uses it)
 
     # -- fitting ---------------------------------------------------------------------------
-    def fit(self, X, t=None, s=None, *, selection: Selection = Selection()):
-        """Fit b(x) (see the class docstring for the two call forms). Returns self."""
+    def fit(self, X, t=None, s=None, *, selection: Selection = Selection(), groups=None):
+        """Fit b(x) (see the class docstring for the two call forms). Returns self.
+
+        ``groups``: one label per row (of X, or of the catalogue's training rows); the
+        validation split for early stopping then takes whole groups. For a catalogue the
+        estimator parameter ``validation_by`` (a column, e.g. ``"field_id"``) gives them: the
+        matched variants of a field share galaxies and field-level features (noise, PSF), so
+        a split by rows lets the validation set see what training saw. Default: rows.
+        """
         features = check_features(self.features, self.mode)
         if _is_catalogue(X):
             if t is not None or s is not None:
@@ -73,6 +81,10 @@ class BoostModel(BaseEstimator):
             sub = X[training_rows(X, selection)]
             t, s, has_truth = null_target(sub)
             F = feature_table(sub, features)
+            by = getattr(self, "validation_by", None)
+            if groups is None and by is not None:
+                require_columns(sub, (by,), "catalogue (validation_by)")
+                groups = np.asarray(sub[by].astype(str))
         else:
             if t is None or s is None:
                 raise ValueError("fit(X, t, s): t and s are required with a feature array")
@@ -85,9 +97,15 @@ class BoostModel(BaseEstimator):
             warnings.warn(f"{type(self).__name__}: chi_par is a feature but the catalogue has "
                           "no simulation truth (chi_round1, chi_round2): the model will erase "
                           "shape noise and shear (method.md 8)", UserWarning, stacklevel=2)
+        if groups is not None:
+            groups = np.asarray(groups)
+            if groups.shape != (len(F),):
+                raise ValueError(f"fit: groups must have one label per training row "
+                                 f"({len(F)}), got shape {groups.shape}")
         good = np.all(np.isfinite(F), axis=1) & np.isfinite(t) & (s > 0)
         n_dropped = int(np.sum(~good))
         F, t, s = F[good], t[good], s[good]
+        groups = None if groups is None else groups[good]
         if len(F) < MIN_TRAINING_ROWS:
             raise ValueError(f"fit: only {len(F)} usable training rows (need >= "
                              f"{MIN_TRAINING_ROWS}; {n_dropped} dropped for s <= 0 or "
@@ -96,20 +114,34 @@ class BoostModel(BaseEstimator):
         self.n_features_in_ = len(features)
         self.feature_schema_ = {k: FEATURE_SCHEMA[k] for k in ("name", "version")}
         self.data_hash_ = data_hash(F, t, s)
-        self._fit_features(F, t, s)
+        self._fit_features(F, t, s, self._split(len(F), groups))
         self.metrics_ = self._metrics(F, t, s, n_dropped)
+        self.metrics_["validation_split"] = "rows" if groups is None else "groups"
         # Whether t was the per-galaxy PSF-induced polarisation (simulation truth) or chi_par.
         self.metrics_["simulation_truth"] = has_truth
         return self
 
-    def _split(self, n):
-        """Training / validation indices (a seeded permutation; ``validation_fraction``)."""
-        perm = np.random.default_rng(self.random_state).permutation(n)
-        n_val = int(round(self.validation_fraction * n))
-        if not 0 < n_val < n:
-            raise ValueError(f"validation_fraction={self.validation_fraction} leaves no "
-                             f"training or validation rows out of {n}")
-        return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+    def _split(self, n, groups=None):
+        """Training / validation indices: a seeded permutation of the rows, or of the groups
+        (whole groups go to validation until ``validation_fraction`` of the rows is reached)."""
+        rng = np.random.default_rng(self.random_state)
+        if groups is None:
+            perm = rng.permutation(n)
+            n_val = int(round(self.validation_fraction * n))
+            if not 0 < n_val < n:
+                raise ValueError(f"validation_fraction={self.validation_fraction} leaves no "
+                                 f"training or validation rows out of {n}")
+            return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+        labels, code = np.unique(groups, return_inverse=True)
+        if len(labels) < 2:
+            raise ValueError(f"fit: a validation split by groups needs at least 2 groups, got "
+                             f"{len(labels)}")
+        order = rng.permutation(len(labels))
+        sizes = np.bincount(code, minlength=len(labels))[order]
+        n_groups = int(np.searchsorted(np.cumsum(sizes), self.validation_fraction * n) + 1)
+        n_groups = min(max(n_groups, 1), len(labels) - 1)
+        val = np.isin(code, order[:n_groups])
+        return np.flatnonzero(~val), np.flatnonzero(val)
 
     def _metrics(self, F, t, s, n_dropped, n_bins=20):
         """Training metrics: scalar b_sm and the binned residual chi^2 per feature for the

@@ -41,6 +41,8 @@ class GBTBoost(BoostModel):
     learning_rate, max_iter, max_leaf_nodes, min_samples_leaf, l2_regularization, max_bins :
         passed to HistGradientBoostingRegressor (min_samples_leaf counts galaxies).
     validation_fraction : held-out fraction for early stopping (seeded split).
+    validation_by : None (split rows) or a catalogue column (e.g. ``"field_id"``) whose groups
+        go to the validation split whole (``BoostModel.fit``).
     n_iter_no_change : early-stopping patience in iterations.
     random_state : int seed (split and binning subsample).
 
@@ -54,7 +56,7 @@ class GBTBoost(BoostModel):
 
     def __init__(self, mode="data", features=None, *, learning_rate=0.1, max_iter=500,
                  max_leaf_nodes=8, min_samples_leaf=2000, l2_regularization=0.0, max_bins=255,
-                 validation_fraction=0.2, n_iter_no_change=20, random_state=0):
+                 validation_fraction=0.2, validation_by=None, n_iter_no_change=20, random_state=0):
         self.mode = mode
         self.features = features
         self.learning_rate = learning_rate
@@ -64,12 +66,13 @@ class GBTBoost(BoostModel):
         self.l2_regularization = l2_regularization
         self.max_bins = max_bins
         self.validation_fraction = validation_fraction
+        self.validation_by = validation_by
         self.n_iter_no_change = n_iter_no_change
         self.random_state = random_state
 
-    def _fit_features(self, F, t, s):
+    def _fit_features(self, F, t, s, split):
         y, w = leaf_target(t, s)
-        tr, va = self._split(len(F))
+        tr, va = split
         est = HistGradientBoostingRegressor(
             loss="squared_error", learning_rate=self.learning_rate, max_iter=self.max_iter,
             max_leaf_nodes=self.max_leaf_nodes, min_samples_leaf=self.min_samples_leaf,

@@ -204,6 +204,8 @@ class NNBoost(BoostModel):
     n_proj, n_bins : random projections per step and quantile bins per projection.
     max_epochs, patience : epoch cap and early-stopping patience (epochs without improvement).
     validation_fraction : held-out fraction (seeded split).
+    validation_by : None (split rows) or a catalogue column (e.g. ``"field_id"``) whose groups
+        go to the validation split whole (``BoostModel.fit``).
     n_val_bins : quantile bins per feature of the held-out monitor (the binned null test).
     random_state : int seed of every random draw.
     accelerator : Lightning accelerator ("auto": GPU if present, else CPU).
@@ -218,7 +220,7 @@ class NNBoost(BoostModel):
 
     def __init__(self, mode="data", features=None, *, hidden=(32, 32), learning_rate=5e-3,
                  weight_decay=1e-4, batch_size=32768, n_proj=2, n_bins=6, max_epochs=300,
-                 patience=40, validation_fraction=0.2, n_val_bins=20, random_state=0,
+                 patience=40, validation_fraction=0.2, validation_by=None, n_val_bins=20, random_state=0,
                  accelerator="auto", n_threads=1):
         self.mode = mode
         self.features = features
@@ -231,15 +233,16 @@ class NNBoost(BoostModel):
         self.max_epochs = max_epochs
         self.patience = patience
         self.validation_fraction = validation_fraction
+        self.validation_by = validation_by
         self.n_val_bins = n_val_bins
         self.random_state = random_state
         self.accelerator = accelerator
         self.n_threads = n_threads
 
-    def _fit_features(self, F, t, s):
+    def _fit_features(self, F, t, s, split):
         import lightning.pytorch as pl
 
-        tr, va = self._split(len(F))
+        tr, va = split
         with _quiet_deterministic(self.n_threads):
             pl.seed_everything(self.random_state, verbose=False)
             net = _Net(F.shape[1], tuple(self.hidden))
