@@ -8,6 +8,9 @@ through the MetaCalibration shear (which acts about the cell centre, method.md s
 galaxy near a core boundary is kept by the same cell in all five catalogues. The five catalogues
 are never matched.
 
+Detection thresholds and S/N use each image's post-fix noise, averaged over each sheared pair
+(:func:`measurement_variance`), so that they do not respond to the MetaCalibration step.
+
 Selection (magnitude, S/N, flags) is not applied here: every detection is written with its flags,
 and ``bsm_ml.calibrate.selection`` selects each catalogue on its own rows, so the response
 includes the selection.
