@@ -30,7 +30,7 @@ from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_cata
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
-from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate, shear_matrix
+from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
 
@@ -94,14 +94,9 @@ class MetadetectConfig:
         return cfg
 
 
-@functools.lru_cache(maxsize=16)
-def _inverse_shear(g1: float, g2: float) -> np.ndarray:
-    return np.linalg.inv(shear_matrix(g1, g2))
-
-
-def _unshear(x, y, g1, g2, xc, yc):
-    """Map positions in a sheared image back through the MetaCalibration shear about (xc, yc)."""
-    inverse = _inverse_shear(g1, g2)
+def _unshear(x, y, inverse, xc, yc):
+    """Map positions in a sheared image back through the MetaCalibration shear about (xc, yc);
+    ``inverse`` is the shear's S^-1 (x, y order)."""
     dx, dy = inverse @ np.stack([x - xc, y - yc])
     return xc + dx, yc + dy
 
@@ -211,8 +206,7 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
                             mask=mc.mask, config=cfg.detect)
         if len(det["x"]) == 0:
             continue
-        g1, g2 = operator.shears[mcal_type]
-        ux, uy = _unshear(det["x"], det["y"], g1, g2, xc, yc)
+        ux, uy = _unshear(det["x"], det["y"], operator.inverse_shear(mcal_type), xc, yc)
         keep = owns(ux + ext[2], uy + ext[0])
         if not keep.any():
             continue
