@@ -229,6 +229,7 @@ class MetacalOperator:
         self.spline_order = int(spline_order)
         self.shears = mcal_shears(self.step)
         self.dilation = 1.0 + 2.0 * abs(self.step)
+        self._inverse_shears = {t: np.linalg.inv(shear_matrix(*g)) for t, g in self.shears.items()}
         self._build_psf_table()
         self.gauss_sigma = self._gauss_sigma() if target == "gauss" else None
         self._kernels = {}
@@ -359,11 +360,8 @@ class MetacalOperator:
         return out
 
     def inverse_shear(self, mcal_type: str) -> np.ndarray:
-        """S^-1 of a type's shear (x, y order), cached."""
-        key = ("sinv", mcal_type)
-        if key not in self._impulse:
-            self._impulse[key] = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
-        return self._impulse[key]
+        """S^-1 of a type's shear (x, y order)."""
+        return self._inverse_shears[mcal_type]
 
     def _kept_modes(self, f: np.ndarray, padded) -> np.ndarray:
         """The k-modes the kernels keep (|q| <= q_cut, the same for every type), gathered from
@@ -421,15 +419,10 @@ class MetacalOperator:
         s = self.oversample
         out = [{} for _ in images]
         for t in MCAL_TYPES:
-            coeffs = [self._fine_coefficients(m, padded, t) for m in modes]
-            if t == "noshear":
-                # Its output pixels are fine-grid nodes: no resampling.
-                for o, c in zip(out, coeffs):
-                    o[t] = np.ascontiguousarray(c[:shape[0] * s:s, :shape[1] * s:s])
-                continue
-            values = self._resampler(shape, t) @ np.stack([c.ravel() for c in coeffs], axis=1)
-            for o, v in zip(out, values.T):
-                o[t] = v.reshape(shape)
+            pixels = self._to_pixels([self._fine_coefficients(m, padded, t) for m in modes],
+                                     shape, t)
+            for o, p in zip(out, pixels):
+                o[t] = p
         return out
 
     def apply(self, image: np.ndarray, mcal_type: str) -> np.ndarray:
@@ -440,11 +433,18 @@ class MetacalOperator:
         image = np.asarray(image, dtype=np.float64)
         padded = self._padded_shape(image.shape)
         modes = self._kept_modes(sfft.rfft2(image, s=padded), padded)
-        coeffs = self._fine_coefficients(modes, padded, mcal_type)
+        return self._to_pixels([self._fine_coefficients(modes, padded, mcal_type)],
+                               image.shape, mcal_type)[0]
+
+    def _to_pixels(self, coeffs: list, shape, mcal_type: str) -> list:
+        """Output images of ``shape`` from fine-grid coefficients (one sparse product for all
+        of them; noshear's output pixels are fine-grid nodes and need no resampling)."""
         s = self.oversample
         if mcal_type == "noshear":
-            return np.ascontiguousarray(coeffs[:image.shape[0] * s:s, :image.shape[1] * s:s])
-        return (self._resampler(image.shape, mcal_type) @ coeffs.ravel()).reshape(image.shape)
+            return [np.ascontiguousarray(c[:shape[0] * s:s, :shape[1] * s:s]) for c in coeffs]
+        values = self._resampler(shape, mcal_type) @ np.stack([c.ravel() for c in coeffs],
+                                                               axis=1)
+        return [v.reshape(shape) for v in values.T]
 
     def impulse_response(self, mcal_type: str) -> np.ndarray:
         """Response to a unit pixel at the centre of a (4 pad + 1)^2 image (cached)."""
