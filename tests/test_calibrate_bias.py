@@ -38,6 +38,21 @@ def test_m_and_c_recovered_from_matched_variants(layout):
     assert r.n_fields == 30 and r.n_exposures == 240
 
 
+def test_rounding_residue_of_a_45_degree_shear_is_no_g1():
+    """g = 0.01 (cos 90 deg, sin 90 deg) has g1 = 6e-19: those fields carry no g1 signal and
+    must not enter m1 (they did, and inflated sigma_m1 by sqrt(2) on the round-Airy grid)."""
+    exact = SHEAR_LAYOUTS["alternate"]
+    residue = exact.copy()
+    residue[1::2, 0] = 0.01 * np.cos(np.pi / 2)
+    assert residue[1, 0] != 0.0
+    results = [bias(synthetic_catalogue(np.random.default_rng(14), 30, 300, m_true=M_TRUE,
+                                        shear=shear), b=1.0, n_boot=100,
+                    rng=np.random.default_rng(0)) for shear in (exact, residue)]
+    for key in ("m1", "m1_err", "m2", "m2_err", "c1", "c1_err"):
+        assert getattr(results[1], key) == pytest.approx(getattr(results[0], key), rel=1e-9,
+                                                         abs=1e-15), key
+
+
 def test_psf_induced_additive_bias_of_the_stored_correction():
     """Stored chi_corr (b = 1) leaves (b_true - 1) <P^sm p> / R of PSF leakage (method.md 3)."""
     rng = np.random.default_rng(11)

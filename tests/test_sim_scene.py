@@ -161,3 +161,10 @@ def test_other_setups(setup):
         assert e.meta["sigma_w_arcsec"] == s.sigma_w_arcsec
         assert e.psf_image.shape[0] % 2 == 1
     assert SETUPS["ground"].noise_mu == 28.1 and SETUPS["ground"].sigma_w_arcsec == 0.6
+
+
+def test_45_degree_shear_has_exactly_zero_g1():
+    exposures, _ = _field(noise=False, shear_angle_deg=45.0, image_size=64,
+                          variants=["shear_sign"])
+    for e in exposures:
+        assert e.meta["true_g1"] == 0.0 and abs(e.meta["true_g2"]) == 0.02

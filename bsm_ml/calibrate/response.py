@@ -155,6 +155,17 @@ def bootstrap_weights(n_fields: int, n_boot: int, rng: np.random.Generator | Non
     return weights
 
 
+def _without_rounding_residue(g1: np.ndarray, g2: np.ndarray,
+                              rtol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """True shear components with rounding residues set to 0.
+
+    A field sheared along 45 degrees has g1 = |g| cos(90 deg) = 6e-19, not 0; its sign would put
+    the field into a +/- class of component 1, where its chi_1 adds noise but no signal to m_1.
+    """
+    g = np.hypot(g1, g2)
+    return np.where(np.abs(g1) > rtol * g, g1, 0.0), np.where(np.abs(g2) > rtol * g, g2, 0.0)
+
+
 def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),
                      bin_index: np.ndarray | None = None, n_bins: int = 1,
                      source: str = "catalogue") -> CatalogueSums:
@@ -191,7 +202,7 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
 
     g1 = _column(sub, "true_g1") if "true_g1" in sub else np.zeros(len(sub))
     g2 = _column(sub, "true_g2") if "true_g2" in sub else np.zeros(len(sub))
-    g1, g2 = np.nan_to_num(g1), np.nan_to_num(g2)
+    g1, g2 = _without_rounding_residue(np.nan_to_num(g1), np.nan_to_num(g2))
     psf_sign = (np.nan_to_num(_column(sub, "psf_sign")) if "psf_sign" in sub
                 else np.zeros(len(sub)))
 

@@ -292,6 +292,8 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     centre = (np.array(shape[::-1]) - 1) / 2.0
     phi = np.deg2rad(cfg.shear_angle_deg)
     g_unit = np.array([np.cos(2 * phi), np.sin(2 * phi)])
+    # cos(90 deg) is 6e-17, not 0: a 45-degree shear must not look like a tiny g1.
+    g_unit[np.abs(g_unit) < 1e-12] = 0.0
 
     exposures = []
     psf_images = {}
