@@ -193,3 +193,29 @@ def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
             sum_wi = r.flux_w * (1 - r.T_pix2 / (2 * s_pix**2))
             np.testing.assert_allclose(r.snr_w, sum_wi / (np.sqrt(post_fix * np.pi) * s_pix),
                                        rtol=1e-10)
+
+
+def test_stamps_leave_room_for_the_allowed_centroid_shift():
+    """A start 2.4 pixels from the light centroid (sep's position of a blend can be that far
+    off) gives the same shape as a centred start and no STAMP_EDGE: the stamp keeps 5 s
+    around every centroid the measurement accepts (the 21-pixel stamp of 5 s around the start
+    flagged it)."""
+    from bsm_ml.catalog import FLAGS
+    from bsm_ml.metadetect.detect import cut_stamps
+    from bsm_ml.metadetect.run import _stamp_pixels
+    gal = galsim.Exponential(half_light_radius=0.3).shear(e1=0.2, e2=-0.1)
+    image = _draw([(gal, 40.3, 39.6)], (80, 80), galsim.Gaussian(fwhm=0.2))
+    size = _stamp_pixels(MetadetectConfig(), 0.2, SCALE)
+    assert size == 27
+    starts = np.array([[40.3, 39.6], [42.7, 39.6]])
+    shapes = {}
+    for n in (size, 21):
+        stamps, _, origins = cut_stamps(image, starts, n)
+        shapes[n] = measure_stamps(stamps, pixel_scale=SCALE, sigma_w_arcsec=0.2,
+                                   centres=starts - origins)
+    ok = shapes[size]
+    assert (ok["flags"] == 0).all()
+    # Both centroids converge to within the 0.01-pixel tolerance: chi agrees to ~1e-5.
+    assert ok["chi1"][1] == pytest.approx(ok["chi1"][0], abs=1e-5)
+    assert ok["chi2"][1] == pytest.approx(ok["chi2"][0], abs=1e-5)
+    assert shapes[21]["flags"][1] & FLAGS["STAMP_EDGE"]

@@ -36,6 +36,9 @@ __all__ = ["measure_stamps", "measure_stamp_arrays", "weighted_moments", "find_c
            "SHAPE_FLAGS", "MEASURE_COLUMNS"]
 
 #: Flag bits that make the shape columns NaN (any of them set -> chi, T, P^sm, P^sh, flux_w NaN).
+#: Default largest centroid shift (pixels) from a stamp's starting position (CENTROID_SHIFT).
+MAX_SHIFT_PIX = 3.0
+
 SHAPE_FLAGS = (FLAGS["CENTROID_NOT_CONVERGED"] | FLAGS["STAMP_EDGE"] | FLAGS["MASKED_CORE"]
                | FLAGS["NONPOSITIVE_T"] | FLAGS["NONPOSITIVE_PSM"] | FLAGS["CENTROID_SHIFT"])
 
@@ -201,7 +204,7 @@ def _as_stack(stamps, masks, centres):
 
 def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres=None,
                    masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
-                   max_shift_pix: float = 3.0, edge_nsigma: float = 4.0,
+                   max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
                    core_nsigma: float = 2.0) -> pd.DataFrame:
     """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3).
 
@@ -215,7 +218,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
 
 def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres=None,
                          masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
-                         max_shift_pix: float = 3.0, edge_nsigma: float = 4.0,
+                         max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
                          core_nsigma: float = 2.0) -> dict:
     """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3), as a dict
     of arrays (MetaDetection calls this per cell and type; small DataFrames cost more than the

@@ -263,12 +263,16 @@ def _duplicates(x, y, flux, dist) -> np.ndarray:
     return dup
 
 
-def stamp_size(sigma_w_arcsec: float, pixel_scale: float, nsigma: float = 5.0) -> int:
-    """Odd stamp size (pixels) reaching ``nsigma`` weight widths from the centre (method.md 3)."""
+def stamp_size(sigma_w_arcsec: float, pixel_scale: float, nsigma: float = 5.0,
+               margin_pix: float = 0.0) -> int:
+    """Odd stamp size (pixels) reaching ``nsigma`` weight widths plus ``margin_pix`` pixels
+    from the centre (method.md 3)."""
     if not (sigma_w_arcsec > 0 and pixel_scale > 0):
         raise ValueError(f"sigma_w_arcsec and pixel_scale must be positive, got "
                          f"{sigma_w_arcsec}, {pixel_scale}")
-    return 2 * int(np.ceil(nsigma * sigma_w_arcsec / pixel_scale)) + 1
+    if not margin_pix >= 0:
+        raise ValueError(f"margin_pix must be >= 0, got {margin_pix}")
+    return 2 * int(np.ceil(nsigma * sigma_w_arcsec / pixel_scale + margin_pix)) + 1
 
 
 def cut_stamps(image: np.ndarray, positions, size: int, mask: np.ndarray | None = None):

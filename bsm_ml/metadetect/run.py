@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
+from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
 
@@ -59,7 +60,9 @@ class MetadetectConfig:
     cell_size : core size of a tile in pixels (tiles mode).
     cell_buffer : buffer in pixels around a tile core; must exceed a stamp half-width plus the
         deconvolution edge ringing.
-    stamp_sigmas : stamp half-width in units of the weight width (method.md 3: >= 4-5 s).
+    stamp_sigmas : stamp half-width in units of the weight width (method.md 3: >= 4-5 s),
+        counted from wherever the centroid may move: the stamp is widened by the largest
+        centroid shift the measurement allows (``MAX_SHIFT_PIX``).
     detect : sep detection settings.
     """
 
@@ -179,7 +182,7 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), key]))
 
 
-#: Stamps measured per vectorised KSB call in :func:`run` (~4 MB of 21 x 21 stamps).
+#: Stamps measured per vectorised KSB call in :func:`run` (~12 MB of 27 x 27 stamps).
 _STAMPS_PER_BATCH = 2048
 
 
@@ -325,10 +328,20 @@ def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> li
     if len(seeds) == 0:
         return []
     tree = cKDTree(seeds)
-    extent = stamp_size(sigma_w, exposure.pixel_scale, cfg.stamp_sigmas) \
-        + 2 * cfg.object_cell_buffer
+    extent = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale) + 2 * cfg.object_cell_buffer
     return [(functools.partial(_nearest_seed_owns, tree, i), ext)
             for i, ext in enumerate(object_cells(seeds, exposure.shape, extent))]
+
+
+def _stamp_pixels(cfg: MetadetectConfig, sigma_w: float, pixel_scale: float) -> int:
+    """Stamp size: ``stamp_sigmas`` weight widths around any centroid the measurement accepts.
+
+    sep's position of a blended or asymmetric galaxy can lie 2-3 pixels from its weighted
+    centroid. A stamp of just 5 s around sep's position flagged STAMP_EDGE before
+    CENTROID_SHIFT did, and the flag flipped between sheared copies (a selection flip, the
+    heavy tail of sigma_m on the round-Airy grid).
+    """
+    return stamp_size(sigma_w, pixel_scale, cfg.stamp_sigmas, margin_pix=MAX_SHIFT_PIX)
 
 
 def _apply_boost(cat: pd.DataFrame, boost) -> np.ndarray:
@@ -367,7 +380,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     unit_noise = rng.standard_normal(exposure.shape)
     # The reconvolution PSF and its kernels are the same for every cell and type: build once.
     operator = metacal_operator(exposure, cfg)
-    size = stamp_size(sigma_w, exposure.pixel_scale, cfg.stamp_sigmas)
+    size = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale)
     parts, pending, n_pending = [], [], 0
     for i, (owns, (y0, y1, x0, x1)) in enumerate(layout):
         new = _detect_cell(exposure.cutout(y0, y1, x0, x1), owns, (y0, y1, x0, x1), cfg, size,
