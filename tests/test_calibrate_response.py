@@ -5,7 +5,8 @@ import pandas as pd
 import pytest
 
 from bsm_ml.catalog import FLAGS, MCAL_TYPES, CatalogueError
-from bsm_ml.calibrate import Selection, corrected_chi, mcal_step, select, shear_response
+from bsm_ml.calibrate import (Selection, corrected_chi, mcal_step, select, selection_weight,
+                              shear_response)
 from synthetic import expected_response, synthetic_catalogue
 
 
@@ -25,6 +26,25 @@ def test_select_cuts_each_row_on_its_own_values():
     assert select(cat, Selection(mag_column="mag")).sum() == 6
     # The Kron S/N when asked for (all 50 here, so rows 4 and 5 both pass).
     assert select(cat, Selection(snr_column="snr"))[4]
+
+
+def test_ramped_cuts_weigh_rows_linearly_about_the_cut():
+    cat = pd.DataFrame({
+        "mag_w": [19.9, 20.1, 24.4, 24.6, 22.0, 22.0, 22.0, np.nan, 22.0, 26.0],
+        "snr_w": [50, 50, 50, 50, 9.9, 10.1, 50, 50, 50, 50],
+        "flags": [0, 0, 0, 0, 0, 0, FLAGS["STAMP_EDGE"], 0, 0, 0],
+    })
+    sharp = selection_weight(cat, Selection())
+    np.testing.assert_array_equal(sharp, select(cat, Selection()).astype(float))
+    soft = Selection(mag_ramp=0.4, snr_ramp=0.2)
+    assert soft.is_soft and not Selection().is_soft
+    w = selection_weight(cat, soft)
+    expected = [0.5 - 0.1 / 0.4, 0.5 + 0.1 / 0.4, 0.5 + 0.1 / 0.4, 0.5 - 0.1 / 0.4,
+                0.5 + np.log(0.99) / 0.2, 0.5 + np.log(1.01) / 0.2, 0.0, 0.0, 1.0, 0.0]
+    np.testing.assert_allclose(w, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(select(cat, soft), np.array(expected) > 0)
+    with pytest.raises(ValueError, match="mag_ramp"):
+        Selection(mag_ramp=-0.1)
 
 
 def test_selection_from_dict_and_yaml(tmp_path):
@@ -137,6 +157,20 @@ def test_selection_is_applied_per_catalogue():
     bad = shear_response(carried, b=1.0, n_boot=200, rng=rng)
     assert abs(bad.gamma1 - g) > 5 * good.gamma1_err, (bad.gamma1, good.gamma1_err)
     assert bad.R < good.R
+
+
+def test_ramped_selection_response_is_calibrated():
+    """The ramp weights respond to shear like a sharp cut does; evaluated on each catalogue's
+    own rows, MetaCalibration calibrates them (same set-up as the sharp test above)."""
+    rng = np.random.default_rng(4)
+    g = 0.05
+    cat = synthetic_catalogue(rng, 40, 400, shear=(g, 0.0), selection_response=4.0,
+                              mag_range=(20.5, 26.5), variants=("rotation",), b_true=1.0)
+    soft = Selection(mag_ramp=0.5, snr_ramp=0.3)
+    r = shear_response(cat, b=1.0, selection=soft, n_boot=200, rng=rng)
+    assert abs(r.gamma1 - g) < 3 * r.gamma1_err, (r.gamma1, r.gamma1_err)
+    ns = (cat.mcal_type == "noshear").to_numpy()
+    assert r.N == pytest.approx(selection_weight(cat, soft)[ns].sum(), abs=1)
 
 
 def test_bad_input_is_named():

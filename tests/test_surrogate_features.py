@@ -4,6 +4,7 @@ import galsim
 import numpy as np
 import pytest
 
+from bsm_ml.calibrate import Selection
 from bsm_ml.catalog import CatalogueError
 from bsm_ml.measure.ksb import correct
 from bsm_ml.surrogate.features import (FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, check_features,
@@ -99,6 +100,8 @@ def test_training_rows_and_missing_columns():
         & (cat["flags"] == 0)
     np.testing.assert_array_equal(rows, expect.to_numpy())
     assert 0.5 * len(cat) < rows.sum() < len(cat) - 100
+    with pytest.raises(ValueError, match="sharp selection"):
+        training_rows(cat, Selection(mag_ramp=0.2))
     with pytest.raises(CatalogueError, match="psf_T_pix2"):
         feature_table(cat.drop(columns="psf_T_pix2"), ("T_ratio",))
 

@@ -9,9 +9,10 @@ from bsm_ml.calibrate.bias import BiasResult, bias, paired_bias_replicates
 from bsm_ml.calibrate.boost import BoostResult, boost, boost_in_bins
 from bsm_ml.calibrate.response import (ShearResponse, corrected_chi, mcal_step,
                                        reduce_catalogue, shear_response)
-from bsm_ml.calibrate.selection import Selection, select
+from bsm_ml.calibrate.selection import Selection, select, selection_weight
 
-__all__ = ["Selection", "select", "corrected_chi", "mcal_step", "reduce_catalogue",
+__all__ = ["Selection", "select", "selection_weight", "corrected_chi", "mcal_step",
+           "reduce_catalogue",
            "ShearResponse", "shear_response", "BiasResult", "bias", "paired_bias_replicates",
            "BoostResult", "boost",
            "boost_in_bins"]

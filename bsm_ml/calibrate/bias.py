@@ -166,7 +166,7 @@ def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boo
     for k in _ESTIMATES:
         v = est[k][..., 0]
         values[k], values[k + "_err"] = float(v[0]), float(_std(v))
-    n = int(sums.data[..., 0, 0, 0].sum())
+    n = int(round(sums.data[..., 0, 0, 0].sum()))
     b_label = "stored" if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
                       n_boot=n_boot, b=b_label)

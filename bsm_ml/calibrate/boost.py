@@ -173,7 +173,7 @@ def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int 
             key = f"{prefix}_{label}"
             pair = [val[f"{prefix}{a}_{label}"] for a in "12"]
             out[key], out[key + "_err"] = [p[0] for p in pair], [p[1] for p in pair]
-    return BoostResult(**out, method=method, n=int(sums.data[..., _NS, :, N].sum()),
+    return BoostResult(**out, method=method, n=int(round(sums.data[..., _NS, :, N].sum())),
                        n_fields=sums.n_fields, n_boot=n_boot)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
-from bsm_ml.calibrate.selection import Selection, require_selected, select
+from bsm_ml.calibrate.selection import Selection, require_selected, selection_weight
 from bsm_ml.measure.ksb import correct
 
 __all__ = [
@@ -101,8 +101,9 @@ class CatalogueSums:
     Attributes
     ----------
     data : array (n_fields, n_classes, 5, n_bins, 9)
-        Per cell: N (rows), E1, E2 (sum of chi_corr at the reduction's b), CHI1, CHI2 (sum of
-        the uncorrected chi), S1, S2 (sum of P^sm_aa p_a), G1, G2 (sum of true_g, 0 if absent).
+        Per cell, each row weighted by its selection weight (1 for sharp cuts): N (rows), E1,
+        E2 (sum of chi_corr at the reduction's b), CHI1, CHI2 (sum of the uncorrected chi),
+        S1, S2 (sum of P^sm_aa p_a), G1, G2 (sum of true_g, 0 if absent).
         Since chi_corr(b) = chi - b P^sm p, CHI - b S gives the sums for any scalar b.
         mcal_type axis in the order of ``bsm_ml.catalog.MCAL_TYPES``.
     fields : array of str
@@ -182,7 +183,8 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     require_columns(cat, SHAPE_COLUMNS + selection.columns + (() if b is not None else
                                                               ("chi_corr1", "chi_corr2")), source)
     step = mcal_step(cat, source)
-    mask = select(cat, selection)
+    weight = selection_weight(cat, selection)
+    mask = weight > 0
     if bin_index is not None:
         bin_index = np.asarray(bin_index)
         mask &= bin_index >= 0
@@ -219,9 +221,10 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
 
     shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)
     cell = np.ravel_multi_index((field_code, class_code, type_code, bin_code), shape)
-    columns = [np.ones(len(sub)), e1, e2, quantities["chi1"], quantities["chi2"],
-               quantities["psm11"] * quantities["p1"], quantities["psm22"] * quantities["p2"],
-               g1, g2]
+    w = weight[mask]
+    columns = [w * q for q in (np.ones(len(sub)), e1, e2, quantities["chi1"], quantities["chi2"],
+                               quantities["psm11"] * quantities["p1"],
+                               quantities["psm22"] * quantities["p2"], g1, g2)]
     size = int(np.prod(shape))
     data = np.stack([np.bincount(cell, weights=w, minlength=size) for w in columns], axis=-1)
     return CatalogueSums(
@@ -332,4 +335,4 @@ def shear_response(cat: pd.DataFrame, *, b=None, selection: Selection = Selectio
     out = {}
     for k, v in vals.items():
         out[k], out[k + "_err"] = float(v[0]), float(_std(v))
-    return ShearResponse(**out, N=int(est.n[0, 0]), n_fields=sums.n_fields)
+    return ShearResponse(**out, N=int(round(est.n[0, 0])), n_fields=sums.n_fields)

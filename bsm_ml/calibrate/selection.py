@@ -8,6 +8,12 @@ section 11); ``mag`` stays a column and can be chosen with ``mag_column="mag"``.
 The cut is evaluated row by row on each row's own values, so it is applied to every
 MetaCalibration catalogue separately (never with the noshear decision carried over to the
 sheared copies): the response then includes the selection response.
+
+A sharp cut makes a galaxy near it count fully in one sheared copy and not at all in the
+other; those jumps are a large part of sigma_m (method.md 11). ``mag_ramp`` and ``snr_ramp``
+replace the steps by linear ramps centred on the cuts (weight 1/2 at the cut value). The
+weights are again evaluated on each row's own values, so MetaCalibration measures their
+response like that of the sharp cut; the calibrate reductions (m, c, b_sm) weight every row.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import yaml
 
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 
-__all__ = ["Selection", "select", "require_selected", "add_selection_arguments",
+__all__ = ["Selection", "select", "selection_weight", "require_selected", "add_selection_arguments",
            "selection_from_args"]
 
 
@@ -45,6 +51,12 @@ class Selection:
         Column the S/N cut uses: ``"snr_w"`` (S/N of the fixed-weight flux, continuous, the
         default) or ``"snr"`` (sep's Kron S/N, which jumps between sheared copies of a faint
         galaxy and so adds selection noise to the response; method.md 11).
+    mag_ramp : float
+        Full width (magnitudes) of the linear ramps replacing the two magnitude cuts; 0 (the
+        default) keeps them sharp.
+    snr_ramp : float
+        Full width, in ln(S/N), of the ramp replacing the S/N cut (0.2: S/N from 0.905 to
+        1.105 times ``snr_min``); 0 keeps it sharp.
     """
 
     mag_min: float = 20.0
@@ -53,14 +65,24 @@ class Selection:
     flags: int = 0
     mag_column: str = "mag_w"
     snr_column: str = "snr_w"
+    mag_ramp: float = 0.0
+    snr_ramp: float = 0.0
 
     def __post_init__(self):
         if not self.mag_min < self.mag_max:
             raise ValueError(f"Selection: mag_min ({self.mag_min}) must be < mag_max "
                              f"({self.mag_max})")
+        for name in ("mag_ramp", "snr_ramp"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"Selection: {name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.flags) != self.flags or self.flags < 0:
             raise ValueError(f"Selection: flags must be a non-negative integer bit mask, "
                              f"got {self.flags!r}")
+
+    @property
+    def is_soft(self) -> bool:
+        """True if a ramp replaces a sharp cut (rows then carry weights between 0 and 1)."""
+        return self.mag_ramp > 0 or self.snr_ramp > 0
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -96,18 +118,38 @@ class Selection:
         return dataclasses.asdict(self)
 
 
-def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
-    """Boolean mask of the rows of ``cat`` that pass ``selection``.
+def _ramp(distance: np.ndarray, width: float) -> np.ndarray:
+    """1 inside the cut, 0 outside; with ``width`` > 0 linear over [-width/2, width/2]."""
+    if width == 0:
+        return (distance > 0).astype(float)
+    return np.clip(distance / width + 0.5, 0.0, 1.0)
+
+
+def selection_weight(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
+    """Weight (0..1) of every row of ``cat`` under ``selection``; 0 or 1 for sharp cuts.
 
     Each row is judged on its own values, so for a catalogue holding all five mcal_types every
-    type is selected on its own measurements. Rows with NaN magnitude or S/N are rejected.
+    type is selected on its own measurements. Rows with NaN magnitude or S/N, or flags that
+    are not tolerated, get 0.
     """
     require_columns(cat, selection.columns)
     mag = cat[selection.mag_column].to_numpy(dtype=float, na_value=np.nan)
     snr = cat[selection.snr_column].to_numpy(dtype=float, na_value=np.nan)
     flags = cat["flags"].to_numpy(dtype=np.int64)
-    return ((mag > selection.mag_min) & (mag < selection.mag_max) & (snr > selection.snr_min)
-            & ((flags & ~np.int64(selection.flags)) == 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_snr = np.log(snr / selection.snr_min) if selection.snr_ramp > 0 \
+            else snr - selection.snr_min
+    weight = (_ramp(mag - selection.mag_min, selection.mag_ramp)
+              * _ramp(selection.mag_max - mag, selection.mag_ramp)
+              * _ramp(log_snr, selection.snr_ramp))
+    good = np.isfinite(mag) & np.isfinite(snr) & ((flags & ~np.int64(selection.flags)) == 0)
+    return np.where(good, weight, 0.0)
+
+
+def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
+    """Boolean mask of the rows of ``cat`` with a selection weight above 0 (for sharp cuts:
+    the rows that pass; see :func:`selection_weight`)."""
+    return selection_weight(cat, selection) > 0
 
 
 def add_selection_arguments(parser) -> None:
@@ -122,12 +164,19 @@ def add_selection_arguments(parser) -> None:
     g.add_argument("--flags", type=int, help="tolerated flag bits (default 0: no flags)")
     g.add_argument("--mag-column", help=f"magnitude column of the cut (default {d.mag_column})")
     g.add_argument("--snr-column", help=f"S/N column of the cut (default {d.snr_column})")
+    g.add_argument("--mag-ramp", type=float,
+                   help="full width (mag) of linear ramps replacing the magnitude cuts "
+                        "(default 0: sharp)")
+    g.add_argument("--snr-ramp", type=float,
+                   help="full width in ln(S/N) of a linear ramp replacing the S/N cut "
+                        "(default 0: sharp)")
 
 
 def selection_from_args(args) -> Selection:
     """The Selection given by the options of ``add_selection_arguments``."""
     sel = Selection.from_yaml(args.selection) if args.selection else Selection()
-    keys = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column")
+    keys = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
+            "snr_ramp")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     return dataclasses.replace(sel, **overrides)
 

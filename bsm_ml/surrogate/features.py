@@ -179,6 +179,10 @@ def training_rows(cat: pd.DataFrame, selection: Selection = Selection()) -> np.n
     (bsm_ml.calibrate.selection; the default is the paper's 20 < mag_w < 24.5, snr > 10, no
     flags, method.md 5)."""
     require_columns(cat, ("mcal_type",), "catalogue")
+    if selection.is_soft:
+        # The null-bias losses sum rows unweighted; a ramped cut would need weights there too.
+        raise ValueError("training_rows: the models train on a sharp selection; got mag_ramp="
+                         f"{selection.mag_ramp}, snr_ramp={selection.snr_ramp}")
     return (cat["mcal_type"].to_numpy() == "noshear") & select(cat, selection)
 
 
