@@ -32,30 +32,12 @@ import json
 
 import numpy as np
 import pandas as pd
-from scipy.spatial import cKDTree
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.catalog import read_catalogue
-from bsm_ml.metadetect.metacal import shear_matrix
 from bsm_ml.surrogate import load
 from bsm_ml.surrogate.features import feature_table
-
-
-def _pairs(xa, ya, xb, yb, max_dist):
-    """Indices (i, j) of mutual nearest neighbours closer than max_dist."""
-    if len(xa) == 0 or len(xb) == 0:
-        return np.zeros(0, int), np.zeros(0, int)
-    d_ab, j = cKDTree(np.column_stack([xb, yb])).query(np.column_stack([xa, ya]))
-    _, i_back = cKDTree(np.column_stack([xa, ya])).query(np.column_stack([xb, yb]))
-    i = np.arange(len(xa))
-    ok = (d_ab < max_dist) & (i_back[j] == i)
-    return i[ok], j[ok]
-
-
-def _unlens(x, y, g1, g2, centre):
-    inv = np.linalg.inv(shear_matrix(g1, g2))
-    u = inv @ np.stack([x - centre[0], y - centre[1]])
-    return u[0] + centre[0], u[1] + centre[1]
+from matching import pairs, unlens
 
 
 def _terms(plus, minus, i, j, F, delta_b, s, model, features):
@@ -125,9 +107,9 @@ def main(argv=None):
         rp, rm = rows_of.get((ep.exposure_id, "noshear")), rows_of.get((em.exposure_id,
                                                                        "noshear"))
         if rp is not None and rm is not None:
-            xp, yp = _unlens(x[rp], y[rp], ep.true_g1, ep.true_g2, centre)
-            xm, ym = _unlens(x[rm], y[rm], em.true_g1, em.true_g2, centre)
-            i, j = _pairs(xp, yp, xm, ym, args.match_pix)
+            xp, yp = unlens(x[rp], y[rp], ep.true_g1, ep.true_g2, centre)
+            xm, ym = unlens(x[rm], y[rm], em.true_g1, em.true_g2, centre)
+            i, j = pairs(xp, yp, xm, ym, args.match_pix)
             sets.append(("true", {"rows": rp, "sel": sel[rp]}, {"rows": rm, "sel": sel[rm]},
                          i, j))
         for e in (ep, em):
@@ -135,7 +117,7 @@ def main(argv=None):
             r1, r2 = rows_of.get((e.exposure_id, tp)), rows_of.get((e.exposure_id, tm))
             if r1 is None or r2 is None:
                 continue
-            i, j = _pairs(x[r1], y[r1], x[r2], y[r2], args.match_pix)
+            i, j = pairs(x[r1], y[r1], x[r2], y[r2], args.match_pix)
             sets.append(("mcal", {"rows": r1, "sel": sel[r1]}, {"rows": r2, "sel": sel[r2]},
                          i, j))
         for kind, plus, minus, i, j in sets:
