@@ -130,12 +130,16 @@ def _grid_exposure(n):
     return simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed)[0]
 
 
-def test_metadetect_memory_does_not_grow_with_image_area():
+def test_metadetect_memory_does_not_grow_with_image_area(monkeypatch):
     """Cells are MetaCalibrated one at a time, so the traced peak (Python and numpy
     allocations) grows with the image by a few float64 copies per extra pixel at most (the
     seed detection on the unsheared image and the noise-fix field are image-sized); holding
     the whole image's five sheared images and their noise images costs ~26 copies (208 bytes
-    per pixel, measured with one cell covering the image)."""
+    per pixel, measured with one cell covering the image). Stamps are measured in batches of
+    a fixed number; the batch is made small here so that both images fill several."""
+    import importlib
+    run_module = importlib.import_module("bsm_ml.metadetect.run")  # the module, not run()
+    monkeypatch.setattr(run_module, "_STAMPS_PER_BATCH", 32)
     metadetect(_grid_exposure(300))  # warm the cached MetaCalibration kernels
     peaks = {}
     for n in (300, 500):

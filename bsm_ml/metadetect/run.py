@@ -182,8 +182,8 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), key]))
 
 
-#: Stamps measured per vectorised KSB call in :func:`run` (~12 MB of 27 x 27 stamps).
-_STAMPS_PER_BATCH = 2048
+#: Stamps measured per vectorised KSB call in :func:`run` (~6 MB of 27 x 27 stamps).
+_STAMPS_PER_BATCH = 1024
 
 
 def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int,
