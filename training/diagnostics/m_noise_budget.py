@@ -1,7 +1,7 @@
 """What the noise of m is made of, galaxy by galaxy (a diagnostic, not an estimator).
 
     python training/diagnostics/m_noise_budget.py CAT [--lensed-positions] [--image-size 600]
-        [--match-pix 1.0] [--mag-ramp 0] [--snr-ramp 0] [--json OUT]
+        [--match-pix 1.0] [--mag-ramp 0] [--snr-ramp 0] [--first-fields N] [--json OUT]
 
 m_a + 1 = (<e>_+ - <e>_-) / (2 g R_a) (``bsm_ml.calibrate.bias``) is linear, to first order, in
 per-field sums, so sigma_m^2 = sum over fields of (dm_f - mean)^2 with
@@ -115,10 +115,16 @@ def main(argv=None):
     ap.add_argument("--match-pix", type=float, default=1.0)
     ap.add_argument("--mag-ramp", type=float, default=0.0)
     ap.add_argument("--snr-ramp", type=float, default=0.0)
+    ap.add_argument("--first-fields", type=int,
+                    help="only the first N field ids (sorted), e.g. to compare two runs of the "
+                         "same fields while one is still going")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     selection = Selection(mag_ramp=args.mag_ramp, snr_ramp=args.snr_ramp)
     cat = read_catalogue(args.catalogue)
+    if args.first_fields:
+        keep = np.sort(cat["field_id"].unique())[:args.first_fields]
+        cat = cat[cat["field_id"].isin(keep)]
     table, counts, g, step = budget(cat, selection, args.image_size, args.match_pix,
                                        args.lensed_positions)
     ref = bias(cat, selection=selection, n_boot=200, rng=np.random.default_rng(0))
