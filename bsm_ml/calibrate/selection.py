@@ -27,8 +27,8 @@ import yaml
 
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 
-__all__ = ["Selection", "select", "selection_weight", "require_selected", "add_selection_arguments",
-           "selection_from_args"]
+__all__ = ["Selection", "select", "selection_weight", "require_selected",
+           "add_selection_arguments", "selection_from_args"]
 
 
 @dataclasses.dataclass(frozen=True)
