@@ -9,8 +9,11 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation]
-  n_fields: 4000             # sigma_m <= 2e-3 needs ~56x the 69 fields of the first run (each field seed is independent of n_fields)
+  n_fields: 3000             # sigma_m ~ 1.7e-3 with the ramped cuts, extrapolated from 522 fields (each field seed is independent of n_fields)
   seed: 11
 quick:
   n_fields: 4
+selection:                   # linear ramps across the cuts (0.2 mag, 0.2 in ln S/N), fixed before
+  mag_ramp: 0.2              # the run; they halve sigma_m (docs/results.md 3). The sharp cuts:
+  snr_ramp: 0.2              # bsm-ml bias RUN_DIR/all
 n_boot: 300
