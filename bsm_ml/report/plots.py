@@ -63,6 +63,10 @@ def plot_scan(table, key: str, path, title: str = "") -> Path:
             ax.set_xlabel(key + " (paired changes)")
             ax.set_ylabel(ylabel)
             ax.legend(fontsize=7)
+    if table[key].dtype == bool:   # a switch (e.g. lens_positions): two labelled points
+        for ax in grid.ravel():
+            ax.set_xticks([0, 1], ["false", "true"])
+            ax.set_xlim(-0.5, 1.5)
     return _finish(fig, axes, key, ("m", ylabel_c, "b$_{sm}$"), title, path)
 
 
