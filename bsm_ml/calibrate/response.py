@@ -221,12 +221,12 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
 
     shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)
     cell = np.ravel_multi_index((field_code, class_code, type_code, bin_code), shape)
-    w = weight[mask]
-    columns = [w * q for q in (np.ones(len(sub)), e1, e2, quantities["chi1"], quantities["chi2"],
+    row_weight = weight[mask]
+    columns = [row_weight * q for q in (np.ones(len(sub)), e1, e2, quantities["chi1"], quantities["chi2"],
                                quantities["psm11"] * quantities["p1"],
                                quantities["psm22"] * quantities["p2"], g1, g2)]
     size = int(np.prod(shape))
-    data = np.stack([np.bincount(cell, weights=w, minlength=size) for w in columns], axis=-1)
+    data = np.stack([np.bincount(cell, weights=c, minlength=size) for c in columns], axis=-1)
     return CatalogueSums(
         data=data.reshape(shape + (_N_QUANTITIES,)), fields=np.asarray(fields, dtype=object),
         step=step,
