@@ -13,4 +13,7 @@ sim:
   seed: 12
 quick:
   n_fields: 4
+selection:                   # linear ramps across the cuts (0.2 mag, 0.2 in ln S/N), as for
+  mag_ramp: 0.2              # round_airy_grid (docs/results.md 3); the sharp cuts:
+  snr_ramp: 0.2              # bsm-ml boost on the run's catalogues
 n_boot: 300

@@ -11,11 +11,15 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 12
+  n_fields: 24               # 24 x 8 variants, ~900 CPU-s (session-6 code)
   seed: 31
 quick:
   n_fields: 2
 bins:
   mag_w: 5
   r_half_arcsec: 5
+  T_pix2: 5                  # continuous fixed-weight size: no migration between copies
+selection:                   # linear ramps across the cuts (0.2 mag, 0.2 in ln S/N), as for
+  mag_ramp: 0.2              # round_airy_grid (docs/results.md 3); the sharp cuts:
+  snr_ramp: 0.2              # bsm-ml boost on the run's catalogues
 n_boot: 300
