@@ -193,3 +193,36 @@ def test_correction_response_of_a_boost_that_responds_to_chi1(sheared_pairs):
     # First order in D: the prediction matches the exact change to O(M^2).
     assert abs(out["dm1_pred"] - out["dm1"]) < 0.05 * abs(out["dm1"])
     assert abs(out["dm1"] + 0.5 * out["M1"]) < 0.1 * abs(out["dm1"])
+
+
+def _few_heavy_tailed_fields(rng, trend=0.0):
+    """Residuals of 24 fields in 4 bins of a field-level column (6 whole fields per bin), each
+    field's rows sharing a Student-t (2 dof) offset: the case of the noise_sigma bins."""
+    n_fields, rows = 24, 50
+    level = rng.permutation(np.repeat(np.arange(4.0), n_fields // 4))
+    offset = rng.standard_t(2, n_fields) * rng.uniform(0.2, 5, n_fields)
+    field = np.repeat(np.arange(n_fields), rows)
+    x = level[field]
+    r = offset[field] + rng.normal(0, 1, field.size) + trend * (x - 1.5)
+    return x, r, field
+
+
+def test_sign_flip_p_value_is_calibrated_where_the_chi2_p_value_is_not():
+    from bsm_ml.surrogate.evaluate import _clustered_bins
+    rng = np.random.default_rng(7)
+    n_sets = 400
+    p, p_flip = np.empty(n_sets), np.empty(n_sets)
+    for k in range(n_sets):
+        res = _clustered_bins(*_few_heavy_tailed_fields(rng), 4, rng=rng, n_flips=199)
+        p[k], p_flip[k] = res["p"], res["p_flip"]
+    # Under the null, P(p_flip <= 0.05) = 0.05 (exact test): binomial error 0.011 here.
+    binomial = np.sqrt(0.05 * 0.95 / n_sets)
+    assert abs(np.mean(p_flip <= 0.05) - 0.05) < 3 * binomial
+    # The chi^2 p-value rejects far too often with six fields per bin.
+    assert np.mean(p <= 0.05) > 0.05 + 5 * binomial
+    # And it has power: a trend of 3 per bin (about the field scatter) is found most times
+    # (measured: 76% at p <= 0.05 over 200 sets; the chi^2 p-value's level does not hold, so
+    # its power is not comparable).
+    found = [_clustered_bins(*_few_heavy_tailed_fields(rng, trend=3.0), 4, rng=rng,
+                             n_flips=199)["p_flip"] <= 0.05 for _ in range(40)]
+    assert np.mean(found) > 0.5

@@ -263,27 +263,54 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
     plt.close(fig)
 
 
-def _clustered_bins(values, r, clusters, n_bins):
+def _clustered_bins(values, r, clusters, n_bins, *, rng: np.random.Generator | None = None,
+                    n_flips: int = 1999):
     """Mean of ``r`` in quantile bins of ``values`` with errors clustered by ``clusters``.
 
     The variance of a bin mean is sum over clusters of (sum of r - c in the cluster)^2 / n^2,
     so rows that share a cluster (the variants of one galaxy, the galaxies of one field) count
-    as correlated. Bins as in loss.binned_null_chi2 (loss.quantile_bins)."""
+    as correlated. Bins as in loss.binned_null_chi2 (loss.quantile_bins).
+
+    ``p`` compares chi^2 = sum (c / sigma)^2 with the chi^2 distribution, which assumes each
+    sigma is known. A bin of a field-level column (noise_sigma, the PSF) holds few whole
+    fields, and the per-field sums are heavy-tailed (a few blended or bright fields carry most
+    of the variance), so sigma is itself noisy and that ``p`` is too small. With ``rng``,
+    ``p_flip`` is the sign-flip (restricted wild cluster bootstrap, Rademacher weights) p-value
+    of the same statistic: under the null hypothesis (zero mean residual in every bin, cluster
+    sums symmetric about zero) flipping the sign of every row of a cluster together leaves the
+    distribution of the data unchanged, so the rank of the observed chi^2 among ``n_flips``
+    recomputed ones is an exact test whatever the number of clusters or their tails."""
     edges, idx = quantile_bins(values, n_bins)
     n_bins = len(edges) - 1
     n = np.bincount(idx, minlength=n_bins).astype(float)
-    c = np.bincount(idx, weights=r, minlength=n_bins) / np.maximum(n, 1)
     code, _ = pd.factorize(clusters)
-    dev = np.zeros((code.max() + 1, n_bins))
-    np.add.at(dev, (code, idx), r - c[idx])
-    sigma = np.sqrt((dev**2).sum(axis=0)) / np.maximum(n, 1)
-    chi2 = float(np.sum((c / sigma) ** 2))
-    return {"edges": edges, "c": c, "sigma": sigma, "n": n, "chi2": chi2, "ndof": n_bins,
-            "p": float(stats.chi2.sf(chi2, n_bins))}
+    n_clusters = code.max() + 1
+    sums = np.zeros((n_clusters, n_bins))
+    np.add.at(sums, (code, idx), r)
+    counts = np.zeros((n_clusters, n_bins))
+    np.add.at(counts, (code, idx), 1.0)
+
+    def statistic(cluster_sums):  # cluster_sums: (..., clusters, bins)
+        c = cluster_sums.sum(axis=-2) / np.maximum(n, 1)
+        dev = cluster_sums - counts * c[..., None, :]
+        sigma = np.sqrt((dev**2).sum(axis=-2)) / np.maximum(n, 1)
+        return c, sigma, np.sum((c / sigma) ** 2, axis=-1)
+
+    c, sigma, chi2 = statistic(sums)
+    out = {"edges": edges, "c": c, "sigma": sigma, "n": n, "chi2": float(chi2),
+           "ndof": n_bins, "p": float(stats.chi2.sf(chi2, n_bins)), "p_flip": np.nan}
+    if rng is not None:
+        flips = rng.choice([-1.0, 1.0], size=(n_flips, n_clusters))
+        chunk = max(1, 2**22 // sums.size)  # bounded memory for many fields
+        exceed = sum(int(np.sum(statistic(f[:, :, None] * sums[None])[2] >= chi2))
+                     for f in np.array_split(flips, -(-n_flips // chunk)))
+        out["p_flip"] = float((1 + exceed) / (1 + n_flips))
+    return out
 
 
 def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: float,
-                    selection: Selection = Selection(), source: str = "catalogue"):
+                    selection: Selection = Selection(), source: str = "catalogue",
+                    rng: np.random.Generator | None = None):
     """Per-galaxy residual PSF leakage of each boost with the simulation truth of the PSF-sign
     variants (``truth.psf_sign_truth``): r = t - b s along the PSF, t = (chi - chi_round)_par
     (features.null_target), over the selected noshear rows with a matched pair, in shear units
@@ -301,7 +328,8 @@ def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: fl
 
     Returns (overall, binned): ``overall`` per boost the mean residual ``c_truth`` and its error,
     ``n``; ``binned`` per (column, boost, bin) ``c``, ``sigma``, ``n``, ``lo``, ``hi`` and the
-    column's ``chi2``, ``ndof``, ``p``.
+    column's ``chi2``, ``ndof``, ``p`` and, with ``rng``, the sign-flip ``p_flip`` of
+    ``_clustered_bins`` (calibrated for bins that hold few fields).
     """
     from .features import null_target, training_rows
     from .truth import psf_sign_truth
@@ -323,12 +351,14 @@ def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: fl
         overall.append({"b": name, "c_truth": float(one["c"][0]),
                         "c_truth_err": float(one["sigma"][0]), "n": int(r.size)})
         for column, n_bins in bins.items():
-            res = _clustered_bins(rows[column].to_numpy(float)[keep], r, fields, n_bins)
+            res = _clustered_bins(rows[column].to_numpy(float)[keep], r, fields, n_bins,
+                                  rng=rng)
             for j in range(res["ndof"]):
                 binned.append({"column": column, "b": name, "bin": j, "lo": res["edges"][j],
                                "hi": res["edges"][j + 1], "c": res["c"][j],
                                "sigma": res["sigma"][j], "n": int(res["n"][j]),
-                               "chi2": res["chi2"], "ndof": res["ndof"], "p": res["p"]})
+                               "chi2": res["chi2"], "ndof": res["ndof"], "p": res["p"],
+                               "p_flip": res["p_flip"]})
     return pd.DataFrame(overall), pd.DataFrame(binned)
 
 

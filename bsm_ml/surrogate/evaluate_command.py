@@ -55,6 +55,7 @@ def parse_bins(text: str) -> dict:
 
 
 def run(args) -> int:
+    import numpy as np
     import pandas as pd
 
     from ..catalog import read_catalogue
@@ -79,7 +80,8 @@ def run(args) -> int:
         R = float(overall["R"].iloc[0])  # the response barely depends on b
         boosts = {f"scalar {scalar:.4f}": scalar, **models}
         truth = truth_residuals(cat, boosts, bins=parse_bins(args.bins), response=R,
-                                selection=selection_from_args(args), source=args.catalogue)
+                                selection=selection_from_args(args), source=args.catalogue,
+                                rng=np.random.default_rng(args.seed))
     with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):
         print(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
                        "c_psf2_err", "c_par", "c_par_err", "d_c_par", "d_c_par_err",
@@ -93,7 +95,9 @@ def run(args) -> int:
         if truth is not None:
             print("\nper-galaxy residual with the PSF-sign truth, c_truth = <t - b s> / R:")
             print(truth[0].to_string(index=False))
-            print(truth[1].groupby(["column", "b"], sort=False)[["chi2", "ndof", "p"]]
+            print("chi2 = sum (c_truth / err)^2 over the bins; p from the chi^2 distribution, "
+                  "p_flip from sign flips of whole fields (calibrated for few fields per bin):")
+            print(truth[1].groupby(["column", "b"], sort=False)[["chi2", "ndof", "p", "p_flip"]]
                   .first().to_string())
     if args.output:
         out = Path(args.output)

@@ -7,7 +7,9 @@ K-fold cross-validation by whole fields: each fold's fields are held out, a mode
 (simulation mode, ``--truth psf-sign`` rows) on the others once with each early-stopping split
 (``validation_by``: rows, or whole fields), and its per-galaxy truth residual
 (``bsm_ml.surrogate.evaluate.truth_residuals``) is binned on the held-out fold. The chi^2 of the
-folds are independent and are summed per column. A feature that takes one value per field
+folds are independent and are summed per column; ``p_flip`` combines the folds' sign-flip
+p-values (``evaluate._clustered_bins``; Fisher's method), which stay calibrated when a bin of
+a field-level column holds few fields. A feature that takes one value per field
 (noise_sigma, the PSF size and ellipticity) lets a model fit each field's own noise; a split by
 rows then rewards that, a split by fields does not. The held-out test fields
 (``surrogate_holdout``) are not read. The training folds' scalar b_sm is shown for scale.
@@ -62,18 +64,22 @@ def main(argv=None):
                   for split, by in SPLITS.items()}
         # The training folds' scalar b_sm, for scale.
         boosts = {"scalar": float(models["rows"].metrics_["b_sm_scalar"]), **models}
-        overall, binned = truth_residuals(test, boosts, bins=bins, response=response)
-        chi = binned.groupby(["column", "b"], sort=False)[["chi2", "ndof"]].first()
+        overall, binned = truth_residuals(test, boosts, bins=bins, response=response,
+                                          rng=np.random.default_rng([args.seed, k]))
+        chi = binned.groupby(["column", "b"], sort=False)[["chi2", "ndof", "p_flip"]].first()
         for (column, split), v in chi.iterrows():
             rows.append({"fold": k, "column": column, "split": split, "chi2": v["chi2"],
-                         "ndof": int(v["ndof"])})
+                         "ndof": int(v["ndof"]), "log_p_flip": np.log(v["p_flip"])})
         for _, o in overall.iterrows():
             rows.append({"fold": k, "column": "overall", "split": o["b"],
                          "chi2": (o["c_truth"] / o["c_truth_err"]) ** 2, "ndof": 1})
         print(f"fold {k}: {len(test['field_id'].unique())} held-out fields", flush=True)
-    table = pd.DataFrame(rows).groupby(["column", "split"], sort=False)[["chi2", "ndof"]].sum()
+    table = pd.DataFrame(rows).groupby(["column", "split"], sort=False)[
+        ["chi2", "ndof", "log_p_flip"]].sum(min_count=1)
     from scipy import stats
     table["p"] = stats.chi2.sf(table["chi2"], table["ndof"])
+    # Fisher's combination of the folds' sign-flip p-values (independent folds).
+    table["p_flip"] = stats.chi2.sf(-2 * table.pop("log_p_flip"), 2 * args.folds)
     with pd.option_context("display.width", 120, "display.float_format", "{:.3g}".format):
         print(f"{args.model}, {args.folds}-fold cross-validation by fields, chi^2 of the "
               f"per-galaxy truth residual summed over the held-out folds:")
