@@ -1,7 +1,7 @@
 """Which early-stopping split a b_sm(x) model should use, judged on the training set only.
 
     python training/diagnostics/cv_validation_split.py CAT [--model nn] [--folds 5]
-        [--param NAME=VALUE ...] [--json OUT]
+        [--param NAME=VALUE ...] [--splits rows,fields] [--json OUT]
 
 K-fold cross-validation by whole fields: each fold's fields are held out, a model is trained
 (simulation mode, ``--truth psf-sign`` rows) on the others once with each early-stopping split
@@ -43,11 +43,17 @@ def main(argv=None):
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--bins", default=DEFAULT_BINS)
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
+    ap.add_argument("--splits", default="rows,fields",
+                    help="early-stopping splits to train with (default rows,fields); one of them "
+                         "compares settings given with --param")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     Model = NNBoost if args.model == "nn" else GBTBoost
     params = parse_params(args.param, Model)
+    if not set(args.splits.split(",")) <= set(SPLITS):
+        ap.error(f"--splits: {args.splits!r}; choose from {','.join(SPLITS)}")
+    splits = {name: SPLITS[name] for name in args.splits.split(",")}
     bins = parse_bins(args.bins)
 
     cat = read_catalogue(args.catalogue)
@@ -61,9 +67,9 @@ def main(argv=None):
         response = shear_response(test, b=1.0, n_boot=0, rng=np.random.default_rng(0)).R
         models = {split: Model(mode="simulation", validation_by=by, random_state=args.seed,
                                **params).fit(psf_sign_truth(train))
-                  for split, by in SPLITS.items()}
+                  for split, by in splits.items()}
         # The training folds' scalar b_sm, for scale.
-        boosts = {"scalar": float(models["rows"].metrics_["b_sm_scalar"]), **models}
+        boosts = {"scalar": float(next(iter(models.values())).metrics_["b_sm_scalar"]), **models}
         overall, binned = truth_residuals(test, boosts, bins=bins, response=response,
                                           rng=np.random.default_rng([args.seed, k]))
         chi = binned.groupby(["column", "b"], sort=False)[["chi2", "ndof", "p_flip"]].first()
