@@ -8,7 +8,11 @@
 #   training/train_models.sh
 #
 # Simulation mode with the per-galaxy truth of the PSF-sign variants (--truth psf-sign).
-# min_samples_leaf = 200: about 1% of the ~15,000 training rows (the default 2000 is for 1e6).
+# min_samples_leaf = 200: about 1% of the 15,000 rows of the first training sets (the default
+# 2000 is for 1e6). The Euclid-like network: max_epochs = 2000, patience = 200, chosen over the
+# defaults and batch_size = 4096 by 5-fold cross-validation on the training fields
+# (docs/results.md 12f): with ~30,000 rows a batch is the whole training split, one step per
+# epoch, and the defaults stopped after ~50 steps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-runs}
@@ -17,7 +21,8 @@ for setup in euclid ground; do
   if [ $setup = euclid ]; then train=$RUNS/surrogate_train/all; else train=$RUNS/surrogate_train_ground/all; fi
   bsm-ml train "$train" --model gbt --mode simulation --truth psf-sign \
       --param min_samples_leaf=200 -o models/${setup}_gbt.json --card
-  bsm-ml train "$train" --model nn --mode simulation --truth psf-sign \
+  if [ $setup = euclid ]; then nn_params="--param max_epochs=2000 --param patience=200"; else nn_params=""; fi
+  bsm-ml train "$train" --model nn --mode simulation --truth psf-sign $nn_params \
       -o models/${setup}_nn.safetensors --card
 done
 bsm-ml evaluate $RUNS/surrogate_holdout/all models/euclid_gbt.json models/euclid_nn.safetensors \
