@@ -273,8 +273,8 @@ def _clustered_bins(values, r, clusters, n_bins, *, rng: np.random.Generator | N
 
     ``p`` compares chi^2 = sum (c / sigma)^2 with the chi^2 distribution, which assumes each
     sigma is known. A bin of a field-level column (noise_sigma, the PSF) holds few whole
-    fields, and the per-field sums are heavy-tailed (a few blended or bright fields carry most
-    of the variance), so sigma is itself noisy and that ``p`` is too small. With ``rng``,
+    fields, whose sums can be heavy-tailed, so sigma is itself noisy and that ``p`` is too
+    small (tests/test_surrogate_evaluate.py: 20% instead of 5% at six fields per bin). With ``rng``,
     ``p_flip`` is the sign-flip (restricted wild cluster bootstrap, Rademacher weights) p-value
     of the same statistic: under the null hypothesis (zero mean residual in every bin, cluster
     sums symmetric about zero) flipping the sign of every row of a cluster together leaves the
