@@ -1,6 +1,6 @@
 """Throughput of bsm_ml.measure.measure_stamps against a per-stamp Python loop.
 
-Same inputs, same formulas (method.md section 3), measured side by side in one run: 48 x 48
+Same inputs, same formulas (docs/method.md section 3), measured side by side in one run: 48 x 48
 Euclid-like stamps (0.1" pixels, sigma_w = 0.2", s = 2 pixels) of noisy Sersic galaxies with
 sub-pixel offsets, all quantities (centroid, chi, T, P^sm, P^sh, flux_w). CPU time is
 ``time.process_time`` (all threads), so the figure is stamps per CPU-second.

@@ -106,7 +106,7 @@ def main():
                           psf_image=exp.psf_image, psf_pixel_scale=PSF_SCALE, pixel_scale=PIX,
                           variance=exp.variance)
     noise_res = metacalibrate(noise_only, rng=rng, operator=op)
-    print("noise rms of pure-noise metacal images / input sigma (method.md 10):")
+    print("noise rms of pure-noise metacal images / input sigma (docs/method.md 10):")
     for t in MCAL_TYPES:
         r = noise_res.images[t][50:-50, 50:-50].std() / exp.noise_sigma
         print(f"  {t}: rms/input {r:.3f}, predicted {np.sqrt(res.noise_variance[t]) / exp.noise_sigma:.3f}")

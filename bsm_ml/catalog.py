@@ -1,6 +1,6 @@
 """The Catalogue: one row per detection per MetaCalibration type, and its schema.
 
-Column names and units are the public contract of ``shared/design/catalogue.md``; they are
+Column names and units are the public contract of ``docs/formats.md``; they are
 defined here once and validated on read. Exposure-level values are repeated on every row so a
 single Parquet file is self-contained.
 """
@@ -62,9 +62,9 @@ COLUMNS = {
     "pixel_scale": ("float64", "arcsec per pixel"),
     "sigma_w_arcsec": ("float64", "weight width used, arcsec"),
     "zero_point": ("float64", "magnitude zero point"),
-    # Additions to catalogue.md (allowed: "add columns freely").
+    # Additions to docs/formats.md (allowed: "add columns freely").
     "flux_w": ("float64", "fixed-weight flux S[W I] / (1 - T/(2 s^2)): continuous, for cuts"),
-    "mag_w": ("float64", "magnitude from flux_w (the science cut uses it; method.md 11)"),
+    "mag_w": ("float64", "magnitude from flux_w (the science cut uses it; docs/method.md 11)"),
     "snr_w": ("float64", "S/N of the fixed-weight flux (continuous; the S/N cut uses it)"),
     "mcal_step": ("float64", "MetaCalibration shear step gamma (0.01)"),
 }
@@ -185,7 +185,7 @@ def nearest_neighbour_arcsec(cat: pd.DataFrame, source: str = "catalogue") -> np
     exposure and mcal type (all detections, before any selection: a faint neighbour blends too).
 
     Computed per mcal type on that type's own positions, so a selection on it is made in every
-    sheared image on its own measurement and the response includes the selection (method.md 5).
+    sheared image on its own measurement and the response includes the selection (docs/method.md 5).
     A detection alone in its image gets +inf.
     """
     from scipy.spatial import cKDTree

@@ -1,6 +1,6 @@
 """The Exposure: one image with its PSF, noise and metadata, and its FITS file.
 
-The file layout is the public contract of ``shared/design/catalogue.md`` ('The exposure file'):
+The file layout is the public contract of ``docs/formats.md`` ('The exposure file'):
 
 =========  ==============================================================================
 HDU        content
@@ -15,7 +15,7 @@ PSF        effective PSF image (pixel included), odd size, centred, unit sum;
 TRUTH      binary table of the simulated galaxies (simulations only)
 =========  ==============================================================================
 
-Conventions (method.md section 2): arrays are ``I[row, col]``, x = column, y = row, 0-based.
+Conventions (docs/method.md section 2): arrays are ``I[row, col]``, x = column, y = row, 0-based.
 Pixel scales are in arcsec per pixel.
 """
 
@@ -48,7 +48,7 @@ _HEADER_KEYS = {
 TRUTH_COLUMNS = ("x", "y", "mag", "flux", "r_half_arcsec", "sersic_n", "e1_int", "e2_int")
 
 #: Largest allowed offset (pixels of the PSF image) of the PSF light centroid from the array's
-#: true centre. An off-centre PSF shifts every galaxy in MetaCalibration (method.md section 10).
+#: true centre. An off-centre PSF shifts every galaxy in MetaCalibration (docs/method.md section 10).
 PSF_CENTRE_TOLERANCE_PIX = 0.05
 
 
@@ -216,7 +216,7 @@ class Exposure:
         dx, dy = psf_centroid_offset(p)
         if not (abs(dx) < PSF_CENTRE_TOLERANCE_PIX and abs(dy) < PSF_CENTRE_TOLERANCE_PIX):
             fail(f"PSF image is off-centre by (dx, dy) = ({dx:.3f}, {dy:.3f}) PSF pixels; "
-                 f"its light centroid must lie on the central pixel (method.md section 10)")
+                 f"its light centroid must lie on the central pixel (docs/method.md section 10)")
 
     # -- I/O ----------------------------------------------------------------------------
     def write(self, path) -> None:
@@ -271,7 +271,7 @@ def write_exposure(exposure: Exposure, path) -> None:
 
 
 def read_exposure(path) -> Exposure:
-    """Read an exposure file (catalogue.md layout); errors name the file and the HDU."""
+    """Read an exposure file (docs/formats.md layout); errors name the file and the HDU."""
     from astropy.io import fits
     from astropy.table import Table
 

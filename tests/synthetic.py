@@ -5,7 +5,7 @@ five mcal_types, truth columns filled) from a simple linear model of the measure
 so calibration code can be tested against exactly known m, c, response and boost. It is shared
 by the calibrate and surrogate tests.
 
-The model (method.md 3, 5 and 6). Galaxy i of field f has an intrinsic polarisation chi_int
+The model (docs/method.md 3, 5 and 6). Galaxy i of field f has an intrinsic polarisation chi_int
 (Gaussian, ``shape_sigma`` per component), smear polarisability P^sm_aa (pixel^-2, lognormal
 around ``psm_mean``), a fixed-weight magnitude mag_w0 (uniform in ``mag_range``), a half-light
 radius and measurement noise n_i (``meas_sigma`` per component). In the exposure of variant v
@@ -32,7 +32,7 @@ differ a little: the per-galaxy response then scatters by about sqrt(2) mcal_sig
   galaxies across the magnitude cut, consistently in the sheared copies), and the boost that
   nulls the PSF-induced additive bias is b_true.
 
-Matched variants (``matched=True``, method.md 6) share galaxies and noise n_i: ``shear_sign``
+Matched variants (``matched=True``, docs/method.md 6) share galaxies and noise n_i: ``shear_sign``
 gives +g/-g, ``rotation`` the 90-degree rotated field, ``psf_sign`` the PSF ellipticity +e/-e.
 With ``matched=False`` every variant draws new galaxies (the same field_id is kept), which is
 what the matched design saves. Exposure ids are ``f0007_g+_r0_p-`` (shear sign, rotated, PSF

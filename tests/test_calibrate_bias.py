@@ -1,4 +1,4 @@
-"""m and c from matched variants, with bootstrap errors over fields (method.md 5, 6)."""
+"""m and c from matched variants, with bootstrap errors over fields (docs/method.md 5, 6)."""
 
 import numpy as np
 import pandas as pd
@@ -54,7 +54,7 @@ def test_rounding_residue_of_a_45_degree_shear_is_no_g1():
 
 
 def test_psf_induced_additive_bias_of_the_stored_correction():
-    """Stored chi_corr (b = 1) leaves (b_true - 1) <P^sm p> / R of PSF leakage (method.md 3)."""
+    """Stored chi_corr (b = 1) leaves (b_true - 1) <P^sm p> / R of PSF leakage (docs/method.md 3)."""
     rng = np.random.default_rng(11)
     cat = synthetic_catalogue(rng, 20, 300, b_true=B_TRUE, psf_e=(0.04, -0.02), stored_b=1.0)
     r = bias(cat, n_boot=300, rng=rng)

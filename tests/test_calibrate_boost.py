@@ -1,4 +1,4 @@
-"""The boost b_sm: scalar, per component, in bins (method.md 7)."""
+"""The boost b_sm: scalar, per component, in bins (docs/method.md 7)."""
 
 import numpy as np
 import pytest
@@ -33,7 +33,7 @@ def test_b_sm_recovers_the_true_boost(variants, method):
     for a in (0, 1):
         assert abs(c[a]) < 3 * c_err[a], (a, c, c_err)
         assert abs(c1[a]) > 10 * c_err[a]
-    # m does not move with the boost (method.md 1): the change is far below its error.
+    # m does not move with the boost (docs/method.md 1): the change is far below its error.
     assert abs(r.m_bsm - r.m_b0) < 0.1 * r.m_b0_err
 
 

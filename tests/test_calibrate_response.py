@@ -1,4 +1,4 @@
-"""Selection, corrected polarisations, response and shear estimate (method.md 3, 5, 11)."""
+"""Selection, corrected polarisations, response and shear estimate (docs/method.md 3, 5, 11)."""
 
 import numpy as np
 import pandas as pd
@@ -141,7 +141,7 @@ def test_average_then_divide():
 
 
 def test_selection_is_applied_per_catalogue():
-    """A magnitude that responds to shear: the selection response must enter R (method.md 5)."""
+    """A magnitude that responds to shear: the selection response must enter R (docs/method.md 5)."""
     rng = np.random.default_rng(4)
     g = 0.05
     cat = synthetic_catalogue(rng, 40, 400, shear=(g, 0.0), selection_response=4.0,

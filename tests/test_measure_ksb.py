@@ -44,7 +44,7 @@ def elliptical_psf(e):
 
 
 def test_round_galaxy_correction_exact_to_first_order():
-    """Gaussian galaxy x elliptical Gaussian PSF: KSB is exact to first order in e (method.md 3).
+    """Gaussian galaxy x elliptical Gaussian PSF: KSB is exact to first order in e (docs/method.md 3).
 
     The residual is odd in e, hence O(e^3): at e = 0.05 it is 8.2e-4 |chi*| (component 1), and
     halving e divides it by ~8 (a first-order error would divide it by 2).
@@ -62,7 +62,7 @@ def test_mean_boost_nulling_residual_is_one():
     """Mean b nulling <chi_corr> over galaxy ellipticities uniform in -0.5..0.5 is 1 within 2%.
 
     A symmetric grid of intrinsic (e1, e2) in [-0.5, 0.5]^2 has zero mean chi with a round PSF,
-    so b = <chi> / <P^sm_aa p_a> per component (method.md 7). Achieved 1.006 and 1.001.
+    so b = <chi> / <P^sm_aa p_a> per component (docs/method.md 7). Achieved 1.006 and 1.001.
     """
     grid = np.linspace(-0.5, 0.5, 9)
     psf_prof = elliptical_psf(0.05)
@@ -120,7 +120,7 @@ def test_agrees_with_galsim_ksb(name):
 
     GalSim's centroid comes from its adaptive moments; for these centred symmetric profiles it
     is the same point. Its tensors differ from Hoekstra et al. (1998) beyond first order in the
-    galaxy ellipticity, and its smear tensor has a different isotropic term (method.md 3), so:
+    galaxy ellipticity, and its smear tensor has a different isotropic term (docs/method.md 3), so:
 
     - round PSF (only P^gamma matters): shears agree to first order: relative difference
       1.3e-6 at g = (0.002, 0.001), growing as g^2 (1.3e-4 at g = 0.02); asserted < 1e-5;

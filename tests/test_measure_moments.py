@@ -41,7 +41,7 @@ def tensor(row, name):
 
 @pytest.mark.parametrize("v", [1.5**2, 2.5**2, 4.0**2])
 def test_round_gaussian_polarisabilities(v):
-    """method.md 3: P^sm_aa = s^2 / (2 v (v + s^2)), P^sh_aa = 2 s^2 / (v + s^2), no off-diag."""
+    """docs/method.md 3: P^sm_aa = s^2 / (2 v (v + s^2)), P^sh_aa = 2 s^2 / (v + s^2), no off-diag."""
     row = measure(draw(galsim.Gaussian(sigma=np.sqrt(v), flux=3.0))).iloc[0]
     psm = S**2 / (2 * v * (v + S**2))
     psh = 2 * S**2 / (v + S**2)

@@ -1,4 +1,4 @@
-"""sep detection, photometry and stamps (method.md section 5)."""
+"""sep detection, photometry and stamps (docs/method.md section 5)."""
 
 import importlib
 

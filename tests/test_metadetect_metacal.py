@@ -1,4 +1,4 @@
-"""MetaCalibration images (method.md section 4) against independent GalSim constructions."""
+"""MetaCalibration images (docs/method.md section 4) against independent GalSim constructions."""
 
 import types
 
@@ -150,7 +150,7 @@ def test_post_fix_noise_variance_about_twice_the_input(euclid_noise):
         # 240^2 correlated pixels: the rms is known to well under 1 %.
         assert abs(rms / predicted - 1) < 0.02, (t, rms, predicted)
         ratio = rms / sigma
-        assert 1.2 < ratio < 1.6, (t, ratio)   # close to sqrt(2) (method.md 10); ~1.34 measured
+        assert 1.2 < ratio < 1.6, (t, ratio)   # close to sqrt(2) (docs/method.md 10); ~1.34 measured
 
 
 def test_masked_and_nan_pixels_are_contained():

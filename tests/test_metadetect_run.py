@@ -168,7 +168,7 @@ def test_public_entry_point_is_the_function():
 def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
     """With a variance map, snr_w is S[W I] over the post-fix noise at the galaxy's own pixel
     (pair-averaged over the sheared types)
-    (method.md 11): the left and right halves differ in variance by 4x, and each galaxy
+    (docs/method.md 11): the left and right halves differ in variance by 4x, and each galaxy
     sits closer to the step than its stamp half-width plus cell buffer."""
     from bsm_ml.metadetect.run import metacal_operator
     rng = np.random.default_rng(12)

@@ -2,7 +2,7 @@
 
 The reference cases are Gaussian: a Sersic n = 0.5 galaxy is a Gaussian, and for a Gaussian
 galaxy and a Gaussian PSF the KSB anisotropy correction is exact to first order in the PSF
-anisotropy (method.md 3), so b = 1 up to O(eps_PSF^2).
+anisotropy (docs/method.md 3), so b = 1 up to O(eps_PSF^2).
 """
 
 import json

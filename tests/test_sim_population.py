@@ -1,4 +1,4 @@
-"""The GEMS-like population against the numbers of method.md section 6, typed in independently."""
+"""The GEMS-like population against the numbers of docs/method.md section 6, typed in independently."""
 
 import numpy as np
 import pytest

@@ -64,7 +64,7 @@ def test_variants_share_noise_and_galaxies(grid_field):
 def test_noise_level(grid_field):
     noisy, clean = grid_field
     noise = (noisy[0].image - clean[0].image).ravel()
-    sigma = 0.1 * 10 ** (-0.4 * (27.7 - 30.0))      # method.md section 2, Euclid mu = 27.7
+    sigma = 0.1 * 10 ** (-0.4 * (27.7 - 30.0))      # docs/method.md section 2, Euclid mu = 27.7
     assert noisy[0].noise_sigma == pytest.approx(sigma)
     assert abs(noise.std() - sigma) < 4 * sigma / np.sqrt(2 * noise.size)
     assert abs(noise.mean()) < 4 * sigma / np.sqrt(noise.size)

@@ -1,4 +1,4 @@
-"""Data-trained vs simulation-trained b(x) (bsm_ml.surrogate.compare, method.md 8).
+"""Data-trained vs simulation-trained b(x) (bsm_ml.surrogate.compare, docs/method.md 8).
 
 The scenarios (also used by training/compare_example.py) are synthetic catalogues from
 test_surrogate_synth.make_catalogue, with their MetaCalibration copies:

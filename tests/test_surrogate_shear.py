@@ -1,4 +1,4 @@
-"""Why data-trained models must not see chi_par (method.md 8): a model allowed to condition on
+"""Why data-trained models must not see chi_par (docs/method.md 8): a model allowed to condition on
 the galaxy's own chi_par, trained on data without truth, erases the shear; the safe model keeps
 it.
 

@@ -1,7 +1,7 @@
 """A synthetic catalogue with a known b_true(x) for the surrogate tests, and checks of it.
 
 The catalogue follows the schema of bsm_ml.catalog with Gaussian-galaxy KSB quantities
-(method.md 3: P^sm = s_w^2 / (2 v (v + s_w^2)) for per-axis variance v, weighted size
+(docs/method.md 3: P^sm = s_w^2 / (2 v (v + s_w^2)) for per-axis variance v, weighted size
 T = 2 v s_w^2 / (v + s_w^2)), a PSF that varies between exposures (size, |eps|, direction), and
 observed polarisations built so that the diagonal correction with b_true removes the PSF part
 exactly:

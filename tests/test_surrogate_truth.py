@@ -1,4 +1,4 @@
-"""Per-galaxy PSF truth from the PSF-sign variants (bsm_ml.surrogate.truth, method.md 8)."""
+"""Per-galaxy PSF truth from the PSF-sign variants (bsm_ml.surrogate.truth, docs/method.md 8)."""
 
 import numpy as np
 import pytest

@@ -1,5 +1,5 @@
 """End-to-end example of ``bsm_ml.surrogate.compare``: data-trained vs simulation-trained b(x)
-(method.md 8, "Uses"), on synthetic catalogues.
+(docs/method.md 8, "Uses"), on synthetic catalogues.
 
     /tmp/venv/bin/python training/compare_example.py [--n 100000] [--n-boot 20] [--quick]
 
@@ -18,7 +18,7 @@ training. The catalogues come from the synthetic generator of the tests
 (tests/test_surrogate_synth.py, scenarios in tests/test_surrogate_compare.py: Gaussian-galaxy
 KSB quantities, a PSF varying between 100 exposures) instead of the full image pipeline,
 which is too slow for this machine's CPU budget (about 21 CPU-s per Euclid-like field,
-method.md 11, and ~1e5 galaxies per case are needed).
+docs/method.md 11, and ~1e5 galaxies per case are needed).
 
 Writes one report per case (compare_report.md, compare_table.csv, figures) under --out, the
 figures of the docs to docs/figures/compare_<case>_{b,significance}.png and the measured

@@ -1,7 +1,7 @@
 """Calibration from catalogues: selection, response, shear, m and c, and the boost b_sm.
 
 Stage ``calibrate`` (architecture.md): reads Catalogue DataFrames (``bsm_ml.catalog``), never
-images. See method.md sections 5 (selection, response, shear), 6 (matched variants) and 7
+images. See docs/method.md sections 5 (selection, response, shear), 6 (matched variants) and 7
 (the boost).
 """
 

@@ -1,4 +1,4 @@
-"""Multiplicative and additive shear bias from matched variants (method.md 1, 5, 6).
+"""Multiplicative and additive shear bias from matched variants (docs/method.md 1, 5, 6).
 
 gamma_hat = (1 + m) g_true + c. The catalogue is reduced to sums per (field, variant class,
 mcal_type) (:func:`bsm_ml.calibrate.response.reduce_catalogue`); a variant class is the sign of
@@ -150,7 +150,7 @@ class BiasResult:
 
 def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boot: int = 500,
          rng: np.random.Generator, source: str = "catalogue") -> BiasResult:
-    """m and c of ``cat`` with bootstrap errors over fields (method.md 5, 6).
+    """m and c of ``cat`` with bootstrap errors over fields (docs/method.md 5, 6).
 
     Parameters
     ----------

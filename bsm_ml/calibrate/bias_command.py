@@ -1,4 +1,4 @@
-"""``bsm-ml bias CAT``: m and c with bootstrap errors over fields (method.md 5, 6).
+"""``bsm-ml bias CAT``: m and c with bootstrap errors over fields (docs/method.md 5, 6).
 
 CAT is a catalogue Parquet file or a partitioned Parquet directory (``bsm-ml metadetect``
 output). The table goes to stdout, the full result optionally to a JSON file.

@@ -1,4 +1,4 @@
-"""The scalar boost b_sm and b_sm in bins (method.md 7).
+"""The scalar boost b_sm and b_sm in bins (docs/method.md 7).
 
 chi_corr(b) = chi - b P^sm p is linear in b, so the additive bias is too, and the b that nulls it
 follows from the noshear catalogue alone (no truth needed). Per component a, with means over the
@@ -12,7 +12,7 @@ The combined scalar is the least-squares solution of X_a = b Y_a over both compo
 
 i.e. the average of b_sm,1 and b_sm,2 weighted by Y_a^2: a component without PSF anisotropy
 (p_a ~ 0, so b_sm,a is noise over nearly zero) gets no weight, and with equal anisotropy along
-both it is close to the plain average of method.md 7.
+both it is close to the plain average of docs/method.md 7.
 
 Variants: in the pooled sums over matched shear-sign and rotation variants the shear and the
 intrinsic shapes cancel (method="sum"). If the catalogue has PSF-sign variants (psf_sign +1 and
@@ -161,7 +161,7 @@ class BoostResult:
 
 def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int = 500,
           rng: np.random.Generator, source: str = "catalogue") -> BoostResult:
-    """The scalar b_sm of ``cat`` (method.md 7) and c at b = 0, 1, b_sm, with errors."""
+    """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors."""
     sums = reduce_catalogue(cat, b=0.0, selection=selection, source=source)
     est, method = _estimates(sums.resampled(n_boot, rng), sums.classes, sums.step)
     val = {k: (float(v[0, 0]), float(_std(v[:, 0]))) for k, v in est.items()}
@@ -213,7 +213,7 @@ def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = S
 def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
                   selection: Selection = Selection(), n_boot: int = 200,
                   rng: np.random.Generator, source: str = "catalogue") -> pd.DataFrame:
-    """b_sm, and c at b = 0, 1, b_sm, in bins of ``column`` (method.md 7).
+    """b_sm, and c at b = 0, 1, b_sm, in bins of ``column`` (docs/method.md 7).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""``bsm-ml boost CAT``: the scalar b_sm, b_sm in bins, c before and after (method.md 7).
+"""``bsm-ml boost CAT``: the scalar b_sm, b_sm in bins, c before and after (docs/method.md 7).
 
 Prints b_sm and the additive bias at b = 0, 1, b_sm; ``--json OUT`` writes the result (with
 the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, written as one CSV

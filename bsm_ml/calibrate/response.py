@@ -1,4 +1,4 @@
-"""Corrected polarisations, the MetaCalibration response and the ensemble shear (method.md 3, 5).
+"""Corrected polarisations, the MetaCalibration response and the ensemble shear (docs/method.md 3, 5).
 
 Everything here works on catalogue DataFrames with one row per detection per ``mcal_type``:
 noshear rows give the shapes, 1p/1m/2p/2m rows the response; the five catalogues are never
@@ -8,8 +8,8 @@ is a ratio of such sums. A bootstrap over fields then only resamples the small s
 
 Estimators (averages are over the selected rows of one catalogue, pooled over exposures):
 
-    chi_corr_a(b) = chi_a - b P^sm_aa p_a                                  (method.md 3)
-    R11 = (<chi_corr,1>_1p - <chi_corr,1>_1m) / (2 gamma),  R22 from 2p/2m  (method.md 5)
+    chi_corr_a(b) = chi_a - b P^sm_aa p_a                                  (docs/method.md 3)
+    R11 = (<chi_corr,1>_1p - <chi_corr,1>_1m) / (2 gamma),  R22 from 2p/2m  (docs/method.md 5)
     R = (R11 + R22) / 2
     gamma_hat_a = <chi_corr,a>_noshear / R      (average first, then divide; never per galaxy)
 
@@ -53,7 +53,7 @@ def _column(cat, name) -> np.ndarray:
 
 
 def corrected_chi(cat: pd.DataFrame, b=None) -> tuple[np.ndarray, np.ndarray]:
-    """Anisotropy-corrected polarisations chi_corr_a = chi_a - b P^sm_aa p_a (method.md 3).
+    """Anisotropy-corrected polarisations chi_corr_a = chi_a - b P^sm_aa p_a (docs/method.md 3).
 
     Parameters
     ----------
@@ -253,7 +253,7 @@ class EnsembleShear:
 
 
 def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
-    """Response and shear from pooled sums ``(..., 5, n_bins, 9)`` (method.md 5).
+    """Response and shear from pooled sums ``(..., 5, n_bins, 9)`` (docs/method.md 5).
 
     ``b=None`` uses E (chi_corr at the reduction's b); otherwise chi_corr = CHI - b S with b a
     scalar or an array broadcastable to ``(..., n_bins)``. Average first, then divide.
@@ -322,7 +322,7 @@ class ShearResponse:
 
 def shear_response(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),
                    n_boot: int = 200, rng: np.random.Generator) -> ShearResponse:
-    """R11, R22, R and gamma_hat = <chi_corr>_noshear / R of the whole catalogue (method.md 5).
+    """R11, R22, R and gamma_hat = <chi_corr>_noshear / R of the whole catalogue (docs/method.md 5).
 
     All exposures are pooled (ratio of sums); errors are bootstrap standard deviations over
     fields (``n_boot`` resamples drawn from ``rng``).

@@ -1,8 +1,8 @@
-"""The science selection (method.md sections 5 and 11).
+"""The science selection (docs/method.md sections 5 and 11).
 
 The paper's sample is 20 < m < 24.5, S/N > 10, no flags. The magnitude cut uses the continuous
 fixed-weight magnitude ``mag_w`` by default: sep's Kron magnitude ``mag`` jumps between the
-sheared copies of a faint galaxy and made sigma_m 4.6x larger in the reference tests (method.md
+sheared copies of a faint galaxy and made sigma_m 4.6x larger in the reference tests (docs/method.md
 section 11); ``mag`` stays a column and can be chosen with ``mag_column="mag"``.
 
 The cut is evaluated row by row on each row's own values, so it is applied to every
@@ -10,7 +10,7 @@ MetaCalibration catalogue separately (never with the noshear decision carried ov
 sheared copies): the response then includes the selection response.
 
 A sharp cut makes a galaxy near it count fully in one sheared copy and not at all in the
-other; those jumps are a large part of sigma_m (method.md 11). ``mag_ramp`` and ``snr_ramp``
+other; those jumps are a large part of sigma_m (docs/method.md 11). ``mag_ramp`` and ``snr_ramp``
 replace the steps by linear ramps centred on the cuts (weight 1/2 at the cut value). The
 weights are again evaluated on each row's own values, so MetaCalibration measures their
 response like that of the sharp cut; the calibrate reductions (m, c, b_sm) weight every row.
@@ -50,7 +50,7 @@ class Selection:
     snr_column : str
         Column the S/N cut uses: ``"snr_w"`` (S/N of the fixed-weight flux, continuous, the
         default) or ``"snr"`` (sep's Kron S/N, which jumps between sheared copies of a faint
-        galaxy and so adds selection noise to the response; method.md 11).
+        galaxy and so adds selection noise to the response; docs/method.md 11).
     mag_ramp : float
         Full width (magnitudes) of the linear ramps replacing the two magnitude cuts; 0 (the
         default) keeps them sharp.
@@ -155,7 +155,7 @@ def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
 def add_selection_arguments(parser) -> None:
     """Add the selection options to an argparse parser (shared by the calibrate verbs)."""
     d = Selection()
-    g = parser.add_argument_group("selection (method.md section 5)")
+    g = parser.add_argument_group("selection (docs/method.md section 5)")
     g.add_argument("--selection", metavar="YAML",
                    help="YAML file with selection parameters (overridden by the options below)")
     g.add_argument("--mag-min", type=float, help=f"lower magnitude cut (default {d.mag_min})")

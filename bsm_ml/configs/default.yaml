@@ -9,7 +9,7 @@ noise_factor: 1.0
 psf_e1: 0.05
 psf_e2: 0.0
 psf_size_scale: 1.0
-shear: 0.01                # equal to the MetaCalibration step (method.md section 11)
+shear: 0.01                # equal to the MetaCalibration step (docs/method.md section 11)
 shear_angle_deg: [0.0, 45.0]   # fields alternately sheared along g1 and g2
 lens_positions: false
 variants: [shear_sign, rotation, psf_sign]   # 8 matched exposures per field

@@ -1,4 +1,4 @@
-"""Shape measurement with a fixed Gaussian weight (KSB, Hoekstra et al. 1998; method.md 3).
+"""Shape measurement with a fixed Gaussian weight (KSB, Hoekstra et al. 1998; docs/method.md 3).
 
 - :func:`measure_stamps`: centroid, chi, T, P^sm, P^sh, flux_w for a stack of stamps
   (:func:`measure_stamp_arrays`: the same as a dict of arrays).

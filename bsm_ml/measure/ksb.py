@@ -1,4 +1,4 @@
-"""PSF quantities and the boosted KSB anisotropy correction (method.md section 3).
+"""PSF quantities and the boosted KSB anisotropy correction (docs/method.md section 3).
 
 The PSF is measured with the same weight width s (in arcsec) as the galaxies. Its quantities are
 returned in units of the IMAGE pixels, so that a galaxy's P^sm (pixel^-2) times p (pixel^2) is
@@ -17,7 +17,7 @@ __all__ = ["measure_psf", "correct", "p_gamma", "ellipticity_from_chi",
 
 def measure_psf(psf_image, *, psf_pixel_scale: float, image_pixel_scale: float,
                 sigma_w_arcsec: float) -> dict:
-    """chi*, P^sm*, P^sh*, T* and the anisotropy p of a PSF image (method.md section 3).
+    """chi*, P^sm*, P^sh*, T* and the anisotropy p of a PSF image (docs/method.md section 3).
 
     The PSF image (the effective PSF, pixel included; odd size, centred) may be oversampled
     (``psf_pixel_scale < image_pixel_scale``). It is measured at its own sampling with the weight
@@ -80,7 +80,7 @@ def measure_psf(psf_image, *, psf_pixel_scale: float, image_pixel_scale: float,
 
 
 def correct(chi1, chi2, psm11, psm22, p1, p2, b):
-    """The boosted anisotropy correction chi_corr_a = chi_a - b P^sm_aa p_a (method.md 3, 7).
+    """The boosted anisotropy correction chi_corr_a = chi_a - b P^sm_aa p_a (docs/method.md 3, 7).
 
     ``b`` = 1 is standard KSB (diagonal form), 0 no correction; scalar or one per galaxy.
     Arguments broadcast with numpy rules; NaN inputs (flagged rows) stay NaN.
@@ -109,13 +109,13 @@ def p_gamma(psh, psm, psf_psh, psf_psm):
 
 
 def ellipticity_modulus(chi):
-    """|e| = |chi| / (1 + sqrt(1 - |chi|^2)) of a polarisation modulus |chi| (method.md 2), the
+    """|e| = |chi| / (1 + sqrt(1 - |chi|^2)) of a polarisation modulus |chi| (docs/method.md 2), the
     inverse of |chi| = 2 |e| / (1 + |e|^2)."""
     return chi / (1.0 + np.sqrt(1.0 - chi * chi))
 
 
 def ellipticity_from_chi(chi1, chi2):
-    """Shear-like ellipticity (e1, e2) of a polarisation (chi1, chi2) (method.md 2)."""
+    """Shear-like ellipticity (e1, e2) of a polarisation (chi1, chi2) (docs/method.md 2)."""
     chi = np.hypot(chi1, chi2)
     with np.errstate(invalid="ignore", divide="ignore"):
         factor = np.where(chi > 0, ellipticity_modulus(chi) / chi, 0.5)

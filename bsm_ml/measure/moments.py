@@ -1,4 +1,4 @@
-"""Fixed-Gaussian-weight moments, iterative centroid, chi, P^sm and P^sh (method.md section 3).
+"""Fixed-Gaussian-weight moments, iterative centroid, chi, P^sm and P^sh (docs/method.md section 3).
 
 Everything is vectorised over a stack of stamps ``stamps[n, row, col]``; there is no Python loop
 over stamps. The weight is W(r^2) = exp(-r^2 / (2 s^2)) with s = sigma_w_arcsec / pixel_scale the
@@ -6,11 +6,11 @@ same for every stamp. Because W is separable, every weighted moment S[W x^i y^j 
 small matrix products (the x factor, then the y factor), so all moments up to fourth order cost
 about 5 multiply-adds per pixel.
 
-Conventions (method.md section 2): x = column, y = row, 0-based pixel centres; chi1 > 0 for an
+Conventions (docs/method.md section 2): x = column, y = row, 0-based pixel centres; chi1 > 0 for an
 image stretched along x, chi2 > 0 for an image stretched along x = y.
 
 Derivatives of W are with respect to r^2: W' = -W / (2 s^2), W'' = W / (4 s^4). With
-a = 1 / (2 s^2) the Hoekstra et al. (1998) tensors of method.md section 3 become sums of plain
+a = 1 / (2 s^2) the Hoekstra et al. (1998) tensors of docs/method.md section 3 become sums of plain
 weighted moments (T = S[W r^2], E_ab = S[W eps_a eps_b]):
 
     X^sm_ab T = (S[W] - 2 a T) delta_ab + a^2 E_ab
@@ -85,7 +85,7 @@ def weighted_moments(images: np.ndarray, xc: np.ndarray, yc: np.ndarray, s: floa
 
 def find_centroids(images: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: float, *,
                    tol: float = 0.01, max_iter: int = 200, max_shift: float = 3.0):
-    """Iterate x_c <- x_c + S[W x] / S[W] (same for y) for all stamps at once (method.md 3).
+    """Iterate x_c <- x_c + S[W x] / S[W] (same for y) for all stamps at once (docs/method.md 3).
 
     Each iteration updates only the stamps still moving (shift >= ``tol`` pixels); converged
     ones are frozen. Iteration stops for a stamp whose weighted flux S[W] is not positive or whose
@@ -126,7 +126,7 @@ def find_centroids(images: np.ndarray, x0: np.ndarray, y0: np.ndarray, s: float,
 
 
 def ksb_tensors(m: np.ndarray, s: float) -> dict:
-    """chi, T_pix2, P^sm, P^sh and flux_w from fourth-order weighted moments (method.md 3).
+    """chi, T_pix2, P^sm, P^sh and flux_w from fourth-order weighted moments (docs/method.md 3).
 
     Parameters
     ----------
@@ -206,7 +206,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
                    masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
                    max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
                    core_nsigma: float = 2.0) -> pd.DataFrame:
-    """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3).
+    """Fixed-weight KSB shape quantities of a stack of stamps (docs/method.md section 3).
 
     The table of :func:`measure_stamp_arrays` (same parameters and flags) as a DataFrame.
     """
@@ -220,7 +220,7 @@ def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, c
                          masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
                          max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
                          core_nsigma: float = 2.0) -> dict:
-    """Fixed-weight KSB shape quantities of a stack of stamps (method.md section 3), as a dict
+    """Fixed-weight KSB shape quantities of a stack of stamps (docs/method.md section 3), as a dict
     of arrays (MetaDetection calls this per cell and type; small DataFrames cost more than the
     moments).
 
@@ -233,11 +233,11 @@ def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, c
         ((nx - 1) / 2, (ny - 1) / 2).
     masks : (N, ny, nx) bool/int, nonzero = bad pixel, excluded from every sum.
     centroid_tol_pix : the centroid iteration stops when the shift is below this (pixels).
-    max_iter : iteration cap; about 200 (method.md 11: a low cap makes flags flip between
+    max_iter : iteration cap; about 200 (docs/method.md 11: a low cap makes flags flip between
         sheared copies).
     max_shift_pix : CENTROID_SHIFT if the centroid moves farther than this from its start.
     edge_nsigma : STAMP_EDGE unless the stamp extends >= edge_nsigma * s from the centroid to
-        the outermost pixel centre on every side (method.md 3: at least 4-5 s).
+        the outermost pixel centre on every side (docs/method.md 3: at least 4-5 s).
     core_nsigma : MASKED_CORE if a masked pixel lies within core_nsigma * s of the centroid.
 
     Returns
@@ -255,7 +255,7 @@ def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, c
     - STAMP_EDGE: the stamp does not extend edge_nsigma * s on every side of the centroid.
     - MASKED_CORE: a masked pixel within core_nsigma * s of the centroid.
     - NONPOSITIVE_T: S[W] <= 0 or T <= 0 (no positive weighted light).
-    - NONPOSITIVE_PSM: P^sm_11 <= 0 or P^sm_22 <= 0 (method.md 11: bright flat galaxies).
+    - NONPOSITIVE_PSM: P^sm_11 <= 0 or P^sm_22 <= 0 (docs/method.md 11: bright flat galaxies).
     - FLUX_W_UNDEFINED: 1 - T_pix2 / (2 s^2) <= 0.05; only flux_w is NaN.
 
     Any of the first six sets chi, T_pix2, P^sm, P^sh and flux_w to NaN (never garbage);

@@ -1,4 +1,4 @@
-"""MetaDetection stage (method.md sections 4, 5): MetaCalibration images, detection, stamps."""
+"""MetaDetection stage (docs/method.md sections 4, 5): MetaCalibration images, detection, stamps."""
 
 from bsm_ml.metadetect.detect import (DETECT_COLUMNS, DetectConfig, cut_stamps, detect,
                                       gaussian_kernel, stamp_size)

@@ -1,7 +1,7 @@
-"""Detection and photometry with sep, and stamp cutting (method.md section 5).
+"""Detection and photometry with sep, and stamp cutting (docs/method.md section 5).
 
 Images are sky-subtracted (no background is fitted or subtracted). The threshold is relative to
-the given per-pixel noise, which on MetaCalibration images is the post-fix noise (method.md 4.5,
+the given per-pixel noise, which on MetaCalibration images is the post-fix noise (docs/method.md 4.5,
 10). Conventions: x = column, y = row, 0-based pixels (sep's convention too).
 
 Photometry per detection (SExtractor's AUTO): Kron radius from ``sep.kron_radius`` (6 a), flux
@@ -13,7 +13,7 @@ Failures never abort a catalogue: a detection whose shape is degenerate (a, b <=
 theta) or whose photometry sep rejects gets ``FLAGS['SEP_PHOTOMETRY']`` and NaN photometry (sep
 is called per object only when the vectorised call raises); apertures truncated by the image edge
 get ``FLAGS['IMAGE_EDGE']``; deblender splits closer than ``duplicate_dist`` pixels to a brighter
-detection get ``FLAGS['SEP_DEBLEND_DUPLICATE']`` (method.md 11).
+detection get ``FLAGS['SEP_DEBLEND_DUPLICATE']`` (docs/method.md 11).
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ def _photometry_safe(data, err, mask, x, y, a, b, theta, cfg):
 
 def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
            mask: np.ndarray | None = None, config: DetectConfig | None = None) -> pd.DataFrame:
-    """Detect objects with sep and measure their AUTO photometry (method.md section 5).
+    """Detect objects with sep and measure their AUTO photometry (docs/method.md section 5).
 
     The table of :func:`detect_arrays` as a DataFrame (same parameters).
     """
@@ -143,7 +143,7 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
 
 def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
                   mask: np.ndarray | None = None, config: DetectConfig | None = None) -> dict:
-    """Detect objects with sep and measure their AUTO photometry (method.md section 5).
+    """Detect objects with sep and measure their AUTO photometry (docs/method.md section 5).
 
     A dict of numpy arrays rather than a DataFrame: MetaDetection calls this for every cell
     and type, thousands of times per exposure, and building a small DataFrame costs more than
@@ -266,7 +266,7 @@ def _duplicates(x, y, flux, dist) -> np.ndarray:
 def stamp_size(sigma_w_arcsec: float, pixel_scale: float, nsigma: float = 5.0,
                margin_pix: float = 0.0) -> int:
     """Odd stamp size (pixels) reaching ``nsigma`` weight widths plus ``margin_pix`` pixels
-    from the centre (method.md 3)."""
+    from the centre (docs/method.md 3)."""
     if not (sigma_w_arcsec > 0 and pixel_scale > 0):
         raise ValueError(f"sigma_w_arcsec and pixel_scale must be positive, got "
                          f"{sigma_w_arcsec}, {pixel_scale}")

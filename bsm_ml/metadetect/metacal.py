@@ -1,6 +1,6 @@
 """MetaCalibration images: deconvolve, shear, reconvolve, and the correlated-noise fix.
 
-method.md section 4. For an image I with effective PSF P (optics x pixel, possibly oversampled)
+docs/method.md section 4. For an image I with effective PSF P (optics x pixel, possibly oversampled)
 the five MetaCalibration images are
 
     O_t = [ (I_int * P_int^-1) sheared by g_t ] * P_meta,      drawn with method='no_pixel',
@@ -37,7 +37,7 @@ Two implementations of the same continuous model:
     the Nyquist frequency: GalSim's InterpolatedImage truncates k at its computed maxk ~ pi /
     pixel, dropping the lanczos band just beyond it, which this implementation keeps.
 
-Correlated-noise fix (method.md section 4.5): a pure-noise image with the same variance (scalar
+Correlated-noise fix (docs/method.md section 4.5): a pure-noise image with the same variance (scalar
 or map; zero on masked pixels, like the science image) is rotated by 90 degrees, run through the
 identical operator, rotated back and added. The post-fix noise variance is twice the (nearly
 unit) variance gain of the operator times the input variance (:attr:`MetacalResult.noise_variance`).
@@ -47,7 +47,7 @@ every output pixel within the operator's impulse-response radius (plus the shear
 of a masked pixel is marked in :attr:`MetacalResult.mask`, so downstream stages flag objects that
 touch it.
 
-Conventions (method.md section 2): arrays ``I[row, col]``, x = column; shear about the array's
+Conventions (docs/method.md section 2): arrays ``I[row, col]``, x = column; shear about the array's
 true centre (GalSim's convention), so positions map with the shear matrix about that centre.
 """
 
@@ -77,7 +77,7 @@ class MetacalError(ValueError):
 
 
 def mcal_shears(step: float) -> dict:
-    """Shear (g1, g2) of each MetaCalibration type (method.md section 4.4)."""
+    """Shear (g1, g2) of each MetaCalibration type (docs/method.md section 4.4)."""
     return {"noshear": (0.0, 0.0), "1p": (step, 0.0), "1m": (-step, 0.0),
             "2p": (0.0, step), "2m": (0.0, -step)}
 
@@ -177,9 +177,9 @@ class MetacalOperator:
     psf_pixel_scale, pixel_scale : float
         Arcsec per pixel of the PSF image and of the images to be processed.
     step : float
-        MetaCalibration shear gamma (method.md 4.4; Delta gamma = 2 step).
+        MetaCalibration shear gamma (docs/method.md 4.4; Delta gamma = 2 step).
     target : {"dilate", "gauss"}
-        Reconvolution PSF: the PSF dilated by (1 + 2 |step|) (default, method.md 4.3), or a round
+        Reconvolution PSF: the PSF dilated by (1 + 2 |step|) (default, docs/method.md 4.3), or a round
         Gaussian convolved with the image pixel, with the smallest sigma whose transform lies
         below the dilated PSF's modulus |P^((1 + 2 step) k)| everywhere inside the image band
         |k_x|, |k_y| <= pi / pixel_scale where that modulus exceeds 1e-3 (so the reconvolution
@@ -513,7 +513,7 @@ class MetacalResult:
         Arcsec per pixel of ``psf_image``.
     noise_variance : dict str -> float or (ny, nx) array
         Per-pixel noise variance of each image after the fix (2 x gain x input variance; the
-        gain is ~1 for the dilated target). Detection thresholds and S/N use it (method.md 4.5).
+        gain is ~1 for the dilated target). Detection thresholds and S/N use it (docs/method.md 4.5).
     mask : (ny, nx) bool array
         True where an output pixel is within reach of a masked input pixel (flag objects there).
     step, target : the MetaCalibration settings used.
@@ -533,7 +533,7 @@ class MetacalResult:
 
 
 def metacal_galsim_reference(image: np.ndarray, operator: MetacalOperator) -> dict:
-    """The literal GalSim construction of method.md section 4 (the reference): {type: image}."""
+    """The literal GalSim construction of docs/method.md section 4 (the reference): {type: image}."""
     import galsim
     p = operator.pixel_scale
     img = galsim.InterpolatedImage(galsim.Image(np.asarray(image, np.float64), scale=p),
@@ -561,7 +561,7 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
                   fixnoise: bool = True, rng: np.random.Generator | None = None,
                   method: str = "fourier", operator: MetacalOperator | None = None,
                   unit_noise: np.ndarray | None = None) -> MetacalResult:
-    """MetaCalibration images of an Exposure with the correlated-noise fix (method.md 4).
+    """MetaCalibration images of an Exposure with the correlated-noise fix (docs/method.md 4).
 
     Parameters
     ----------
@@ -653,7 +653,7 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
 
 def metacal_images(exposure, *, step: float = 0.01, target: str = "dilate",
                    fixnoise: bool = True, rng: np.random.Generator | None = None) -> dict:
-    """MetaCalibration images of an Exposure (method.md section 4).
+    """MetaCalibration images of an Exposure (docs/method.md section 4).
 
     Returns ``{type: (image, psf_image)}`` for type in noshear, 1p, 1m, 2p, 2m: the image at the
     exposure's pixel scale and shape, and the reconvolution PSF P_meta drawn at

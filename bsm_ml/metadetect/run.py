@@ -1,10 +1,10 @@
 """MetaDetection on one exposure: cells, the five catalogues, KSB measurement, boosted correction.
 
-method.md section 5. The exposure is split into overlapping cells (a core plus a buffer); each
+docs/method.md section 5. The exposure is split into overlapping cells (a core plus a buffer); each
 cell is MetaCalibrated (five images and the correlated-noise fix), detection and the
 fixed-weight KSB measurement are redone independently on each of the five images, and a
 detection is kept by the cell whose core contains it. Positions for that test are mapped back
-through the MetaCalibration shear (which acts about the cell centre, method.md section 10), so a
+through the MetaCalibration shear (which acts about the cell centre, docs/method.md section 10), so a
 galaxy near a core boundary is kept by the same cell in all five catalogues. The five catalogues
 are never matched.
 
@@ -44,13 +44,13 @@ class MetadetectConfig:
     ----------
     step : MetaCalibration shear step gamma (Delta gamma = 2 step).
     target : reconvolution PSF, ``"dilate"`` (the paper's) or ``"gauss"`` (comparison only).
-    fixnoise : apply the 90-degree-rotated correlated-noise fix (method.md section 4.5).
+    fixnoise : apply the 90-degree-rotated correlated-noise fix (docs/method.md section 4.5).
     sigma_w_arcsec : weight width; None takes the exposure's ``meta['sigma_w_arcsec']`` (set by
         the simulation set-up), else 0.2 arcsec, the Euclid-like baseline.
     cells : ``"objects"`` (default) or ``"tiles"``. MetaCalibration shears a cell about its
         centre, and the rotated noise-fix image moves against a galaxy by 4 step |x| between 1p
         and 1m, x being the galaxy's offset from the cell centre; that makes the per-galaxy
-        response noisy (method.md 11). ``"objects"`` centres one small cell on every seed
+        response noisy (docs/method.md 11). ``"objects"`` centres one small cell on every seed
         detected on the original image (detections of the sheared images belong to the cell of
         the nearest seed, a Voronoi tiling fixed by the unsheared data and shared by all five
         types); ``"tiles"`` is a regular grid of cores of ``cell_size`` plus ``cell_buffer``.
@@ -60,7 +60,7 @@ class MetadetectConfig:
     cell_size : core size of a tile in pixels (tiles mode).
     cell_buffer : buffer in pixels around a tile core; must exceed a stamp half-width plus the
         deconvolution edge ringing.
-    stamp_sigmas : stamp half-width in units of the weight width (method.md 3: >= 4-5 s),
+    stamp_sigmas : stamp half-width in units of the weight width (docs/method.md 3: >= 4-5 s),
         counted from wherever the centroid may move: the stamp is widened by the largest
         centroid shift the measurement allows (``MAX_SHIFT_PIX``).
     detect : sep detection settings.
@@ -175,7 +175,7 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
 
     Keyed on ``meta['field_id']`` (the exposure id if there is none): the matched variants of
     a simulated field share their pixel noise, and must share the noise-fix realisation too,
-    or the +g/-g and rotation pairs stop cancelling noise (method.md 11). The same exposure
+    or the +g/-g and rotation pairs stop cancelling noise (docs/method.md 11). The same exposure
     gets the same draws whatever order or worker processes it.
     """
     key = zlib.crc32(str(exposure.meta.get("field_id") or exposure.exposure_id).encode())
@@ -252,7 +252,7 @@ def _measured_rows(part: dict, shapes: dict, exposure_shape, size: int,
 
 def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: float,
                    sigma_w: float) -> list[dict]:
-    """KSB-measure the stamps of all parts in one vectorised call (method.md 3); rows per part.
+    """KSB-measure the stamps of all parts in one vectorised call (docs/method.md 3); rows per part.
 
     Each stamp is measured on its own (the centroid iteration freezes converged stamps), so
     the result does not depend on which stamps share the call.
@@ -291,7 +291,7 @@ def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
 
     S[W I] = flux_w (1 - T/(2 s^2)) (the inverse of the flux_w definition). Unlike sep's Kron
     S/N it changes continuously with the image, so galaxies do not jump across an S/N cut
-    between sheared copies (method.md 11). ``noise_variance`` is the per-pixel variance of the
+    between sheared copies (docs/method.md 11). ``noise_variance`` is the per-pixel variance of the
     image (scalar, or a map sampled at the rounded centroid). ``shapes``: the columns of
     ``measure_stamps`` (a DataFrame or a dict of arrays).
     """
@@ -364,7 +364,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     Parameters
     ----------
     exposure : the image, its effective PSF and noise.
-    boost : b of the correction chi_corr = chi - b P^sm p (method.md 3): a number (1 = KSB,
+    boost : b of the correction chi_corr = chi - b P^sm p (docs/method.md 3): a number (1 = KSB,
         0 = none), or a model with ``predict(catalogue) -> b per row`` (e.g. a trained
         ``bsm_ml.surrogate`` model), or a callable of the catalogue. A model is evaluated on
         each catalogue's own rows, in all five catalogues, so the response includes it.

@@ -2,7 +2,7 @@
 
 For every point of the experiments given (their ``docs/figures/NAME.json``), the PSF-induced
 c_psf (half the +eps / -eps difference) and the total c1, c2 left by the fixed baseline boost
-("bbase", experiment.py), judged against |c| < 5.2e-5 (method.md 9) at two sigma:
+("bbase", experiment.py), judged against |c| < 5.2e-5 (docs/method.md 9) at two sigma:
 "exceeded" if |c| - 2 sigma > limit, "met" if |c| + 2 sigma < limit, else "not resolved"
 (the error is too large to tell).
 

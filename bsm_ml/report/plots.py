@@ -1,6 +1,6 @@
 """Figures of the experiments: m, c and b_sm against a scanned parameter or in bins.
 
-Every point carries its bootstrap error bar. The requirement bands of method.md section 9
+Every point carries its bootstrap error bar. The requirement bands of docs/method.md section 9
 (|m| < 2e-3, |c| < 5.2e-5) are shaded so a reader sees at once where they are met.
 """
 

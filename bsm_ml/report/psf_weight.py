@@ -1,11 +1,11 @@
-"""The PSF ellipticity a fixed-weight measurement sees, versus the weight width (method.md 3, 6).
+"""The PSF ellipticity a fixed-weight measurement sees, versus the weight width (docs/method.md 3, 6).
 
 A PSF with an ellipticity gradient (the double Moffat of ``bsm_ml.sim.psf``: core and wing
 sheared in opposite directions) has no single ellipticity: the KSB correction of a galaxy uses
 the PSF polarisation chi* measured with the galaxy's weight, so the ellipticity that matters
 is the one at the weight width of the measurement. This module measures chi* of a set-up's
 effective PSF (pixel included) with round Gaussian weights of several widths and converts it
-to the shear-like ellipticity |eps*| = |chi*| / (1 + sqrt(1 - |chi*|^2)) (method.md 2).
+to the shear-like ellipticity |eps*| = |chi*| / (1 + sqrt(1 - |chi*|^2)) (docs/method.md 2).
 
     python -m bsm_ml.report.psf_weight ground_gradient --e1 0.05 --sigma-w 0.3 0.45 0.6 0.9 1.5
 """

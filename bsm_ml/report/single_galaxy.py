@@ -2,7 +2,7 @@
 
 For a galaxy (Sersic index n, half-light radius r_eff, intrinsic ellipticity (e1, e2)) drawn
 once with the anisotropic PSF and once with the same PSF made round, both noise-free at the image
-pixel scale, the per-galaxy boost b solves (method.md sections 3 and 7)
+pixel scale, the per-galaxy boost b solves (docs/method.md sections 3 and 7)
 
     chi_aniso - b P^sm_aniso p = chi_round,
 
@@ -14,7 +14,7 @@ b_sm measures is the ensemble value
 
 summed over galaxies whose ellipticities fill a symmetric grid (cell centres) uniform in
 -e_max..e_max per component.
-u = p / |p| projects on the PSF anisotropy direction (the PSF frame of method.md 8): for a PSF
+u = p / |p| projects on the PSF anisotropy direction (the PSF frame of docs/method.md 8): for a PSF
 sheared along e1 it is component 1, and component 2, where p2 = 0, carries no information. The
 round drawing makes the intrinsic shape cancel galaxy by galaxy; the symmetric grid in addition
 cancels the isotropic (second-order in eps_PSF) change of chi, which is odd in the galaxy's chi.
@@ -66,7 +66,7 @@ __all__ = ["SingleGalaxyConfig", "ellipticity_grid", "psf_spec", "draw_stamps", 
 DRAW_GSPARAMS = galsim.GSParams(folding_threshold=5e-3, maxk_threshold=1e-5,
                                 kvalue_accuracy=1e-6, maximum_fft_size=16384)
 
-#: Galaxy stamps extend this many weight widths from the centre (method.md 3: at least 4-5).
+#: Galaxy stamps extend this many weight widths from the centre (docs/method.md 3: at least 4-5).
 STAMP_NSIGMA = 6.0
 
 _LABELS = {"gaussian": "Gaussian", "euclid": "Airy"}

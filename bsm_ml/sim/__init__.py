@@ -1,4 +1,4 @@
-"""Simulation stage: GalSim fields in matched variants -> Exposure (method.md section 6).
+"""Simulation stage: GalSim fields in matched variants -> Exposure (docs/method.md section 6).
 
 Simulate one field in Python::
 

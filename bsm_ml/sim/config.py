@@ -17,7 +17,7 @@ image_size                 500                image width = height, pixels
 layout                     grid               grid (isolated) | random (blending)
 grid_spacing_arcsec        9.0                grid step
 density_factor             1.0                n_fac: random-layout count / population density;
-                                              0 gives the grid layout (method.md section 6)
+                                              0 gives the grid layout (docs/method.md section 6)
 edge_margin_arcsec         3.0                random layout: galaxies also this far outside
 noise_factor               1.0                f_noise: multiplies the set-up's noise sigma
 psf_e1, psf_e2             0.05, 0.0          PSF ellipticity (shear-like)
@@ -25,12 +25,12 @@ psf_size_scale             1.0                dilation of the PSF
 psf_model_delta_e1/_e2     0.0                stored-PSF ellipticity error (image uses truth)
 psf_model_delta_r2         0.0                stored-PSF size error Delta R^2 / R^2
 shear                      0.01               |g|; equal to the metacal step so selection
-                                              noise cancels (method.md section 11)
+                                              noise cancels (docs/method.md section 11)
 shear_angle_deg            [0.0, 45.0]        g = |g| (cos 2phi, sin 2phi); the default list
                                               alternates g1 and g2 fields, so m1 and m2 are
                                               both measured
 lens_positions             false              also shear positions about the centre (costs
-                                              noise pairing, method.md section 11)
+                                              noise pairing, docs/method.md section 11)
 variants                   [shear_sign,       matched variants, product of shear_sign,
                            rotation]          rotation, psf_sign
 n_fields                   4                  number of fields

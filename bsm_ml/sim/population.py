@@ -1,4 +1,4 @@
-"""The GEMS-like galaxy population of method.md section 6.
+"""The GEMS-like galaxy population of docs/method.md section 6.
 
 Stand-in fits to the GEMS catalogue (the catalogue itself is not available):
 
@@ -31,7 +31,7 @@ GalaxyTable = pd.DataFrame
 
 @dataclasses.dataclass(frozen=True)
 class Population:
-    """GEMS-like galaxy population (method.md section 6).
+    """GEMS-like galaxy population (docs/method.md section 6).
 
     Parameters
     ----------

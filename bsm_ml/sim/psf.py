@@ -1,4 +1,4 @@
-"""Simulated PSFs (method.md section 6) and the effective-PSF image stored with an exposure.
+"""Simulated PSFs (docs/method.md section 6) and the effective-PSF image stored with an exposure.
 
 Profiles (all in arcsec, before the pixel):
 
@@ -9,11 +9,11 @@ Profiles (all in arcsec, before the pixel):
   g = -eps (the same |eps| rotated by 90 degrees);
 - ``gaussian``: FWHM 0.2" (the case where KSB is nearly exact).
 
-Anisotropy: a PSF "with ellipticity eps" is the round profile sheared by g = (e1, e2) (method.md
+Anisotropy: a PSF "with ellipticity eps" is the round profile sheared by g = (e1, e2) (docs/method.md
 section 2); ``size_scale`` dilates it (R^2 scales by size_scale^2).
 
 The stored PSF image is the EFFECTIVE PSF (optics convolved with the image pixel, the pixel
-entering exactly once; method.md section 10): ``Convolve(psf, Pixel(pixel_scale))`` drawn with
+entering exactly once; docs/method.md section 10): ``Convolve(psf, Pixel(pixel_scale))`` drawn with
 ``method='no_pixel'`` at ``pixel_scale / oversampling``, odd size, centred on the central pixel,
 normalised to unit sum. Sampled at every ``oversampling``-th pixel from the centre it equals the
 image-scale drawing ``psf.drawImage(scale=pixel_scale)`` (up to the normalisation).

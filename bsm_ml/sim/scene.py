@@ -1,7 +1,7 @@
-"""Simulated fields: layouts, noise, shear, matched variants (method.md sections 6, 10, 11).
+"""Simulated fields: layouts, noise, shear, matched variants (docs/method.md sections 6, 10, 11).
 
 One *field* is a set of galaxies at fixed positions with one pixel-noise realisation. It is drawn
-in matched *variants* that share galaxies, positions and noise (method.md section 6):
+in matched *variants* that share galaxies, positions and noise (docs/method.md section 6):
 
 - ``shear_sign``: applied shear +g and -g (m from the difference, c from the sum);
 - ``rotation``: every galaxy rotated by 90 degrees in place (its intrinsic polarisation flips
@@ -11,14 +11,14 @@ in matched *variants* that share galaxies, positions and noise (method.md sectio
 The variants present form a product: [shear_sign, rotation] gives 2 x 2 = 4 exposures, all three
 give 8.
 
-Geometry (method.md section 2): pixel (i, j) is ``image[j, i]`` and its centre has coordinates
+Geometry (docs/method.md section 2): pixel (i, j) is ``image[j, i]`` and its centre has coordinates
 x = i, y = j (0-based, x = column). The image centre is ((nx - 1)/2, (ny - 1)/2); the shear acts
 about it. The shear g = |g| (cos 2 phi, sin 2 phi) with phi = ``shear_angle_deg``; it always
 shears the galaxies and, with ``lens_positions``, also maps their positions x -> A(g) x with
 GalSim's shear matrix (off by default: in +g/-g pairs lensed positions move against the shared
-noise and break the noise pairing, method.md section 11).
+noise and break the noise pairing, docs/method.md section 11).
 
-Noise: sigma_pixel = pixel_scale * 10**(-0.4 (mu - ZP)) * noise_factor (method.md section 2).
+Noise: sigma_pixel = pixel_scale * 10**(-0.4 (mu - ZP)) * noise_factor (docs/method.md section 2).
 
 Drawing (the speed-critical part): each galaxy is a truncated Sersic (``SERSIC_TRUNC`` half-light
 radii) convolved with the PSF and drawn by FFT on its own stamp, then added into the image. The
@@ -85,7 +85,7 @@ class Setup:
         return self.pixel_scale * 10 ** (-0.4 * (self.noise_mu - self.zero_point)) * noise_factor
 
 
-#: The set-ups of method.md section 6.
+#: The set-ups of docs/method.md section 6.
 SETUPS = {
     "euclid": Setup("euclid", PSFSpec("airy"), pixel_scale=0.1, noise_mu=27.7,
                     sigma_w_arcsec=0.2, oversampling=5, psf_stamp_size=51,

@@ -1,4 +1,4 @@
-"""The learned boost b_sm(x) (method.md section 8): features, null-bias losses, the tree and
+"""The learned boost b_sm(x) (docs/method.md section 8): features, null-bias losses, the tree and
 network models, and safe storage.
 
     from bsm_ml.surrogate import GBTBoost, NNBoost, save, load

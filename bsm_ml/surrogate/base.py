@@ -35,7 +35,7 @@ def data_hash(F, t, s) -> str:
 
 
 class BoostModel(BaseEstimator):
-    """Base of the b_sm(x) models (scikit-learn estimator conventions; method.md 8).
+    """Base of the b_sm(x) models (scikit-learn estimator conventions; docs/method.md 8).
 
     ``fit(catalogue)``: a DataFrame in the catalogue schema. The model trains on its
     ``noshear`` rows that pass the science selection (``selection``, a
@@ -96,7 +96,7 @@ class BoostModel(BaseEstimator):
         if has_truth is False and set(features) & set(CHI_PAR_FEATURES):
             warnings.warn(f"{type(self).__name__}: chi_par is a feature but the catalogue has "
                           "no simulation truth (chi_round1, chi_round2): the model will erase "
-                          "shape noise and shear (method.md 8)", UserWarning, stacklevel=2)
+                          "shape noise and shear (docs/method.md 8)", UserWarning, stacklevel=2)
         if groups is not None:
             groups = np.asarray(groups)
             if groups.shape != (len(F),):

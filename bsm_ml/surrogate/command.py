@@ -1,4 +1,4 @@
-"""The ``bsm-ml train`` and ``bsm-ml predict`` verbs (method.md 8).
+"""The ``bsm-ml train`` and ``bsm-ml predict`` verbs (docs/method.md 8).
 
     bsm-ml train CAT [CAT ...] --model gbt|nn [--mode data|simulation] [--truth psf-sign]
                  -o MODEL
@@ -77,7 +77,7 @@ def model_card(model, args, cat, cpu_s: float) -> str:
         lines.append("Simulation mode: the model may use chi_par and was trained against the "
                      "per-galaxy truth; apply it only to data like its training simulations.")
     else:
-        lines.append("Data mode: no truth, no chi_par feature (method.md 8).")
+        lines.append("Data mode: no truth, no chi_par feature (docs/method.md 8).")
     lines.append("")
     return "\n".join(lines)
 

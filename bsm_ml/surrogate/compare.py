@@ -1,5 +1,5 @@
 """Data-trained against simulation-trained b_sm(x): the comparison that validates simulations
-(method.md 8, "Uses").
+(docs/method.md 8, "Uses").
 
 A model trained on the observed catalogue (no truth: the null-additive-bias condition alone)
 and one trained on simulations are both evaluated on the observed galaxies (the ``noshear``

@@ -1,5 +1,5 @@
 """The ``bsm-ml compare`` verb: a data-trained against a simulation-trained b_sm(x) model on
-the observed catalogue (method.md 8; bsm_ml/surrogate/compare.py).
+the observed catalogue (docs/method.md 8; bsm_ml/surrogate/compare.py).
 
     bsm-ml compare MODEL_DATA MODEL_SIM CAT [-o REPORT_DIR]
                    [--data-train CAT_DATA --sim-train CAT_SIM] [--n-boot N] [--n-bins K]

@@ -1,4 +1,4 @@
-"""Held-out evaluation of b_sm(x) models against the scalar b_sm (method.md 8, "Uses").
+"""Held-out evaluation of b_sm(x) models against the scalar b_sm (docs/method.md 8, "Uses").
 
 On simulated fields that no model saw (matched shear-sign, rotated and PSF-sign variants), each
 boost -- the scalar b_sm of the training set and the per-row predictions of the models, on all
@@ -166,7 +166,7 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
     with T_a = (<D_a>_noshear(+g) - <D_a>_noshear(-g)) / (g_a(+) - g_a(-)) / R the response
     of D to the true shear of the +-g variants, M_aa = (<D_a>_ap - <D_a>_am) / (2 step) / R the
     response that MetaCalibration measures (both pooled over the variants sheared along a,
-    like the response of m_a), and R the response of b_0 (method.md 5). A correction that
+    like the response of m_a), and R the response of b_0 (docs/method.md 5). A correction that
     MetaCalibration calibrates exactly has T_a = M_aa; m uses the mean response of the two
     components, so a D with M_11 != M_22 also moves m_a.
 

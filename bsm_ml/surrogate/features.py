@@ -1,4 +1,4 @@
-"""The feature table of the b_sm surrogate (method.md section 8), defined once for every model.
+"""The feature table of the b_sm surrogate (docs/method.md section 8), defined once for every model.
 
 PSF frame
 ---------
@@ -64,7 +64,7 @@ FEATURES = {
 
 FEATURE_SCHEMA = {"name": "bsm-features", "version": 1, "features": list(FEATURES)}
 
-#: Features that select on chi_par: refused by data-trained models (method.md 8).
+#: Features that select on chi_par: refused by data-trained models (docs/method.md 8).
 CHI_PAR_FEATURES = tuple(name for name, (_, sel) in FEATURES.items() if sel)
 SAFE_FEATURES = tuple(name for name in FEATURES if name not in CHI_PAR_FEATURES)
 
@@ -86,7 +86,7 @@ def check_features(features, mode: str) -> tuple:
 
     ``None`` means the default: ``SAFE_FEATURES`` for data, every feature for simulation.
     Raises ValueError for an unknown mode or feature, and for a chi_par-selecting feature in
-    data mode (method.md 8).
+    data mode (docs/method.md 8).
     """
     if mode not in ("data", "simulation"):
         raise ValueError(f"mode must be 'data' or 'simulation', got {mode!r}")
@@ -105,7 +105,7 @@ def check_features(features, mode: str) -> tuple:
             raise ValueError(
                 f"feature(s) {bad} select on the galaxy's own chi_par and are refused in "
                 "mode='data': conditioning on chi_par breaks the null-additive-bias condition "
-                "and the model learns to erase shape noise and shear (method.md 8). Use "
+                "and the model learns to erase shape noise and shear (docs/method.md 8). Use "
                 "mode='simulation' with per-galaxy truth (columns chi_round1, chi_round2).")
     return features
 
@@ -177,7 +177,7 @@ def feature_table(cat: pd.DataFrame, features=tuple(FEATURES)) -> np.ndarray:
 def training_rows(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
     """Boolean mask of the rows a model trains on: ``noshear`` rows passing ``selection``
     (bsm_ml.calibrate.selection; the default is the paper's 20 < mag_w < 24.5, snr > 10, no
-    flags, method.md 5)."""
+    flags, docs/method.md 5)."""
     require_columns(cat, ("mcal_type",), "catalogue")
     if selection.is_soft:
         # The null-bias losses sum rows unweighted; a ramped cut would need weights there too.
@@ -191,7 +191,7 @@ def null_target(cat: pd.DataFrame):
     direction, and s (module docstring).
 
     Without truth t = chi_par. With the truth columns ``chi_round1``, ``chi_round2`` (the same
-    detection measured with a round PSF, method.md 8) t = (chi - chi_round)_par, the PSF-induced
+    detection measured with a round PSF, docs/method.md 8) t = (chi - chi_round)_par, the PSF-induced
     polarisation of each galaxy: its intrinsic shape and the shear cancel, so chi_par may be a
     feature.
     """

@@ -1,5 +1,5 @@
 """Gradient-boosted b_sm(x): scikit-learn's HistGradientBoostingRegressor on the leaf-exact
-target (method.md 8, loss.py).
+target (docs/method.md 8, loss.py).
 
 Target ``y = t / s`` with sample weight ``s`` and squared error: the gradient and hessian of
 row i are ``s_i (b - y_i) = b s_i - t_i`` and ``s_i``, so a leaf update is

@@ -1,4 +1,4 @@
-"""The null-additive-bias losses (method.md sections 7-8), in numpy and torch, shared by all
+"""The null-additive-bias losses (docs/method.md sections 7-8), in numpy and torch, shared by all
 models.
 
 With t_i the polarisation along the PSF direction (chi_par, or its PSF-induced part with
@@ -26,7 +26,7 @@ __all__ = ["null_scalar", "leaf_target", "group_null_loss", "group_null_loss_tor
 
 
 def null_scalar(t, s) -> float:
-    """The scalar boost nulling the mean residual of a sample: ``sum t / sum s`` (method.md 7)."""
+    """The scalar boost nulling the mean residual of a sample: ``sum t / sum s`` (docs/method.md 7)."""
     total = float(np.sum(s))
     if not total > 0:
         raise ValueError(f"null_scalar: sum of s is {total}, must be > 0")

@@ -1,4 +1,4 @@
-"""Neural b_sm(x): a small MLP trained on the group null-bias loss (method.md 8, loss.py), with
+"""Neural b_sm(x): a small MLP trained on the group null-bias loss (docs/method.md 8, loss.py), with
 PyTorch and Lightning.
 
 ``b(x) = b_scalar + MLP((x - mean) / std)``: the last layer starts at zero, so training starts

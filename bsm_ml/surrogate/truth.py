@@ -1,7 +1,7 @@
-"""Per-galaxy PSF truth for simulation-trained models, from the PSF-sign variants (method.md 6, 8).
+"""Per-galaxy PSF truth for simulation-trained models, from the PSF-sign variants (docs/method.md 6, 8).
 
 A simulation-trained model may learn how b depends on the galaxy's own chi_par, because it
-knows, galaxy by galaxy, which part of the polarisation the PSF anisotropy caused (method.md 8).
+knows, galaxy by galaxy, which part of the polarisation the PSF anisotropy caused (docs/method.md 8).
 The ``psf_sign`` variants provide that: the same galaxies with the same pixel noise, drawn with
 the PSF ellipticity +eps and -eps. For a detection seen in both, with chi(+) and chi(-),
 

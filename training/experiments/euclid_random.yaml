@@ -4,7 +4,7 @@ sim:
   setup: euclid
   layout: random
   density_factor: 1.0
-  lens_positions: true       # blends must respond to shear as on the sky (method.md 10, 11)
+  lens_positions: true       # blends must respond to shear as on the sky (docs/method.md 10, 11)
   image_size: 600
   psf_e1: 0.05
   psf_e2: 0.0

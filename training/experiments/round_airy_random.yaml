@@ -14,7 +14,7 @@ sim:
   seed: 13
 scan:
   key: lens_positions        # true: blends respond to shear as on the sky; false: the +/-g pairs
-  values: [true, false]      # keep their pixel noise at the galaxy (method.md 11)
+  values: [true, false]      # keep their pixel noise at the galaxy (docs/method.md 11)
 quick:
   n_fields: 1
 n_boot: 300
