@@ -20,8 +20,7 @@ import galsim  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bsm_ml.exposure import Exposure  # noqa: E402
-from bsm_ml.metadetect import (MCAL_TYPES, MetacalOperator, detect,  # noqa: E402
-                               metacalibrate)
+from bsm_ml.metadetect import MCAL_TYPES, MetacalOperator, detect, metacalibrate  # noqa: E402
 
 PIX, PSF_SCALE, N = 0.1, 0.02, 1000
 
@@ -75,10 +74,10 @@ def main():
     print(f"exposure {exp.shape}, noise sigma {exp.noise_sigma:.3f}")
     rows = []
     for order in (5, 3):
-        t_op, op = best(lambda: MetacalOperator(exp.psf_image, PSF_SCALE, PIX,
-                                                spline_order=order), 1)
-        t_first, _ = best(lambda: metacalibrate(exp, rng=rng, operator=op), 1)
-        t_whole, res = best(lambda: metacalibrate(exp, rng=rng, operator=op), 2)
+        t_op, op = best(lambda order=order: MetacalOperator(exp.psf_image, PSF_SCALE, PIX,
+                                                            spline_order=order), 1)
+        t_first, _ = best(lambda op=op: metacalibrate(exp, rng=rng, operator=op), 1)
+        t_whole, res = best(lambda op=op: metacalibrate(exp, rng=rng, operator=op), 2)
         prof = cProfile.Profile()
         prof.enable()
         metacalibrate(exp, rng=rng, operator=op)

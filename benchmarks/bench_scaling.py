@@ -37,7 +37,6 @@ from pathlib import Path
 
 import yaml
 
-
 #: Galaxies fainter than this are not drawn: they are rarely detected (completeness measured on
 #: these exposures: 40 % at 25.5 < m < 26, 11 % at 26 < m < 26.5) but would make most of the
 #: simulation cost of the 4000^2 exposures (the population rises by 10^0.37 per magnitude).

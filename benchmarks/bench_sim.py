@@ -24,8 +24,14 @@ import numpy as np
 
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.population import Population
-from bsm_ml.sim.scene import (GSPARAMS_TIERS, SETUPS, SERSIC_TRUNC, draw_galaxies,
-                              field_layout, stamp_half_widths)
+from bsm_ml.sim.scene import (
+    GSPARAMS_TIERS,
+    SERSIC_TRUNC,
+    SETUPS,
+    draw_galaxies,
+    field_layout,
+    stamp_half_widths,
+)
 
 TIGHT = galsim.GSParams(folding_threshold=5e-4, maxk_threshold=1e-6, kvalue_accuracy=1e-7,
                         maximum_fft_size=32768)

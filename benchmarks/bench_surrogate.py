@@ -31,11 +31,11 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
 def _phase(kind, rows):
     import numpy as np
+    from test_surrogate_models import evaluate
+    from test_surrogate_synth import make_catalogue
 
     from bsm_ml.surrogate import GBTBoost, NNBoost
     from bsm_ml.surrogate.features import feature_table
-    from test_surrogate_models import evaluate
-    from test_surrogate_synth import make_catalogue
 
     train, _ = make_catalogue(np.random.default_rng(100), rows)
     test, b_test = make_catalogue(np.random.default_rng(200), rows)

@@ -7,11 +7,12 @@ single Parquet file is self-contained.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from bsm_ml.atomic import atomic_path
 
 __all__ = [
     "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "FLAGS", "CatalogueError",
@@ -145,9 +146,8 @@ def write_catalogue(df: pd.DataFrame, path) -> None:
     """Write a catalogue to Parquet atomically (temporary file, then rename)."""
     path = Path(path)
     df = validate_catalogue(df, str(path))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        df.to_parquet(tmp, index=False)
 
 
 def catalogue_parts(path) -> list[Path]:

@@ -22,12 +22,13 @@ Pixel scales are in arcsec per pixel.
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+
+from bsm_ml.atomic import atomic_path
 
 __all__ = ["Exposure", "ExposureError", "read_exposure", "write_exposure", "psf_centroid_offset"]
 
@@ -265,9 +266,8 @@ def write_exposure(exposure: Exposure, path) -> None:
     hdus.append(psf)
     if exposure.truth is not None:
         hdus.append(fits.BinTableHDU(Table.from_pandas(exposure.truth), name="TRUTH"))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fits.HDUList(hdus).writeto(tmp, overwrite=True)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fits.HDUList(hdus).writeto(tmp, overwrite=True)
 
 
 def read_exposure(path) -> Exposure:

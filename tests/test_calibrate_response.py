@@ -3,11 +3,17 @@
 import numpy as np
 import pandas as pd
 import pytest
-
-from bsm_ml.catalog import FLAGS, MCAL_TYPES, CatalogueError
-from bsm_ml.calibrate import (Selection, corrected_chi, mcal_step, select, selection_weight,
-                              shear_response)
 from synthetic import expected_response, synthetic_catalogue
+
+from bsm_ml.calibrate import (
+    Selection,
+    corrected_chi,
+    mcal_step,
+    select,
+    selection_weight,
+    shear_response,
+)
+from bsm_ml.catalog import FLAGS, MCAL_TYPES, CatalogueError
 
 
 def test_select_cuts_each_row_on_its_own_values():

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from bsm_ml.catalog import FLAGS
-from bsm_ml.metadetect.detect import (DETECT_COLUMNS, cut_stamps, detect, detect_arrays,
-                                      stamp_size)
+from bsm_ml.metadetect.detect import DETECT_COLUMNS, cut_stamps, detect, detect_arrays, stamp_size
 
 # The module (the package namespace exports the function of the same name).
 detect_mod = importlib.import_module("bsm_ml.metadetect.detect")

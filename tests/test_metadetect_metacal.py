@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from bsm_ml.exposure import Exposure
-from bsm_ml.metadetect.metacal import (MCAL_TYPES, MetacalError, MetacalOperator, mcal_shears,
-                                       metacal_images, metacalibrate)
+from bsm_ml.metadetect.metacal import (
+    MCAL_TYPES,
+    MetacalError,
+    MetacalOperator,
+    mcal_shears,
+    metacal_images,
+    metacalibrate,
+)
 
 PIX = 0.1
 STEP = 0.01

@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 import yaml
 
-from bsm_ml.report.experiment import (EXPERIMENT_DIR, Experiment, analyse, load_experiment,
-                                      run_experiment, write_results)
+from bsm_ml.report.experiment import (
+    EXPERIMENT_DIR,
+    Experiment,
+    analyse,
+    load_experiment,
+    run_experiment,
+    write_results,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 

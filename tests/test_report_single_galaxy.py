@@ -15,9 +15,16 @@ import yaml
 
 from bsm_ml.cli import main
 from bsm_ml.measure import measure_stamps
-from bsm_ml.report.single_galaxy import (SingleGalaxyConfig, draw_stamps, ellipticity_grid,
-                                         ensemble_boost, galaxy_boost, psf_quantities, psf_spec,
-                                         run_single_galaxy)
+from bsm_ml.report.single_galaxy import (
+    SingleGalaxyConfig,
+    draw_stamps,
+    ellipticity_grid,
+    ensemble_boost,
+    galaxy_boost,
+    psf_quantities,
+    psf_spec,
+    run_single_galaxy,
+)
 
 YAML = Path(__file__).resolve().parents[1] / "training" / "experiments" / "sersic_single.yaml"
 

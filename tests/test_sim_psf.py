@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from bsm_ml.exposure import psf_centroid_offset
-from bsm_ml.sim.psf import (PSF_GSPARAMS, PSFSpec, draw_finite, effective_psf_image,
-                            psf_wing_bound)
+from bsm_ml.sim.psf import PSF_GSPARAMS, PSFSpec, draw_finite, effective_psf_image, psf_wing_bound
 from bsm_ml.sim.scene import SETUPS
 
 E1, E2 = 0.03, -0.04

@@ -3,11 +3,11 @@
 import numpy as np
 import pandas as pd
 import pytest
+from test_surrogate_synth import make_catalogue
 
 from bsm_ml.catalog import read_catalogue, write_catalogue
 from bsm_ml.cli import main
 from bsm_ml.surrogate import load
-from test_surrogate_synth import make_catalogue
 
 
 @pytest.fixture(scope="module")

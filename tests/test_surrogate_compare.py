@@ -19,13 +19,14 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy import stats
+from test_surrogate_synth import b_true_of, make_catalogue, with_sheared_copies
 
 from bsm_ml.catalog import TRUTH_COLUMNS, write_catalogue
 from bsm_ml.cli import main
 from bsm_ml.surrogate import GBTBoost, compare
 from bsm_ml.surrogate.compare import _studentised, studentised_null
-from bsm_ml.surrogate.features import TRUTH_COLUMNS as SIM_TRUTH, feature_table, psf_frame
-from test_surrogate_synth import b_true_of, make_catalogue, with_sheared_copies
+from bsm_ml.surrogate.features import TRUTH_COLUMNS as SIM_TRUTH
+from bsm_ml.surrogate.features import feature_table, psf_frame
 
 SIZE_SCALE = 1.2
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pandas as pd
 import pytest
+from synthetic import expected_response, synthetic_catalogue
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.surrogate.evaluate import evaluate_boosts
 from bsm_ml.surrogate.features import psf_frame
-from synthetic import expected_response, synthetic_catalogue
 
 
 def _b_true(props):

@@ -3,13 +3,21 @@
 import galsim
 import numpy as np
 import pytest
+from test_surrogate_synth import make_catalogue
 
 from bsm_ml.calibrate import Selection
 from bsm_ml.catalog import CatalogueError
 from bsm_ml.measure.ksb import correct
-from bsm_ml.surrogate.features import (FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, check_features,
-                                       feature_table, null_target, psf_frame, training_rows)
-from test_surrogate_synth import make_catalogue
+from bsm_ml.surrogate.features import (
+    FEATURE_SCHEMA,
+    FEATURES,
+    SAFE_FEATURES,
+    check_features,
+    feature_table,
+    null_target,
+    psf_frame,
+    training_rows,
+)
 
 
 def _rotate(v1, v2, angle2):
@@ -49,7 +57,8 @@ def test_psf_frame_is_rotation_invariant_and_aligned():
     psm = rng.uniform(0.02, 0.2, 200)
     ref = psf_frame(chi1, chi2, psm, psm, p1, p2)
     for ang in (0.3, 1.1, 2.5):
-        r = lambda a, b: (np.cos(ang) * a - np.sin(ang) * b, np.sin(ang) * a + np.cos(ang) * b)
+        def r(a, b, ang=ang):
+            return np.cos(ang) * a - np.sin(ang) * b, np.sin(ang) * a + np.cos(ang) * b
         out = psf_frame(*r(chi1, chi2), psm, psm, *r(p1, p2))
         for a, b in zip(out, ref):
             np.testing.assert_allclose(a, b, atol=1e-14)

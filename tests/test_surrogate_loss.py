@@ -6,8 +6,13 @@ import pytest
 import torch
 from scipy import optimize, stats
 
-from bsm_ml.surrogate.loss import (binned_null_chi2, group_null_loss, group_null_loss_torch,
-                                   leaf_target, null_scalar)
+from bsm_ml.surrogate.loss import (
+    binned_null_chi2,
+    group_null_loss,
+    group_null_loss_torch,
+    leaf_target,
+    null_scalar,
+)
 
 
 @pytest.fixture

@@ -21,11 +21,11 @@ import warnings
 import numpy as np
 import pytest
 from scipy import stats
+from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost, NNBoost
 from bsm_ml.surrogate.features import SAFE_FEATURES, feature_table, null_target, training_rows
 from bsm_ml.surrogate.loss import binned_null_chi2
-from test_surrogate_synth import make_catalogue
 
 #: features b_true depends on (through them or a correlated one): the scalar must fail there
 DEPENDS = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")

@@ -12,10 +12,10 @@ g_par for the safe model and vanish for the chi_par model.
 
 import numpy as np
 import pytest
+from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost
 from bsm_ml.surrogate.features import SAFE_FEATURES, null_target, psf_frame, training_rows
-from test_surrogate_synth import make_catalogue
 
 
 def shear_signal(model, cat):

@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
+from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost, ModelFormatError, NNBoost, load, save
-from test_surrogate_synth import make_catalogue
 
 
 @pytest.fixture(scope="module")

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from synthetic import synthetic_catalogue
 
 from bsm_ml.calibrate import boost
 from bsm_ml.catalog import CatalogueError
 from bsm_ml.surrogate.features import null_target, training_rows
 from bsm_ml.surrogate.truth import psf_sign_truth
-from synthetic import synthetic_catalogue
 
 
 def _b_true(props):

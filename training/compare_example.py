@@ -37,8 +37,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from bsm_ml.surrogate import GBTBoost, compare  # noqa: E402
 from test_surrogate_compare import observed_catalogue, simulation_catalogue  # noqa: E402
+
+from bsm_ml.surrogate import GBTBoost, compare  # noqa: E402
 
 CASES = ("null", "population", "detector")
 

@@ -7,8 +7,13 @@ images. See docs/method.md sections 5 (selection, response, shear), 6 (matched v
 
 from bsm_ml.calibrate.bias import BiasResult, bias, paired_bias_replicates
 from bsm_ml.calibrate.boost import BoostResult, boost, boost_in_bins
-from bsm_ml.calibrate.response import (ShearResponse, corrected_chi, mcal_step,
-                                       reduce_catalogue, shear_response)
+from bsm_ml.calibrate.response import (
+                                       ShearResponse,
+                                       corrected_chi,
+                                       mcal_step,
+                                       reduce_catalogue,
+                                       shear_response,
+)
 from bsm_ml.calibrate.selection import Selection, select, selection_weight
 
 __all__ = ["Selection", "select", "selection_weight", "corrected_chi", "mcal_step",

@@ -34,8 +34,13 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.response import (_NS, _std, bootstrap_weights, reduce_catalogue,
-                                       shear_from_sums)
+from bsm_ml.calibrate.response import (
+    _NS,
+    _std,
+    bootstrap_weights,
+    reduce_catalogue,
+    shear_from_sums,
+)
 from bsm_ml.calibrate.selection import Selection
 
 __all__ = ["BiasResult", "bias", "bias_from_sums", "paired_bias_replicates"]

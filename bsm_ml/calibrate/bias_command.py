@@ -9,14 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
-from bsm_ml.catalog import read_catalogue
+from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate.bias import bias
 from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.catalog import read_catalogue
 
 __all__ = ["add_arguments", "run", "add_common_arguments", "write_json"]
 
@@ -55,11 +55,7 @@ def _finite_or_none(obj):
 def write_json(path: Path, obj: dict) -> None:
     """Write ``obj`` as strict JSON, atomically (temporary file, then rename)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(_finite_or_none(obj), f, indent=2, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(_finite_or_none(obj), indent=2, allow_nan=False) + "\n")
 
 
 def run(args) -> int:

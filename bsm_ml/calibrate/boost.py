@@ -34,10 +34,10 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from bsm_ml.catalog import CatalogueError, require_columns
 from bsm_ml.calibrate.bias import bias_from_sums
-from bsm_ml.calibrate.response import (CHI1, CHI2, N, S1, S2, _NS, _std, reduce_catalogue)
+from bsm_ml.calibrate.response import _NS, CHI1, CHI2, S1, S2, N, _std, reduce_catalogue
 from bsm_ml.calibrate.selection import Selection, select
+from bsm_ml.catalog import CatalogueError, require_columns
 
 __all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins", "bin_rows"]
 

@@ -8,16 +8,16 @@ the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, writ
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from bsm_ml.catalog import read_catalogue, require_columns
+from bsm_ml.atomic import atomic_path
 from bsm_ml.calibrate.bias_command import add_common_arguments, write_json
 from bsm_ml.calibrate.boost import boost, boost_in_bins
 from bsm_ml.calibrate.selection import selection_from_args
+from bsm_ml.catalog import read_catalogue, require_columns
 
 __all__ = ["add_arguments", "run", "parse_bins"]
 
@@ -62,9 +62,8 @@ def run(args) -> int:
     csv = args.bins_csv or (args.json.with_name(args.json.stem + "_bins.csv")
                             if args.json and bins is not None else None)
     if bins is not None and csv is not None:
-        tmp = csv.with_name(f".{csv.name}.{os.getpid()}.tmp")
-        bins.to_csv(tmp, index=False)
-        os.replace(tmp, csv)
+        with atomic_path(csv) as tmp:
+            bins.to_csv(tmp, index=False)
     if args.json:
         out = {"catalogue": source, "selection": selection.to_dict(), "seed": args.seed,
                **result.to_dict()}

@@ -24,8 +24,8 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 from bsm_ml.calibrate.selection import Selection, require_selected, selection_weight
+from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 from bsm_ml.measure.ksb import correct
 
 __all__ = [

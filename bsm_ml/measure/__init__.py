@@ -8,8 +8,12 @@
 """
 
 from bsm_ml.measure.ksb import correct, ellipticity_from_chi, measure_psf, p_gamma
-from bsm_ml.measure.moments import (MEASURE_COLUMNS, SHAPE_FLAGS, measure_stamp_arrays,
-                                    measure_stamps)
+from bsm_ml.measure.moments import (
+                                    MEASURE_COLUMNS,
+                                    SHAPE_FLAGS,
+                                    measure_stamp_arrays,
+                                    measure_stamps,
+)
 
 __all__ = ["measure_stamps", "measure_stamp_arrays", "measure_psf", "correct", "p_gamma",
            "ellipticity_from_chi", "MEASURE_COLUMNS",

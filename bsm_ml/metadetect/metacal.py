@@ -61,12 +61,13 @@ import numpy as np
 import scipy.fft as sfft
 from scipy import ndimage
 
+from bsm_ml.catalog import MCAL_TYPES
+
 __all__ = [
     "MCAL_TYPES", "MetacalError", "MetacalOperator", "MetacalResult", "metacal_images",
     "metacalibrate", "metacal_galsim_reference", "mcal_shears",
 ]
 
-MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
 
 _LANCZOS_ORDER = 15
 _PSF_TABLE_OVERSAMPLE = 16
@@ -416,7 +417,6 @@ class MetacalOperator:
             raise MetacalError("apply_all: the images must have one shape")
         padded = self._padded_shape(shape)
         modes = [self._kept_modes(sfft.rfft2(im, s=padded), padded) for im in images]
-        s = self.oversample
         out = [{} for _ in images]
         for t in MCAL_TYPES:
             pixels = self._to_pixels([self._fine_coefficients(m, padded, t) for m in modes],

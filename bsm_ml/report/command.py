@@ -10,8 +10,14 @@ from pathlib import Path
 import yaml
 
 from bsm_ml.parallel import add_parallel_arguments
-from bsm_ml.report.experiment import (EXPERIMENT_DIR, analyse, load_experiment,
-                                      recorded_cpu_seconds, run_experiment, write_results)
+from bsm_ml.report.experiment import (
+    EXPERIMENT_DIR,
+    analyse,
+    load_experiment,
+    recorded_cpu_seconds,
+    run_experiment,
+    write_results,
+)
 
 __all__ = ["add_arguments", "run"]
 

@@ -14,8 +14,13 @@ from pathlib import Path
 
 import yaml
 
-from bsm_ml.report.experiment import (Experiment, analyse, recorded_cpu_seconds,
-                                      run_experiment, write_results)
+from bsm_ml.report.experiment import (
+    Experiment,
+    analyse,
+    recorded_cpu_seconds,
+    run_experiment,
+    write_results,
+)
 
 __all__ = ["add_arguments", "run"]
 

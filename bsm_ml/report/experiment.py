@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -50,6 +49,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins, paired_bias_replicates
 from bsm_ml.calibrate.bias import _ESTIMATES
 from bsm_ml.calibrate.response import _std
@@ -148,15 +148,9 @@ def _run_field(unit) -> float:
             for e in exposures]
     cpu = time.process_time() - t0
     # The CPU time goes beside the part, written first, so a finished part always has it.
-    _write_text_atomic(Path(out_path).with_suffix(".cpu"), f"{cpu:.3f}\n")
+    write_text_atomic(Path(out_path).with_suffix(".cpu"), f"{cpu:.3f}\n")
     write_catalogue(pd.concat(cats, ignore_index=True), out_path)
     return cpu
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def recorded_cpu_seconds(dirs: dict) -> float:
@@ -291,7 +285,7 @@ def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *
     if slopes is not None and len(slopes):
         meta["reference"] = exp.reference
         meta["slopes"] = json.loads(slopes.to_json(orient="records"))
-    _write_text_atomic(files[1], json.dumps(meta, indent=1))
+    write_text_atomic(files[1], json.dumps(meta, indent=1))
     if exp.scan is not None and len(table) > 1:
         files.append(plot_scan(table, exp.scan["key"], out_dir / f"{stem}.png",
                                title=exp.description or exp.name))

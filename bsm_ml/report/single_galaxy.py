@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -52,6 +51,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from bsm_ml.atomic import write_text_atomic
 from bsm_ml.measure import measure_psf, measure_stamps
 from bsm_ml.sim.psf import effective_psf_image
 from bsm_ml.sim.scene import SERSIC_TRUNC, SETUPS
@@ -335,9 +335,7 @@ def write_single_galaxy(cfg: SingleGalaxyConfig, df: pd.DataFrame, out_dir, *, q
     meta = {"experiment": cfg.name, "kind": cfg.kind, "description": cfg.description,
             "quick": quick, "command": command, "cpu_seconds": round(cpu_s, 1),
             "config": run_cfg, "results": json.loads(df.to_json(orient="records"))}
-    tmp = files[1].with_suffix(f".json.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, files[1])
+    write_text_atomic(files[1], json.dumps(meta, indent=1))
     plot_single_galaxy(df, cfg.eps_psf, files[2], title=cfg.description or cfg.name)
     return files
 

@@ -19,9 +19,10 @@ on the back-end or the number of workers.
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 from pathlib import Path
+
+from bsm_ml.atomic import atomic_path, write_text_atomic
 
 from ..parallel import add_parallel_arguments, parallel_options
 
@@ -106,7 +107,7 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: 
             raise ValueError(f"{out_dir}: holds a run with a different config "
                              f"({cfg_path}); use a new output directory")
     else:
-        _atomic_write_text(cfg_path, text)
+        write_text_atomic(cfg_path, text)
 
     fields = cfg.field_configs()
     # An absolute path: Dask workers on other hosts need not share this working directory.
@@ -146,13 +147,8 @@ def write_truth_table(out_dir, ids) -> Path:
         parts.append(table)
     truth = pd.concat(parts, ignore_index=True)
     path = Path(out_dir) / "truth.parquet"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    truth.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        truth.to_parquet(tmp, index=False)
     return path
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

@@ -14,8 +14,14 @@ from sklearn.exceptions import NotFittedError
 
 from ..calibrate.selection import Selection
 from ..catalog import require_columns
-from .features import (CHI_PAR_FEATURES, FEATURE_SCHEMA, check_features, feature_table,
-                       null_target, training_rows)
+from .features import (
+    CHI_PAR_FEATURES,
+    FEATURE_SCHEMA,
+    check_features,
+    feature_table,
+    null_target,
+    training_rows,
+)
 from .loss import binned_null_chi2, null_scalar
 
 #: Fewest usable training rows accepted (the null condition needs many galaxies per region).

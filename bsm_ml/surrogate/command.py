@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..calibrate.selection import add_selection_arguments, selection_from_args
 
+
 def add_arguments(parser):
     """The cli.py contract for both verbs; the verb is the last word of the parser's prog."""
     {"train": _add_train_arguments, "predict": _add_predict_arguments}[
@@ -121,9 +122,10 @@ def format_metrics(metrics) -> str:
 
 
 def run_train(args) -> int:
+    import pandas as pd
+
     from ..catalog import read_catalogue
     from . import save
-    import pandas as pd
 
     if args.truth == "psf-sign" and args.mode != "simulation":
         raise ValueError("--truth psf-sign is simulation truth: use it with --mode simulation")

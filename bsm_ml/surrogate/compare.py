@@ -87,8 +87,15 @@ from ..calibrate.response import reduce_catalogue, shear_from_sums
 from ..calibrate.selection import Selection
 from ..catalog import MCAL_TYPES
 from .base import BoostModel, data_hash
-from .features import (FEATURES, TRUTH_COLUMNS, check_features, feature_table, null_target,
-                       psf_frame_view, training_rows)
+from .features import (
+    FEATURES,
+    TRUTH_COLUMNS,
+    check_features,
+    feature_table,
+    null_target,
+    psf_frame_view,
+    training_rows,
+)
 from .loss import quantile_bins
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",

@@ -34,8 +34,21 @@ from scipy import stats
 
 from ..calibrate.bias import bias_from_sums
 from ..calibrate.boost import bin_rows
-from ..calibrate.response import (_1M, _1P, _2M, _2P, _NS, E1, E2, G1, N, _std,
-                                  bootstrap_weights, reduce_catalogue, shear_from_sums)
+from ..calibrate.response import (
+    _1M,
+    _1P,
+    _2M,
+    _2P,
+    _NS,
+    E1,
+    E2,
+    G1,
+    N,
+    _std,
+    bootstrap_weights,
+    reduce_catalogue,
+    shear_from_sums,
+)
 from ..calibrate.selection import Selection, select
 from ..catalog import with_derived_columns
 from .compare import _pyplot

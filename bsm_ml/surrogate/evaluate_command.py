@@ -60,8 +60,13 @@ def run(args) -> int:
 
     from ..catalog import read_catalogue
     from . import load
-    from .evaluate import (correction_response, evaluate_boosts, plot_evaluation, plot_truth,
-                           truth_residuals)
+    from .evaluate import (
+        correction_response,
+        evaluate_boosts,
+        plot_evaluation,
+        plot_truth,
+        truth_residuals,
+    )
 
     models = {Path(p).stem: load(p) for p in args.models}
     scalar = (args.scalar_b if args.scalar_b is not None

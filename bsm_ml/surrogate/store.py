@@ -16,10 +16,11 @@ raises ModelFormatError naming the file and the reason.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
+
+from bsm_ml.atomic import write_bytes_atomic
 
 from .features import FEATURE_SCHEMA
 from .gbt import GBTBoost
@@ -46,12 +47,6 @@ def _header(model) -> dict:
             "baseline": model.baseline_}
 
 
-def _atomic_write(path: Path, data: bytes):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def save(model, path) -> None:
     """Write a fitted GBTBoost (JSON) or NNBoost (safetensors) to ``path`` atomically."""
     path = Path(path)
@@ -62,12 +57,12 @@ def save(model, path) -> None:
         header["trees"] = [{f: tree.nodes[f].tolist() for f in _NODE_FIELDS}
                            for tree in model.trees_]
         header["best_iteration"] = model.n_iter_
-        _atomic_write(path, json.dumps(header, allow_nan=False).encode())
+        write_bytes_atomic(path, json.dumps(header, allow_nan=False).encode())
     elif model.kind == "nn":
         from safetensors.torch import save as st_save
         header["best_epoch"] = model.best_epoch_
         tensors = {k: v.detach().cpu().contiguous() for k, v in model.net_.state_dict().items()}
-        _atomic_write(path, st_save(tensors, metadata={"bsm_ml": json.dumps(header)}))
+        write_bytes_atomic(path, st_save(tensors, metadata={"bsm_ml": json.dumps(header)}))
     else:
         raise ValueError(f"save: not a bsm-ml model: {type(model).__name__}")
 

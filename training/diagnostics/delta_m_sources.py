@@ -32,12 +32,12 @@ import json
 
 import numpy as np
 import pandas as pd
+from matching import pairs, unlens
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.catalog import read_catalogue
 from bsm_ml.surrogate import load
 from bsm_ml.surrogate.features import feature_table
-from matching import pairs, unlens
 
 
 def _terms(plus, minus, i, j, F, delta_b, s, model, features):
@@ -97,7 +97,7 @@ def main(argv=None):
     per_field = {"true": {}, "mcal": {}}
     exposures = sub.drop_duplicates("exposure_id")[["exposure_id", "field_id", "true_g1",
                                                     "true_g2", "rotated", "psf_sign"]]
-    for (field, rot, psf), grp in exposures.groupby(["field_id", "rotated", "psf_sign"]):
+    for (field, _rot, _psf), grp in exposures.groupby(["field_id", "rotated", "psf_sign"]):
         gp = grp[grp[f"true_g{a + 1}"] > 0]
         gm = grp[grp[f"true_g{a + 1}"] < 0]
         if len(gp) != 1 or len(gm) != 1:

@@ -38,10 +38,10 @@ import sys
 
 import numpy as np
 import pandas as pd
+from matching import pairs, unlens
 
 from bsm_ml.calibrate import Selection, bias, selection_weight
 from bsm_ml.catalog import read_catalogue
-from matching import pairs, unlens
 
 PARTS = ("shape", "cut", "flag", "unmatched")
 
