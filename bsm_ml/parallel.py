@@ -21,9 +21,28 @@ output directories at the same paths (a shared file system).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 from typing import Callable, Iterable, Iterator
 
-__all__ = ["map_units", "BACKENDS", "add_parallel_arguments", "parallel_options"]
+from threadpoolctl import threadpool_limits
+
+__all__ = ["map_units", "BACKENDS", "add_parallel_arguments", "parallel_options",
+           "single_threaded"]
+
+
+def single_threaded(func: Callable) -> Callable:
+    """Decorator: run ``func`` with the BLAS and OpenMP thread pools limited to one thread.
+
+    A multi-threaded BLAS product or OpenMP loop splits its sums by thread, so the last digit of
+    a result depends on how many threads the library chose, which varies with the machine and
+    its load. The work units are parallel over processes instead, so each unit computes with one
+    thread and gives the same bits whatever the back-end, the worker count or the machine.
+    """
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1):
+            return func(*args, **kwargs)
+    return wrapper
 
 BACKENDS = ("local", "dask")
 

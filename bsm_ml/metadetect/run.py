@@ -32,6 +32,7 @@ from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
+from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
 
@@ -358,6 +359,7 @@ def _apply_boost(cat: pd.DataFrame, boost) -> np.ndarray:
     return b
 
 
+@single_threaded
 def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame:
     """MetaDetection catalogue (all five types) of one exposure, in the catalogue schema.
 

@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from ..exposure import Exposure
+from ..parallel import single_threaded
 from .population import Population
 from .psf import PSFSpec, draw_finite, effective_psf_image, psf_wing_bound
 
@@ -250,6 +251,7 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
     return image.array
 
 
+@single_threaded
 def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
                    seed: int | None = None, noise: bool = True) -> list[Exposure]:
     """Simulate every matched variant of one field.
