@@ -94,6 +94,11 @@ FLAGS = {
     "SEP_PHOTOMETRY": 1 << 8,
     "SEP_DEBLEND_DUPLICATE": 1 << 9,
     "IMAGE_EDGE": 1 << 10,
+    # Quality flags set on the finished catalogue of one exposure (bsm_ml.metadetect.run
+    # ``quality_flags``): rows no estimator or model can use.
+    "NONPOSITIVE_SNR": 1 << 16,
+    "NONPOSITIVE_RHALF": 1 << 17,
+    "DUPLICATE_CENTROID": 1 << 18,
 }
 
 

@@ -219,3 +219,40 @@ def test_stamps_leave_room_for_the_allowed_centroid_shift():
     assert ok["chi1"][1] == pytest.approx(ok["chi1"][0], abs=1e-5)
     assert ok["chi2"][1] == pytest.approx(ok["chi2"][0], abs=1e-5)
     assert shapes[21]["flags"][1] & FLAGS["STAMP_EDGE"]
+
+
+def test_quality_flags_mark_unusable_rows_and_keep_one_of_a_duplicate():
+    import pandas as pd
+
+    from bsm_ml.catalog import FLAGS
+    from bsm_ml.metadetect.run import quality_flags
+
+    cat = pd.DataFrame({
+        "mcal_type": ["noshear"] * 5 + ["1p"] * 2,
+        "x": [10.0, 10.3, 50.0, 80.0, 120.0, 10.0, 10.3],
+        "y": [10.0, 10.0, 50.0, 80.0, 120.0, 10.0, 10.0],
+        "flux_w": [5.0, 9.0, 3.0, 3.0, 3.0, 9.0, 5.0],
+        "snr": [20.0, 30.0, -1.0, 15.0, 15.0, 20.0, 20.0],
+        "snr_w": [20.0, 30.0, 12.0, 15.0, np.nan, 20.0, 20.0],
+        "r_half_arcsec": [0.3, 0.3, 0.3, 0.0, 0.3, 0.3, 0.3],
+    })
+    flags = quality_flags(cat, duplicate_dist_pix=1.0)
+    dup, snr, rh = (FLAGS[k] for k in ("DUPLICATE_CENTROID", "NONPOSITIVE_SNR",
+                                       "NONPOSITIVE_RHALF"))
+    # The fainter of the pair at (10, 10) in each type; 1p's pair is not noshear's.
+    assert flags.tolist() == [dup, 0, snr, rh, snr, 0, dup]
+
+
+def test_unflagged_rows_of_a_run_are_usable():
+    rng = np.random.default_rng(6)
+    img, psf = _field(rng, n=200, n_gal=8)
+    img += rng.normal(0, 1.0, img.shape)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "q"})
+    cat = run(exp, rng=np.random.default_rng(1))
+    good = cat[cat["flags"] == 0]
+    assert len(good) and (good.snr > 0).all() and (good.r_half_arcsec > 0).all()
+    for _, t in good.groupby("mcal_type"):
+        d = np.hypot(t.x.to_numpy()[:, None] - t.x.to_numpy(), t.y.to_numpy()[:, None]
+                     - t.y.to_numpy())
+        assert (d + np.eye(len(t)) * 1e9 > 1.0).all()

@@ -34,7 +34,8 @@ from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, st
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
 from bsm_ml.parallel import single_threaded
 
-__all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng"]
+__all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
+           "quality_flags"]
 
 
 @dataclasses.dataclass
@@ -359,6 +360,42 @@ def _apply_boost(cat: pd.DataFrame, boost) -> np.ndarray:
     return b
 
 
+def quality_flags(cat: pd.DataFrame, duplicate_dist_pix: float) -> np.ndarray:
+    """Flag bits for rows that no estimator or model can use (``flags`` is OR-ed with them).
+
+    - NONPOSITIVE_SNR: sep's S/N (``snr``) or ``snr_w`` not finite or <= 0 (a detection whose
+      Kron flux came out <= 0; its log(S/N) feature is undefined).
+    - NONPOSITIVE_RHALF: ``r_half_arcsec`` not finite or <= 0 (sep's flux_radius of 0).
+    - DUPLICATE_CENTROID: a measured (weighted) centroid within ``duplicate_dist_pix`` pixels
+      of a brighter (``flux_w``) detection of the same mcal type: two sep detections (deblender
+      splits, or neighbouring cells) that converged on one galaxy (docs/method.md 11). The
+      brightest of such a group stays unflagged, so the galaxy is counted once.
+
+    ``cat``: the rows of one exposure (all five mcal types).
+    """
+    out = np.zeros(len(cat), dtype=np.int64)
+    if not len(cat):
+        return out
+    column = {c: cat[c].to_numpy(dtype=float, na_value=np.nan)
+              for c in ("snr", "snr_w", "r_half_arcsec", "x", "y", "flux_w")}
+    with np.errstate(invalid="ignore"):
+        out[~((column["snr"] > 0) & (column["snr_w"] > 0))] |= FLAGS["NONPOSITIVE_SNR"]
+        out[~(column["r_half_arcsec"] > 0)] |= FLAGS["NONPOSITIVE_RHALF"]
+    xy = np.column_stack([column["x"], column["y"]])
+    brightness = np.nan_to_num(column["flux_w"], nan=-np.inf)
+    for rows in pd.Series(np.arange(len(cat))).groupby(
+            cat["mcal_type"].to_numpy(dtype=object)).indices.values():
+        finite = rows[np.isfinite(xy[rows]).all(axis=1)]
+        if len(finite) < 2:
+            continue
+        pairs = cKDTree(xy[finite]).query_pairs(duplicate_dist_pix, output_type="ndarray")
+        if len(pairs):
+            i, j = finite[pairs[:, 0]], finite[pairs[:, 1]]
+            # Ties (equal flux_w) flag the later row, so exactly one of a pair stays.
+            out[np.where(brightness[i] >= brightness[j], j, i)] |= FLAGS["DUPLICATE_CENTROID"]
+    return out
+
+
 @single_threaded
 def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame:
     """MetaDetection catalogue (all five types) of one exposure, in the catalogue schema.
@@ -417,6 +454,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     for name in TRUTH_COLUMNS:
         if name in meta:
             cat[name] = meta[name]
+    cat["flags"] = cat["flags"].to_numpy(np.int64) | quality_flags(cat, cfg.detect.duplicate_dist)
     cat["b_sm"] = _apply_boost(cat, boost)
     cat["chi_corr1"], cat["chi_corr2"] = correct(cat["chi1"], cat["chi2"], cat["psm11"],
                                                  cat["psm22"], cat["p1"], cat["p2"],
