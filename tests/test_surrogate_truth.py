@@ -74,3 +74,23 @@ def test_truth_needs_both_psf_signs_and_one_exposure_per_sign():
         psf_sign_truth(doubled)
     with pytest.raises(ValueError, match="match_radius_pix"):
         psf_sign_truth(cat, match_radius_pix=0.0)
+
+
+def test_missing_psf_ellipticity_keys_group_as_one_value():
+    """Exposures without PSF_E1/PSF_E2 (true_psf_e1/e2 NaN) or without shear truth (NaN, NA):
+    missing keys are one value, so the PSF-sign pairs are still found (pandas 3 keeps NaN
+    through astype(str), which made every row unpaired)."""
+    from bsm_ml.catalog import validate_catalogue
+
+    cat = synthetic_catalogue(np.random.default_rng(3), 4, 50, variants=("rotation", "psf_sign"))
+    ref = psf_sign_truth(cat)
+    assert ref["psf_pair"].mean() > 0.9
+    missing = cat.assign(true_psf_e1=np.nan, true_psf_e2=np.nan)
+    got = psf_sign_truth(validate_catalogue(missing))
+    np.testing.assert_array_equal(got["psf_pair"], ref["psf_pair"])
+    np.testing.assert_allclose(got["chi_round1"], ref["chi_round1"], equal_nan=True)
+    # Without rotation or shear truth the two rotation variants are one group of two
+    # exposures per PSF sign: refused, naming the missing values.
+    no_truth = validate_catalogue(missing.assign(true_g1=np.nan, true_g2=np.nan, rotated=None))
+    with pytest.raises(CatalogueError, match=r"nan\|nan\|nan"):
+        psf_sign_truth(no_truth)

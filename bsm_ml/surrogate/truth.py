@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from ..catalog import CatalogueError, require_columns
 
-__all__ = ["psf_sign_truth"]
+__all__ = ["psf_sign_truth", "variant_groups"]
 
 #: Columns that identify the variant of a field apart from its PSF sign.
 _VARIANT_KEYS = ("field_id", "true_g1", "true_g2", "rotated")
@@ -43,6 +43,26 @@ def _mutual_nearest(xy_a: np.ndarray, xy_b: np.ndarray, radius: float):
     ok = np.isfinite(d_ab)
     ok[ok] &= i_back[j[ok]] == i[ok]
     return i[ok], j[ok]
+
+
+def variant_groups(keys: list) -> dict:
+    """Rows grouped by equal values of every Series in ``keys``: {label: row indices}.
+
+    A missing value (NaN, None, pd.NA: e.g. ``true_psf_e1`` of an exposure without the PSF_E1
+    header key) is a value of its own, equal to itself, so such rows are grouped rather than
+    dropped or failing (pandas 3 keeps NA through ``astype(str)``). Labels join the values
+    with "|" ("nan" for a missing one), for messages.
+    """
+    codes = np.stack([pd.factorize(k, use_na_sentinel=False)[0] for k in keys], axis=1)
+    unique, first, inverse = np.unique(codes, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.cumsum(np.bincount(inverse, minlength=len(unique)))[:-1]
+    out = {}
+    for row, idx in zip(first, np.split(order, bounds)):
+        label = "|".join("nan" if pd.isna(k.iloc[row]) else str(k.iloc[row]) for k in keys)
+        out[label] = idx
+    return out
 
 
 def psf_sign_truth(cat: pd.DataFrame, *, mcal_type: str = "noshear",
@@ -74,12 +94,11 @@ def psf_sign_truth(cat: pd.DataFrame, *, mcal_type: str = "noshear",
     chi = rows[["chi1", "chi2"]].to_numpy(float)
     xy = rows[["x", "y"]].to_numpy(float)
     chi_round = np.full_like(chi, np.nan)
-    group = rows[list(_VARIANT_KEYS)].astype(str).agg("|".join, axis=1)
+    keys = [rows[k] for k in _VARIANT_KEYS]
     if "true_psf_e1" in rows and "true_psf_e2" in rows:  # scans over |eps_PSF| reuse field ids
-        group = group + "|" + rows["true_psf_e1"].abs().astype(str) + "|" \
-            + rows["true_psf_e2"].abs().astype(str)
+        keys += [rows["true_psf_e1"].abs(), rows["true_psf_e2"].abs()]
     exposure = rows["exposure_id"].astype(str).to_numpy()
-    for key, idx in rows.groupby(group.to_numpy()).indices.items():
+    for key, idx in variant_groups(keys).items():
         plus, minus = idx[sign[idx] == 1], idx[sign[idx] == -1]
         if len(set(exposure[plus])) > 1 or len(set(exposure[minus])) > 1:
             raise CatalogueError(
