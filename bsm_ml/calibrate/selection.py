@@ -11,7 +11,8 @@ sheared copies): the response then includes the selection response.
 
 A sharp cut makes a galaxy near it count fully in one sheared copy and not at all in the
 other; those jumps are a large part of sigma_m (docs/method.md 11). ``mag_ramp`` and ``snr_ramp``
-replace the steps by linear ramps centred on the cuts (weight 1/2 at the cut value). The
+replace the steps by linear ramps centred on the cuts (weight 1/2 at the cut value; docs/method.md
+5.5). The
 weights are again evaluated on each row's own values, so MetaCalibration measures their
 response like that of the sharp cut; the calibrate reductions (m, c, b_sm) weight every row.
 """

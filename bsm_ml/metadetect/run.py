@@ -271,7 +271,7 @@ def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: fl
 
 def measurement_variance(noise_variance: dict) -> dict:
     """The noise variance that detection thresholds and S/N use in each mcal type: the mean of
-    each sheared pair (1p with 1m, 2p with 2m), the noshear image's own.
+    each sheared pair (1p with 1m, 2p with 2m), the noshear image's own (docs/method.md 4.5).
 
     With an anisotropic reconvolution PSF the post-fix noise of a sheared image depends on the
     shear at first order (d ln var / d gamma_1 = 8.9 eps_PSF,1 for the Euclid-like Airy: the

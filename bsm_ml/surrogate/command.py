@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..atomic import write_text_atomic
 from ..calibrate.selection import add_selection_arguments, selection_from_args
 
 
@@ -150,7 +151,7 @@ def run_train(args) -> int:
     print(format_metrics(model.metrics_))
     if args.card:
         card = Path(str(args.output) + ".md")
-        card.write_text(model_card(model, args, cat, cpu_s))
+        write_text_atomic(card, model_card(model, args, cat, cpu_s))
         print(f"model card -> {card}")
     return 0
 

@@ -1,4 +1,5 @@
-"""What the noise of m is made of, galaxy by galaxy (a diagnostic, not an estimator).
+"""What the noise of m is made of, galaxy by galaxy (a diagnostic, not an estimator;
+docs/method.md 11.1).
 
     python training/diagnostics/m_noise_budget.py CAT [--lensed-positions] [--image-size 600]
         [--match-pix 1.0] [--mag-ramp 0] [--snr-ramp 0] [--first-fields N] [--json OUT]

@@ -15,7 +15,7 @@ scan:
   values: [-0.02, -0.01, 0.0, 0.01, 0.02]
 baseline_b: 1.137
 reference: 0.0                # changes of m and c against the exact PSF model (paired errors)
-tolerances: {c_psf1: 7.6e-5, m: 3.0e-4}  # docs/method.md 9 / issue 6
+tolerances: {c_psf1: 7.6e-5, m: 3.0e-4}  # docs/method.md 9
 quick:
   n_fields: 2
 n_boot: 300

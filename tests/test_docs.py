@@ -1,0 +1,50 @@
+"""The repository's documents match the code: every citation of docs/method.md names a section
+that exists, and docs/formats.md lists every catalogue column and flag bit of bsm_ml.catalog."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from bsm_ml.catalog import COLUMNS, FLAGS, TRUTH_COLUMNS
+
+ROOT = Path(__file__).resolve().parents[1]
+CITING = ("bsm_ml", "benchmarks", "training", "tests", "models")
+SUFFIXES = {".py", ".md", ".yaml", ".sh"}
+
+#: "docs/method.md 3", "docs/method.md section 4.5", "docs/method.md sections 5 and 11",
+#: "docs/method.md 7-8", "docs/method.md 1, 5, 6" (a citation may run over a line break).
+CITATION = re.compile(r"docs/method\.md[\s#]+(?:sections?[\s#]+)?"
+                      r"(\d+(?:\.\d+)?(?:\s*(?:,|and|-)\s*\d+(?:\.\d+)?)*)")
+
+
+def method_sections() -> set[str]:
+    text = (ROOT / "docs" / "method.md").read_text()
+    return set(re.findall(r"^#{2,3} (\d+(?:\.\d+)?)\.? ", text, flags=re.M))
+
+
+def citations():
+    for top in CITING:
+        for path in sorted((ROOT / top).rglob("*")):
+            if path.suffix in SUFFIXES and path.is_file():
+                for match in CITATION.finditer(path.read_text(errors="replace")):
+                    for number in re.findall(r"\d+(?:\.\d+)?", match.group(1)):
+                        yield path.relative_to(ROOT), number
+
+
+def test_method_has_the_twelve_sections():
+    assert {str(n) for n in range(1, 13)} <= method_sections()
+
+
+def test_every_method_citation_resolves():
+    sections = method_sections()
+    found = list(citations())
+    assert len(found) > 100  # the docstrings cite the method throughout
+    missing = sorted({(str(path), n) for path, n in found if n not in sections})
+    assert not missing, f"citations of sections docs/method.md does not have: {missing}"
+
+
+@pytest.mark.parametrize("name", [*COLUMNS, *TRUTH_COLUMNS, *FLAGS])
+def test_formats_lists_every_column_and_flag(name):
+    text = (ROOT / "docs" / "formats.md").read_text()
+    assert f"`{name}`" in text, f"docs/formats.md does not list {name}"
