@@ -147,8 +147,7 @@ def test_paired_changes_cancel_the_noise_the_points_share():
     """A scan point that differs from the reference only by a known additive shift delta of
     chi_1 (same galaxies, same noise): the paired change of c1 is delta / R with an error far
     below the error of c1 itself, and m does not change."""
-    from bsm_ml.calibrate import paired_bias_replicates
-    from bsm_ml.calibrate.response import _std
+    from bsm_ml.calibrate import bootstrap_error, paired_bias_replicates
 
     rng = np.random.default_rng(21)
     ref = synthetic_catalogue(rng, 20, 300, m_true=M_TRUE, b_true=B_TRUE)
@@ -160,11 +159,11 @@ def test_paired_changes_cancel_the_noise_the_points_share():
     d_m = reps[1]["m"] - reps[0]["m"]
     expected = delta / reps[0]["R"][0]
     assert d_c1[0] == pytest.approx(expected, rel=1e-9)
-    assert _std(d_c1) < 1e-3 * _std(reps[0]["c1"])
+    assert bootstrap_error(d_c1) < 1e-3 * bootstrap_error(reps[0]["c1"])
     assert abs(d_m[0]) < 1e-12
     # Unpaired resampling would have given an error of order the c1 error itself.
     single = bias(shifted, b=B_TRUE, n_boot=300, rng=np.random.default_rng(1))
-    assert single.c1_err > 100 * _std(d_c1)
+    assert single.c1_err > 100 * bootstrap_error(d_c1)
     with pytest.raises(ValueError, match="different fields"):
         paired_bias_replicates([ref, ref[ref.field_id != ref.field_id.iloc[0]]], b=1.0,
                                n_boot=10, rng=np.random.default_rng(0))

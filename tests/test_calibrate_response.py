@@ -6,9 +6,14 @@ import pytest
 from synthetic import expected_response, synthetic_catalogue
 
 from bsm_ml.calibrate import (
+    PSM_P,
+    QUANTITIES,
+    TRUE_G,
     Selection,
+    bootstrap_error,
     corrected_chi,
     mcal_step,
+    reduce_catalogue,
     select,
     selection_weight,
     shear_response,
@@ -192,3 +197,45 @@ def test_bad_input_is_named():
     broken.loc[broken.index[select(broken, Selection())][:3], "chi1"] = np.nan
     with pytest.raises(CatalogueError, match="'chi1' is not finite in 3 selected"):
         shear_response(broken, b=1.0, n_boot=0, rng=rng)
+
+
+def test_named_sums_match_the_selected_rows():
+    """CatalogueSums read by name: every quantity and mean equals a direct pandas computation
+    on the selected rows (an independent reduction), per field, class and mcal type."""
+    rng = np.random.default_rng(6)
+    cat = synthetic_catalogue(rng, 3, 60, variants=("shear_sign", "psf_sign"))
+    sel = Selection(mag_ramp=0.3)
+    sums = reduce_catalogue(cat, b=1.3, selection=sel)
+    w = selection_weight(cat, sel)
+    rows = cat[w > 0].assign(w=w[w > 0])
+    for t in MCAL_TYPES:
+        r = rows[rows.mcal_type == t]
+        chi_corr1 = r.chi1 - 1.3 * r.psm11 * r.p1
+        assert sums.total("n", mcal=t)[0] == pytest.approx(r.w.sum(), rel=1e-12)
+        assert sums.mean("chi_corr1", mcal=t)[0] == pytest.approx(
+            (r.w * chi_corr1).sum() / r.w.sum(), rel=1e-9)
+        np.testing.assert_allclose(sums.mean(PSM_P, mcal=t)[0],
+                                   [(r.w * r.psm11 * r.p1).sum() / r.w.sum(),
+                                    (r.w * r.psm22 * r.p2).sum() / r.w.sum()], rtol=1e-9)
+    # Per field: the noshear chi2 sums of the first field, over its variant classes.
+    first = rows[(rows.field_id == sums.fields[0]) & (rows.mcal_type == "noshear")]
+    assert sums.component("chi2", mcal="noshear")[0].sum() == pytest.approx(
+        (first.w * first.chi2).sum(), rel=1e-9)
+    assert sums.component(TRUE_G, mcal="noshear").shape == (3, len(sums.classes), 1, 2)
+    assert sums.component().shape[-1] == len(QUANTITIES)
+    with pytest.raises(ValueError, match="unknown sums quantity 'E1'"):
+        sums.component("E1")
+    with pytest.raises(ValueError, match="unknown mcal_type '3p'"):
+        sums.mean("n", mcal="3p")
+
+
+def test_bootstrap_error_is_half_the_central_68_percent():
+    """Replicate 0 is the estimate and is left out; 16-84% half range = sigma for a Gaussian;
+    undefined (NaN) with too few replicates or too many undefined ones."""
+    rng = np.random.default_rng(7)
+    reps = np.concatenate([[123.0], rng.normal(0, 2.0, 20000)])
+    # sigma of the 16-84% half-range of 20000 normal draws: about 1.1% of sigma.
+    assert bootstrap_error(reps) == pytest.approx(2.0, rel=0.035)
+    assert np.isnan(bootstrap_error(np.array([1.0, 2.0])))
+    reps[1:3000] = np.nan    # 15% undefined: more than MIN_DEFINED_REPLICATES allows
+    assert np.isnan(bootstrap_error(reps))

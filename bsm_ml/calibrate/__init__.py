@@ -5,19 +5,36 @@ images. See docs/method.md sections 5 (selection, response, shear), 6 (matched v
 (the boost).
 """
 
-from bsm_ml.calibrate.bias import BiasResult, bias, paired_bias_replicates
-from bsm_ml.calibrate.boost import BoostResult, boost, boost_in_bins
+from bsm_ml.calibrate.bias import (
+    BIAS_ESTIMATES,
+    BiasResult,
+    bias,
+    bias_from_sums,
+    paired_bias_replicates,
+)
+from bsm_ml.calibrate.boost import BoostResult, bin_rows, boost, boost_from_sums, boost_in_bins
 from bsm_ml.calibrate.response import (
-                                       ShearResponse,
-                                       corrected_chi,
-                                       mcal_step,
-                                       reduce_catalogue,
-                                       shear_response,
+    CHI,
+    CHI_CORR,
+    PSM_P,
+    QUANTITIES,
+    TRUE_G,
+    CatalogueSums,
+    ShearResponse,
+    bootstrap_error,
+    bootstrap_weights,
+    component,
+    corrected_chi,
+    mcal_step,
+    reduce_catalogue,
+    shear_from_sums,
+    shear_response,
 )
 from bsm_ml.calibrate.selection import Selection, select, selection_weight
 
 __all__ = ["Selection", "select", "selection_weight", "corrected_chi", "mcal_step",
-           "reduce_catalogue",
-           "ShearResponse", "shear_response", "BiasResult", "bias", "paired_bias_replicates",
-           "BoostResult", "boost",
-           "boost_in_bins"]
+           "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "CatalogueSums", "component",
+           "reduce_catalogue", "bootstrap_weights", "bootstrap_error", "shear_from_sums",
+           "ShearResponse", "shear_response", "BIAS_ESTIMATES", "BiasResult", "bias",
+           "bias_from_sums", "paired_bias_replicates", "BoostResult", "boost",
+           "boost_from_sums", "boost_in_bins", "bin_rows"]

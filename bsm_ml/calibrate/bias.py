@@ -35,15 +35,15 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.calibrate.response import (
-    _NS,
-    _std,
+    bootstrap_error,
     bootstrap_weights,
     reduce_catalogue,
     shear_from_sums,
 )
 from bsm_ml.calibrate.selection import Selection
 
-__all__ = ["BiasResult", "bias", "bias_from_sums", "paired_bias_replicates"]
+__all__ = ["BIAS_ESTIMATES", "BiasResult", "bias", "bias_from_sums",
+           "paired_bias_replicates"]
 
 
 def _pooled(sums: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -69,7 +69,8 @@ def bias_from_sums(sums: np.ndarray, classes: pd.DataFrame, step: float, b=None)
             plus = shear_from_sums(_pooled(sums, sign > 0), step, b)
             minus = shear_from_sums(_pooled(sums, sign < 0), step, b)
             response = shear_from_sums(_pooled(sums, sign != 0), step, b).R
-            out[f"m{a + 1}"] = ((plus.mean[..., _NS, :, a] - minus.mean[..., _NS, :, a])
+            out[f"m{a + 1}"] = ((plus.mean_of("noshear")[..., a]
+                                 - minus.mean_of("noshear")[..., a])
                                 / response / (plus.g_true[..., a] - minus.g_true[..., a]) - 1)
         else:
             out[f"m{a + 1}"] = nan
@@ -95,7 +96,9 @@ def bias_from_sums(sums: np.ndarray, classes: pd.DataFrame, step: float, b=None)
     return out
 
 
-_ESTIMATES = ("m1", "m2", "m", "c1", "c2", "c_psf1", "c_psf2", "R", "R11", "R22")
+#: The estimators of :func:`bias` (attributes of :class:`BiasResult`, keys of
+#: :func:`paired_bias_replicates`).
+BIAS_ESTIMATES = ("m1", "m2", "m", "c1", "c2", "c_psf1", "c_psf2", "R", "R11", "R22")
 
 
 @dataclasses.dataclass
@@ -143,7 +146,7 @@ class BiasResult:
                  f"{self.n_exposures} exposures, b = {self.b}, {self.n_boot} bootstrap "
                  f"resamples of fields",
                  f"{'':8s} {'value':>12s} {'error':>10s}"]
-        for k in _ESTIMATES:
+        for k in BIAS_ESTIMATES:
             v, e = getattr(self, k), getattr(self, k + "_err")
             if np.isfinite(v):
                 lines.append(f"{k:8s} {v:12.4e} {e:10.2e}")
@@ -168,10 +171,10 @@ def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boo
     sums = reduce_catalogue(cat, b=b, selection=selection, source=source)
     est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step)
     values = {}
-    for k in _ESTIMATES:
+    for k in BIAS_ESTIMATES:
         v = est[k][..., 0]
-        values[k], values[k + "_err"] = float(v[0]), float(_std(v))
-    n = int(round(sums.data[..., 0, 0, 0].sum()))
+        values[k], values[k + "_err"] = float(v[0]), float(bootstrap_error(v))
+    n = int(round(sums.component("n", mcal="noshear")[..., 0].sum()))
     b_label = "stored" if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
                       n_boot=n_boot, b=b_label)
@@ -186,7 +189,7 @@ def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(),
     the difference of two points' replicates gives the error of the *change*, in which shape
     and pixel noise cancel; the error of each point alone does not. ``b``: one boost for all
     catalogues (as in :func:`bias`) or a list with one per catalogue. Returns, per catalogue,
-    a dict from the names of ``_ESTIMATES`` to arrays (1 + n_boot,) (index 0 the estimate).
+    a dict from the names of ``BIAS_ESTIMATES`` to arrays (1 + n_boot,) (index 0 the estimate).
     Raises ValueError if the catalogues do not hold the same fields and variant classes.
     """
     bs = list(b) if isinstance(b, (list, tuple)) else [b] * len(cats)
@@ -204,5 +207,5 @@ def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(),
     out = []
     for s in sums:
         est = bias_from_sums(s.resampled(weights=weights), s.classes, s.step)
-        out.append({k: est[k][..., 0] for k in _ESTIMATES})
+        out.append({k: est[k][..., 0] for k in BIAS_ESTIMATES})
     return out

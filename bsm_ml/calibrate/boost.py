@@ -35,7 +35,13 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.calibrate.bias import bias_from_sums
-from bsm_ml.calibrate.response import _NS, CHI1, CHI2, S1, S2, N, _std, reduce_catalogue
+from bsm_ml.calibrate.response import (
+    CHI,
+    PSM_P,
+    bootstrap_error,
+    component,
+    reduce_catalogue,
+)
 from bsm_ml.calibrate.selection import Selection, select
 from bsm_ml.catalog import CatalogueError, require_columns
 
@@ -53,13 +59,14 @@ def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
 
     Returns arrays ``(..., n_bins)`` keyed b1, b2, b, and ``method``.
     """
-    ns = sums[..., _NS, :, :]                       # (..., n_classes, n_bins, 9)
+    ns = component(sums, mcal="noshear")            # (..., n_classes, n_bins, 9)
     psf = classes["psf_sign"].to_numpy()
 
     def means(keep):
         s = ns[..., keep, :, :].sum(axis=-3)
+        n = component(s, ("n",))
         with np.errstate(invalid="ignore", divide="ignore"):
-            return s[..., [CHI1, CHI2]] / s[..., [N]], s[..., [S1, S2]] / s[..., [N]]
+            return component(s, CHI) / n, component(s, PSM_P) / n
 
     if (psf > 0).any() and (psf < 0).any():
         method = "psf_difference"
@@ -164,7 +171,7 @@ def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int 
     """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors."""
     sums = reduce_catalogue(cat, b=0.0, selection=selection, source=source)
     est, method = _estimates(sums.resampled(n_boot, rng), sums.classes, sums.step)
-    val = {k: (float(v[0, 0]), float(_std(v[:, 0]))) for k, v in est.items()}
+    val = {k: (float(v[0, 0]), float(bootstrap_error(v[:, 0]))) for k, v in est.items()}
     out = {}
     for k in ("b_sm", "b_sm_1", "b_sm_2", "m_b0", "m_bsm"):
         out[k], out[k + "_err"] = val[k]
@@ -173,7 +180,7 @@ def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int 
             key = f"{prefix}_{label}"
             pair = [val[f"{prefix}{a}_{label}"] for a in "12"]
             out[key], out[key + "_err"] = [p[0] for p in pair], [p[1] for p in pair]
-    return BoostResult(**out, method=method, n=int(round(sums.data[..., _NS, :, N].sum())),
+    return BoostResult(**out, method=method, n=int(round(sums.component("n", mcal="noshear").sum())),
                        n_fields=sums.n_fields, n_boot=n_boot)
 
 
@@ -242,8 +249,8 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     mean = (np.bincount(index[in_bin], weights=values[in_bin], minlength=n_bins)
             / np.maximum(np.bincount(index[in_bin], minlength=n_bins), 1))
     table = {"column": column, "bin": np.arange(n_bins), "lo": edges[:-1], "hi": edges[1:],
-             "mean": mean, "n": sums.data[..., _NS, :, N].sum(axis=(0, 1)).astype(int)}
+             "mean": mean, "n": sums.total("n").astype(int)}
     for k, v in est.items():
         table[k] = v[0]
-        table[k + "_err"] = _std(v)
+        table[k + "_err"] = bootstrap_error(v)
     return pd.DataFrame(table)

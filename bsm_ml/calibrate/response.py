@@ -29,8 +29,9 @@ from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
 from bsm_ml.measure.ksb import correct
 
 __all__ = [
-    "DEFAULT_STEP", "corrected_chi", "mcal_step", "CatalogueSums", "reduce_catalogue",
-    "EnsembleShear", "shear_from_sums", "ShearResponse", "shear_response",
+    "DEFAULT_STEP", "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "corrected_chi",
+    "mcal_step", "CatalogueSums", "component", "reduce_catalogue", "bootstrap_weights",
+    "bootstrap_error", "EnsembleShear", "shear_from_sums", "ShearResponse", "shear_response",
 ]
 
 #: MetaCalibration step gamma used when the catalogue's ``mcal_step`` column is empty.
@@ -40,12 +41,55 @@ DEFAULT_STEP = 0.01
 SHAPE_COLUMNS = ("exposure_id", "field_id", "mcal_type", "chi1", "chi2", "psm11", "psm22",
                  "p1", "p2", "mcal_step")
 
-# Quantities summed per cell of a CatalogueSums table (last axis).
-N, E1, E2, CHI1, CHI2, S1, S2, G1, G2 = range(9)
-_N_QUANTITIES = 9
+#: The quantities summed per cell of a :class:`CatalogueSums` table, in the order of its last
+#: axis: ``n`` (rows, each weighted by its selection weight), ``chi_corr1/2`` (the corrected
+#: polarisation at the reduction's b), ``chi1/2`` (uncorrected), ``psm_p1/2`` (P^sm_aa p_a) and
+#: ``true_g1/2`` (the true shear, 0 if absent). Read them by name with :func:`component`.
+QUANTITIES = ("n", "chi_corr1", "chi_corr2", "chi1", "chi2", "psm_p1", "psm_p2", "true_g1",
+              "true_g2")
+#: Component pairs, for ``component(sums, CHI_CORR)`` etc. (last axis: a = 1, 2).
+CHI_CORR = ("chi_corr1", "chi_corr2")
+CHI = ("chi1", "chi2")
+PSM_P = ("psm_p1", "psm_p2")
+TRUE_G = ("true_g1", "true_g2")
 
+_QUANTITY_INDEX = {q: i for i, q in enumerate(QUANTITIES)}
+_N, _E1, _E2, _CHI1, _CHI2, _S1, _S2, _G1, _G2 = range(len(QUANTITIES))
 _TYPE_INDEX = {t: i for i, t in enumerate(MCAL_TYPES)}
 _NS, _1P, _1M, _2P, _2M = (_TYPE_INDEX[t] for t in ("noshear", "1p", "1m", "2p", "2m"))
+
+
+def component(sums: np.ndarray, name: str | tuple | None = None, mcal: str | None = None
+              ) -> np.ndarray:
+    """Named quantities of a sums array (its last axes ``(..., 5, n_bins, 9)``).
+
+    ``sums`` is :attr:`CatalogueSums.data`, a :meth:`CatalogueSums.resampled` array, or any
+    array reduced from them whose last axis is :data:`QUANTITIES` (then without ``mcal``).
+
+    Parameters
+    ----------
+    name : one of :data:`QUANTITIES` (the quantity axis is dropped), a tuple of them (stacked
+        on the last axis, e.g. :data:`CHI_CORR`), or None (all nine).
+    mcal : None keeps the mcal_type axis (order of ``bsm_ml.catalog.MCAL_TYPES``); a type
+        ("noshear", "1p", ...) selects it. With ``name=None`` this works on any array laid out
+        ``(..., 5, n_bins, k)``, e.g. differences or means of sums.
+
+    >>> component(sums.data, "n", mcal="noshear")        # doctest: +SKIP
+    (n_fields, n_classes, n_bins) selected noshear rows
+    """
+    if mcal is not None:
+        if mcal not in _TYPE_INDEX:
+            raise ValueError(f"unknown mcal_type {mcal!r}; known {list(MCAL_TYPES)}")
+        sums = sums[..., _TYPE_INDEX[mcal], :, :]
+    if name is None:
+        return sums
+    names = (name,) if isinstance(name, str) else tuple(name)
+    unknown = [q for q in names if q not in _QUANTITY_INDEX]
+    if unknown:
+        raise ValueError(f"unknown sums quantity {unknown[0]!r}; known {list(QUANTITIES)}")
+    if isinstance(name, str):
+        return sums[..., _QUANTITY_INDEX[name]]
+    return sums[..., [_QUANTITY_INDEX[q] for q in names]]
 
 
 def _column(cat, name) -> np.ndarray:
@@ -101,11 +145,12 @@ class CatalogueSums:
     Attributes
     ----------
     data : array (n_fields, n_classes, 5, n_bins, 9)
-        Per cell, each row weighted by its selection weight (1 for sharp cuts): N (rows), E1,
-        E2 (sum of chi_corr at the reduction's b), CHI1, CHI2 (sum of the uncorrected chi),
-        S1, S2 (sum of P^sm_aa p_a), G1, G2 (sum of true_g, 0 if absent).
-        Since chi_corr(b) = chi - b P^sm p, CHI - b S gives the sums for any scalar b.
-        mcal_type axis in the order of ``bsm_ml.catalog.MCAL_TYPES``.
+        Per cell, each row weighted by its selection weight (1 for sharp cuts), the sums of
+        :data:`QUANTITIES`: n (rows), chi_corr1, chi_corr2 (at the reduction's b), chi1, chi2
+        (uncorrected), psm_p1, psm_p2 (P^sm_aa p_a), true_g1, true_g2 (0 if absent). Since
+        chi_corr(b) = chi - b P^sm p, chi - b psm_p gives the sums for any scalar b. The
+        mcal_type axis is in the order of ``bsm_ml.catalog.MCAL_TYPES``. Read it by name
+        (:meth:`component`, :meth:`total`, :meth:`mean`), not by axis number.
     fields : array of str
         Field ids, the bootstrap units (``exposure_id`` where ``field_id`` is empty).
     classes : DataFrame
@@ -126,11 +171,34 @@ class CatalogueSums:
     def n_fields(self) -> int:
         return len(self.fields)
 
+    @property
+    def n_bins(self) -> int:
+        return self.data.shape[-2]
+
+    def component(self, name: str | tuple | None = None, mcal: str | None = None) -> np.ndarray:
+        """Per (field, class[, mcal_type], bin) sums of ``name`` (see :func:`component`)."""
+        return component(self.data, name, mcal)
+
+    def total(self, name: str | tuple, mcal: str = "noshear") -> np.ndarray:
+        """Sum of ``name`` over every field and variant class: array (n_bins[, k])."""
+        return self.component(name, mcal).sum(axis=(0, 1))
+
+    def mean(self, name: str | tuple, mcal: str = "noshear") -> np.ndarray:
+        """Selection-weighted mean of ``name`` over the rows of ``mcal``: array (n_bins[, k]).
+
+        >>> sums.mean("chi_corr1", mcal="1p")        # doctest: +SKIP
+        """
+        n = self.total("n", mcal)
+        total = self.total(name, mcal)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return total / (n if isinstance(name, str) else n[..., None])
+
     def resampled(self, n_boot: int = 0, rng: np.random.Generator | None = None, *,
                   weights: np.ndarray | None = None) -> np.ndarray:
         """Sums over fields: index 0 the full sample, 1..n_boot bootstrap resamples of fields.
 
-        Returns an array (1 + n_boot, n_classes, 5, n_bins, 9). Fields are drawn with
+        Returns an array (1 + n_boot, n_classes, 5, n_bins, 9), read by name with
+        :func:`component`; errors follow with :func:`bootstrap_error`. Fields are drawn with
         replacement (multinomial counts), so matched variants of a field stay together.
         ``weights`` (from :func:`bootstrap_weights`) replaces the draw, so that catalogues of
         the same fields (e.g. the points of a scan made from the same galaxies and noise) are
@@ -175,7 +243,7 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     Parameters
     ----------
     cat : catalogue DataFrame (``bsm_ml.catalog`` schema; the truth columns are optional).
-    b : None, float or per-row array; the boost of E1, E2 (see :func:`corrected_chi`).
+    b : None, float or per-row array; the boost of the chi_corr sums (see :func:`corrected_chi`).
     selection : the cut, applied row by row.
     bin_index : optional int array of len(cat), the bin of each row (-1: in no bin).
     n_bins : number of bins.
@@ -228,7 +296,7 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     size = int(np.prod(shape))
     data = np.stack([np.bincount(cell, weights=c, minlength=size) for c in columns], axis=-1)
     return CatalogueSums(
-        data=data.reshape(shape + (_N_QUANTITIES,)), fields=np.asarray(fields, dtype=object),
+        data=data.reshape(shape + (len(QUANTITIES),)), fields=np.asarray(fields, dtype=object),
         step=step,
         classes=pd.DataFrame(classes, columns=["g1_sign", "g2_sign", "psf_sign"]),
         n_exposures=len(exposures))
@@ -251,6 +319,12 @@ class EnsembleShear:
     g_true: np.ndarray
     n: np.ndarray
 
+    def mean_of(self, mcal: str) -> np.ndarray:
+        """<chi_corr_a> of one mcal_type ("noshear", "1p", ...): array (..., n_bins, 2)."""
+        if mcal not in _TYPE_INDEX:
+            raise ValueError(f"unknown mcal_type {mcal!r}; known {list(MCAL_TYPES)}")
+        return self.mean[..., _TYPE_INDEX[mcal], :, :]
+
 
 def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
     """Response and shear from pooled sums ``(..., 5, n_bins, 9)`` (docs/method.md 5).
@@ -258,19 +332,19 @@ def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
     ``b=None`` uses E (chi_corr at the reduction's b); otherwise chi_corr = CHI - b S with b a
     scalar or an array broadcastable to ``(..., n_bins)``. Average first, then divide.
     """
-    n = sums[..., N]
+    n = sums[..., _N]
     if b is None:
-        num = sums[..., E1:E2 + 1]
+        num = sums[..., _E1:_E2 + 1]
     else:
         b = np.broadcast_to(np.asarray(b, float), sums.shape[:-3] + sums.shape[-2:-1])
-        num = sums[..., CHI1:CHI2 + 1] - b[..., None, :, None] * sums[..., S1:S2 + 1]
+        num = sums[..., _CHI1:_CHI2 + 1] - b[..., None, :, None] * sums[..., _S1:_S2 + 1]
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = num / n[..., None]
         R11 = (mean[..., _1P, :, 0] - mean[..., _1M, :, 0]) / (2 * step)
         R22 = (mean[..., _2P, :, 1] - mean[..., _2M, :, 1]) / (2 * step)
         R = 0.5 * (R11 + R22)
         gamma = mean[..., _NS, :, :] / R[..., None]
-        g_true = sums[..., _NS, :, G1:G2 + 1] / n[..., _NS, :, None]
+        g_true = sums[..., _NS, :, _G1:_G2 + 1] / n[..., _NS, :, None]
     return EnsembleShear(mean=mean, R11=R11, R22=R22, R=R, gamma=gamma, g_true=g_true,
                          n=n[..., _NS, :])
 
@@ -281,8 +355,9 @@ def shear_from_sums(sums: np.ndarray, step: float, b=None) -> EnsembleShear:
 MIN_DEFINED_REPLICATES = 0.9
 
 
-def _std(x: np.ndarray) -> np.ndarray:
-    """Bootstrap error over the replicate axis 0 (replicate 0 is the estimate).
+def bootstrap_error(x: np.ndarray) -> np.ndarray:
+    """Bootstrap error over the replicate axis 0 (replicate 0 is the estimate; NaN with fewer
+    than two resamples or when fewer than ``MIN_DEFINED_REPLICATES`` of them define it).
 
     Half the 16-84 percentile range of the replicates: the standard deviation for a Gaussian
     distribution, but not dominated by the rare resample of a few fields whose response is
@@ -334,5 +409,5 @@ def shear_response(cat: pd.DataFrame, *, b=None, selection: Selection = Selectio
             "gamma1": est.gamma[:, 0, 0], "gamma2": est.gamma[:, 0, 1]}
     out = {}
     for k, v in vals.items():
-        out[k], out[k + "_err"] = float(v[0]), float(_std(v))
+        out[k], out[k + "_err"] = float(v[0]), float(bootstrap_error(v))
     return ShearResponse(**out, N=int(round(est.n[0, 0])), n_fields=sums.n_fields)

@@ -50,9 +50,15 @@ import pandas as pd
 import yaml
 
 from bsm_ml.atomic import write_text_atomic
-from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins, paired_bias_replicates
-from bsm_ml.calibrate.bias import _ESTIMATES
-from bsm_ml.calibrate.response import _std
+from bsm_ml.calibrate import (
+    BIAS_ESTIMATES,
+    Selection,
+    bias,
+    boost,
+    boost_in_bins,
+    bootstrap_error,
+    paired_bias_replicates,
+)
 from bsm_ml.catalog import read_catalogue, with_derived_columns, write_catalogue
 from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
 from bsm_ml.metadetect.run import run as metadetect_exposure
@@ -99,10 +105,10 @@ class Experiment:
                                           or exp.reference not in exp.scan["values"]):
             raise ValueError(f"{source}: reference {exp.reference!r} must be one of the scan "
                              "values")
-        unknown_tol = set(exp.tolerances) - set(_ESTIMATES)
+        unknown_tol = set(exp.tolerances) - set(BIAS_ESTIMATES)
         if unknown_tol:
             raise ValueError(f"{source}: tolerances for unknown estimate(s) "
-                             f"{sorted(unknown_tol)}; known {list(_ESTIMATES)}")
+                             f"{sorted(unknown_tol)}; known {list(BIAS_ESTIMATES)}")
         MetadetectConfig.from_dict(exp.metadetect)
         Selection.from_dict(exp.selection)
         for quick in (False, True):  # validate both sizes before any work starts
@@ -250,13 +256,13 @@ def _paired_changes(exp: Experiment, dirs: dict, table: pd.DataFrame, selection:
     for name, b in fixed:
         reps = paired_bias_replicates(cats, b=b, selection=selection, n_boot=exp.n_boot,
                                       rng=np.random.default_rng(seed))
-        for est in _ESTIMATES:
+        for est in BIAS_ESTIMATES:
             d = np.stack([r[est] - reps[ref][est] for r in reps])     # (points, 1 + n_boot)
             table[f"d_{name}_{est}"] = d[:, 0]
-            table[f"d_{name}_{est}_err"] = [float(_std(di)) for di in d]
+            table[f"d_{name}_{est}_err"] = [float(bootstrap_error(di)) for di in d]
             slope = (dx[:, None] * d).sum(axis=0) / (dx**2).sum()
             row = {"b": name, "estimate": est, "slope": float(slope[0]),
-                   "slope_err": float(_std(slope))}
+                   "slope_err": float(bootstrap_error(slope))}
             if est in exp.tolerances:
                 limit = float(exp.tolerances[est])
                 row["limit"] = limit

@@ -35,17 +35,11 @@ from scipy import stats
 from ..calibrate.bias import bias_from_sums
 from ..calibrate.boost import bin_rows
 from ..calibrate.response import (
-    _1M,
-    _1P,
-    _2M,
-    _2P,
-    _NS,
-    E1,
-    E2,
-    G1,
-    N,
-    _std,
+    CHI_CORR,
+    TRUE_G,
+    bootstrap_error,
     bootstrap_weights,
+    component,
     reduce_catalogue,
     shear_from_sums,
 )
@@ -76,9 +70,10 @@ def _replicates(cat, view, b, selection, weights, fields, bin_index=None, n_bins
     est = bias_from_sums(sums.resampled(weights=weights), sums.classes, sums.step)
     out = {k: est[k] for k in ESTIMATES if k in est}
     # The response is frame independent: the sky-frame one divides the PSF-frame means.
-    mean = shear_from_sums(par.resampled(weights=weights).sum(axis=-4), par.step).mean
-    out["c_par"] = mean[..., _NS, :, 0] / est["R"]
-    out["c_perp"] = mean[..., _NS, :, 1] / est["R"]
+    mean = shear_from_sums(par.resampled(weights=weights).sum(axis=-4), par.step).mean_of(
+        "noshear")
+    out["c_par"] = mean[..., 0] / est["R"]
+    out["c_perp"] = mean[..., 1] / est["R"]
     return out
 
 
@@ -127,9 +122,9 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
             row = {**extra, "b": name}
             for est in ESTIMATES:
                 r, r0 = reps[name][est], reps[names[0]][est]
-                row[est], row[est + "_err"] = float(r[0]), float(_std(r))
+                row[est], row[est + "_err"] = float(r[0]), float(bootstrap_error(r))
                 row["d_" + est], row["d_" + est + "_err"] = float(r[0] - r0[0]), float(
-                    _std(r - r0))
+                    bootstrap_error(r - r0))
             rows.append(row)
         return rows
 
@@ -203,8 +198,8 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
         if data.shape != ref_sums.shape:
             raise ValueError(f"{source}: boost {name!r} selects other fields or classes")
         est = bias_from_sums(data, ref.classes, ref.step)
-        d = ref_sums[..., E1:E2 + 1] - data[..., E1:E2 + 1]          # sums of D, (..., 2)
-        n = ref_sums[..., N]
+        d = component(ref_sums, CHI_CORR) - component(data, CHI_CORR)   # sums of D, (..., 2)
+        n = component(ref_sums, ("n",))
         row = {"b": name}
         for a in (0, 1):
             sign = ref.classes[f"g{a + 1}_sign"].to_numpy()
@@ -217,15 +212,17 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
             # The classes m_a uses, pooled as for its response.
             sheared = sign != 0
             R = shear_from_sums(ref_sums[:, sheared].sum(axis=1), ref.step).R[..., 0]
-            mean = (d[:, sheared].sum(axis=1)[..., 0, :]
-                    / n[:, sheared].sum(axis=1)[..., 0][..., None])       # (..., 5, 2)
-            m11 = (mean[:, _1P, 0] - mean[:, _1M, 0]) / (2 * ref.step) / R
-            m22 = (mean[:, _2P, 1] - mean[:, _2M, 1]) / (2 * ref.step) / R
+            mean = d[:, sheared].sum(axis=1) / n[:, sheared].sum(axis=1)  # (..., 5, n_bins, 2)
+            m11 = (component(mean, mcal="1p")[:, 0, 0]
+                   - component(mean, mcal="1m")[:, 0, 0]) / (2 * ref.step) / R
+            m22 = (component(mean, mcal="2p")[:, 0, 1]
+                   - component(mean, mcal="2m")[:, 0, 1]) / (2 * ref.step) / R
             g = {}
             for label, keep in (("+", sign > 0), ("-", sign < 0)):
-                nk = n[:, keep, _NS, 0].sum(axis=1)
-                g[label] = (d[:, keep, _NS, 0, a].sum(axis=1) / nk,
-                            ref_sums[:, keep, _NS, 0, G1 + a].sum(axis=1) / nk)
+                ns_ref = component(ref_sums[:, keep], mcal="noshear")[..., 0, :]
+                ns_d = component(d[:, keep], mcal="noshear")[..., 0, a]
+                nk = component(ns_ref, "n").sum(axis=1)
+                g[label] = (ns_d.sum(axis=1) / nk, component(ns_ref, TRUE_G[a]).sum(axis=1) / nk)
             row[f"T{a + 1}"] = (g["+"][0] - g["-"][0]) / (g["+"][1] - g["-"][1]) / R
             row[f"M{a + 1}"] = (m11, m22)[a]
             row[f"Mbar{a + 1}"] = 0.5 * (m11 + m22)
@@ -233,7 +230,7 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
         out = {"b": name}
         for key in ("T1", "M1", "Mbar1", "dm1_pred", "dm1", "T2", "M2", "Mbar2", "dm2_pred",
                     "dm2"):
-            out[key], out[key + "_err"] = float(row[key][0]), float(_std(row[key]))
+            out[key], out[key + "_err"] = float(row[key][0]), float(bootstrap_error(row[key]))
         rows.append(out)
     return pd.DataFrame(rows)
 
