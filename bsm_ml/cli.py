@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
@@ -29,7 +31,10 @@ COMMANDS = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The ``bsm-ml`` parser. Only ``verb``'s module is imported to add its arguments (all of them
+    if ``verb`` is None), so ``bsm-ml --help`` and one verb's start-up never import the heavy
+    modules of the others."""
     parser = argparse.ArgumentParser(
         prog="bsm-ml",
         description="Data-driven weak-lensing shear calibration with a learned KSB boost b_sm.")
@@ -38,22 +43,48 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if verb is None or verb == name:
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
+def _verb(argv) -> str:
+    """The verb of a command line: its first word that is not an option ("" if none)."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_verb(argv))
     args = parser.parse_args(argv)
     args.argv = argv  # the command line as given, for the records a verb writes
     module = importlib.import_module(args._module)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminated) if in_main_thread else None
     try:
         return int(module.run(args) or 0)
     except (ValueError, FileNotFoundError) as err:
         # Bad input: a clear one-line message naming the file/column/parameter, no traceback.
         print(f"bsm-ml {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        # Disk full, read-only or unwritable output: the file in question is in the message;
+        # the temporary file of the failed write has been removed (bsm_ml.atomic).
+        print(f"bsm-ml {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\nbsm-ml {args.command}: interrupted; finished units are kept, and running the "
+              f"same command again resumes", file=sys.stderr)
+        return 130
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _terminated(signum, frame):
+    # SIGTERM (a batch system's kill, ``kill PID``) unwinds like Ctrl-C, so worker processes
+    # are stopped and unfinished temporary files removed on the way out.
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

@@ -22,6 +22,11 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import functools
+import multiprocessing
+import os
+import signal
+import threading
+import time
 from typing import Callable, Iterable, Iterator
 
 from threadpoolctl import threadpool_limits
@@ -66,6 +71,38 @@ def parallel_options(args) -> dict:
     return {"jobs": args.jobs, "backend": args.backend, "scheduler": args.scheduler}
 
 
+#: Seconds between a worker's checks that the process that started it is still alive.
+PARENT_CHECK_SECONDS = 0.2
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        if os.getppid() != parent_pid:
+            # The parent died (killed, or its machine session ended): its results can no
+            # longer be written by it, so the queued work is pointless; leave at once.
+            os._exit(1)
+        time.sleep(PARENT_CHECK_SECONDS)
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Start-up of a local worker process: exit when the parent dies, and leave Ctrl-C to the
+    parent (which stops the workers itself), so the terminal shows no worker tracebacks."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A forked worker inherits the parent's Python handlers; SIGTERM (from ``_stop_workers``)
+    # must end the worker, not raise inside the unit it is running.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    if os.getppid() != parent_pid:  # died before the watch started
+        os._exit(1)
+
+
+def _stop_workers() -> None:
+    """Terminate this process's worker processes (running units are abandoned; what they
+    finished is already written atomically)."""
+    for child in multiprocessing.active_children():
+        child.terminate()
+
+
 def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = "local",
               scheduler: str | None = None, ordered: bool = False) -> Iterator[tuple[int, object]]:
     """Apply ``func`` to every unit; yield ``(index, result)`` pairs.
@@ -87,19 +124,23 @@ def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = 
         for i, unit in enumerate(units):
             yield i, func(unit)
         return
-    with cf.ProcessPoolExecutor(max_workers=min(jobs, len(units))) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(units)), initializer=_init_worker,
+                                  initargs=(os.getpid(),))
+    try:
         futures = {pool.submit(func, unit): i for i, unit in enumerate(units)}
-        try:
-            if ordered:
-                for fut, i in futures.items():
-                    yield i, fut.result()
-            else:
-                for fut in cf.as_completed(futures):
-                    yield futures[fut], fut.result()
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        if ordered:
+            for fut, i in futures.items():
+                yield i, fut.result()
+        else:
+            for fut in cf.as_completed(futures):
+                yield futures[fut], fut.result()
+    except BaseException:
+        # An error, Ctrl-C or SIGTERM (see ``terminate_on_sigterm``): do not wait for the
+        # running units, which can take minutes each.
+        pool.shutdown(wait=False, cancel_futures=True)
+        _stop_workers()
+        raise
+    pool.shutdown(wait=True)
 
 
 def _map_dask(func, units, *, jobs, scheduler, ordered):
