@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -49,7 +50,39 @@ def _sorted(path):
 
 
 def _parts(d):
-    return sorted(p.name for p in d.iterdir() if not p.name.startswith("."))
+    return sorted(p.name for p in d.glob("part-*.parquet"))
+
+
+def _children(pid):
+    """Live (not zombie) processes whose parent is ``pid``, from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _start_with_workers(exposures, out, **popen):
+    """Start ``metadetect --jobs 2`` in a subprocess; return it and its worker pids."""
+    proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect", str(exposures),
+                             "-o", str(out), "--jobs", "2", "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, **popen)
+    deadline = time.time() + 60
+    while len(workers := _children(proc.pid)) < 2:
+        assert proc.poll() is None and time.time() < deadline, "no workers started"
+        time.sleep(0.01)
+    return proc, workers
 
 
 def test_dask_local_cluster_matches_local_backend(exposures, reference, tmp_path):
@@ -173,3 +206,71 @@ def test_detection_pixel_stack_grows_on_demand_with_the_same_detections():
     finally:
         sep.set_extract_pixstack = original
     pd.testing.assert_frame_equal(got, expected, check_exact=True)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_no_worker_outlives_a_killed_parent(exposures, tmp_path, sig):
+    proc, workers = _start_with_workers(exposures, tmp_path / "cat.parquet")
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    deadline = time.time() + 10
+    while any(_alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers), "a worker survived its parent"
+
+
+def test_ctrl_c_stops_workers_at_once_without_traceback(exposures, tmp_path):
+    proc, workers = _start_with_workers(exposures, tmp_path / "cat.parquet",
+                                        start_new_session=True)
+    t0 = time.time()
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal sends: the whole process group
+    _, err = proc.communicate(timeout=30)
+    assert time.time() - t0 < 5 and proc.returncode == 130
+    assert b"Traceback" not in err and b"interrupted" in err
+    assert not any(_alive(w) for w in workers)
+    assert not list((tmp_path / "cat.parquet").glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("change", [["--boost", "0"], ["--seed", "3"], ["--config", "cfg"]])
+def test_resume_with_other_settings_is_refused(exposures, tmp_path, capsys, change):
+    files = sorted(exposures.glob("*.fits"))[:1]
+    out = tmp_path / "cat.parquet"
+    (tmp_path / "cfg").write_text("step: 0.02\n")
+    change = [str(tmp_path / c) if c == "cfg" else c for c in change]
+    assert main(["metadetect", *map(str, files), "-o", str(out), "--no-progress"]) == 0
+    first = read_catalogue(out)
+    assert main(["metadetect", *map(str, files), "-o", str(out), *change]) == 2
+    err = capsys.readouterr().err
+    assert "other settings" in err and "--overwrite" in err and "Traceback" not in err
+    pd.testing.assert_frame_equal(read_catalogue(out), first)  # nothing mixed in
+    assert main(["metadetect", *map(str, files), "-o", str(out), *change, "--overwrite"]) == 0
+    redone = read_catalogue(out)
+    assert len(redone) and not redone[["chi_corr1"]].equals(first[["chi_corr1"]])
+    # The same settings again: a resume, nothing redone.
+    assert main(["metadetect", *map(str, files), "-o", str(out), *change]) == 0
+
+
+def test_parts_without_a_settings_record_are_not_resumed(exposures, tmp_path, capsys):
+    files = sorted(exposures.glob("*.fits"))[:1]
+    out = tmp_path / "cat.parquet"
+    assert main(["metadetect", *map(str, files), "-o", str(out), "--no-progress"]) == 0
+    (out / "metadetect_settings.yaml").unlink()
+    assert main(["metadetect", *map(str, files), "-o", str(out)]) == 2
+    assert "no record of their settings" in capsys.readouterr().err
+
+
+def test_disk_full_is_one_line_and_leaves_no_temporary_file(exposures, tmp_path, capsys,
+                                                            monkeypatch):
+    files = sorted(exposures.glob("*.fits"))[:1]
+    out = tmp_path / "cat.parquet"
+
+    def full(self, path, *args, **kwargs):
+        Path(path).write_bytes(b"half a file")
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
+    assert main(["metadetect", *map(str, files), "-o", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert not list(out.glob("part-*")) and not list(out.glob(".*.tmp"))

@@ -82,12 +82,10 @@ class MetadetectConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MetadetectConfig":
-        d = dict(d or {})
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"metadetect config: unknown key(s) {sorted(unknown)}")
-        if "detect" in d and isinstance(d["detect"], dict):
-            d["detect"] = DetectConfig(**d["detect"])
+        d = dict(_checked_fields(cls, d, "metadetect config"))
+        if "detect" in d and not isinstance(d["detect"], DetectConfig):
+            d["detect"] = DetectConfig(**_checked_fields(DetectConfig, d["detect"],
+                                                         "metadetect config: detect"))
         cfg = cls(**d)
         if cfg.cells not in ("objects", "tiles"):
             raise ValueError(f"metadetect config: cells must be 'objects' or 'tiles', "
@@ -97,6 +95,34 @@ class MetadetectConfig:
         if not 0 < cfg.step < 0.1:
             raise ValueError(f"metadetect config: step must be in (0, 0.1), got {cfg.step}")
         return cfg
+
+
+#: Python types a YAML value of a config field may have, by the field's annotation.
+_FIELD_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
+
+
+def _checked_fields(cls, d, source: str) -> dict:
+    """The mapping ``d`` of dataclass ``cls``'s fields, with every value of the annotated type
+    (a one-line error naming the key otherwise: YAML turns ``step: abc`` into a string)."""
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: must be a mapping of keys to values, got "
+                         f"{type(d).__name__}")
+    fields = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}")
+    for key, value in d.items():
+        kinds = [k.strip() for k in fields[key].split("|")]
+        if value is None and "None" in kinds:
+            continue
+        allowed = tuple(t for k in kinds for t in _FIELD_TYPES.get(k, ()))
+        if kinds[0] in _FIELD_TYPES and (
+                not isinstance(value, allowed)
+                or (isinstance(value, bool) and bool not in allowed)):
+            raise ValueError(f"{source}: {key} must be {' or '.join(kinds)}, got {value!r}")
+    return d
 
 
 def _unshear(x, y, inverse, xc, yc):
