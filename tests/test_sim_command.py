@@ -116,6 +116,7 @@ def test_field_does_not_depend_on_n_fields(run_dir, tmp_path):
     ({"variants": ["shear_sign", "mirror"]}, "variants"),
     ({"colour": "red"}, "colour"),
     ({"faint_mag_limit": 40}, "faint_mag_limit"),
+    ({"n_fields": 100_000_000}, "n_fields"),  # refused at once, not resolved field by field
 ])
 def test_bad_config_gives_clear_error(tmp_path, capsys, change, message):
     cfg = _write_config(tmp_path, **change)

@@ -33,7 +33,7 @@ lens_positions             false              also shear positions about the cen
                                               noise pairing, docs/method.md section 11)
 variants                   [shear_sign,       matched variants, product of shear_sign,
                            rotation]          rotation, psf_sign
-n_fields                   4                  number of fields
+n_fields                   4                  number of fields (at most ``MAX_FIELDS``)
 seed                       0                  master seed (non-negative integer)
 oversampling               null (set-up)      PSF image sampling: euclid/gaussian 5, ground 1
 psf_stamp_size             null (set-up)      PSF image width, image pixels
@@ -64,6 +64,11 @@ DISTRIBUTIONS = ("uniform", "normal", "choice")
 
 # Keys that describe the whole run and cannot vary per field.
 _RUN_KEYS = ("n_fields", "seed", "variants")
+
+#: Largest ``n_fields`` of one config. Every field is resolved and recorded in
+#: ``config_resolved.yaml`` before a run starts (about 0.5 kB and 0.2 ms per field), so a larger
+#: run is split into several configs with distinct seeds instead.
+MAX_FIELDS = 100_000
 
 
 @dataclasses.dataclass
@@ -158,6 +163,10 @@ class SimConfig:
         if not (_is_int(self.n_fields) and self.n_fields >= 1):
             raise ValueError(f"{source}: n_fields must be a positive integer, got "
                              f"{self.n_fields!r}")
+        if self.n_fields > MAX_FIELDS:
+            raise ValueError(f"{source}: n_fields = {self.n_fields} exceeds the limit of "
+                             f"{MAX_FIELDS} fields per config; split the run into configs "
+                             f"with distinct seeds")
         if not (_is_int(self.seed) and self.seed >= 0):
             raise ValueError(f"{source}: seed must be a non-negative integer, got {self.seed!r}")
         v = self.variants
