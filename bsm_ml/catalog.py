@@ -99,6 +99,8 @@ FLAGS = {
     "NONPOSITIVE_SNR": 1 << 16,
     "NONPOSITIVE_RHALF": 1 << 17,
     "DUPLICATE_CENTROID": 1 << 18,
+    # The PSF model was asked for a position outside its validity box (bsm_ml.psfmodel).
+    "PSF_EXTRAPOLATED": 1 << 13,
 }
 
 

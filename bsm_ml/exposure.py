@@ -11,7 +11,10 @@ IMAGE      float image, sky-subtracted
 VARIANCE   per-pixel variance (or WEIGHT, inverse variance; one of the two)
 MASK       integer mask, 0 = good (optional)
 PSF        effective PSF image (pixel included), odd size, centred, unit sum;
-           header PIXSCALE (may be finer than the image's: oversampled)
+           header PIXSCALE (may be finer than the image's: oversampled). With a varying
+           PSF model: the model at the image centre
+PSF_MODEL  optional: a PSF varying with position, a PSFEx binary table (the layout of
+           ``bsm_ml.psfmodel.psfex_hdu``, PSFEx's own); without it the PSF is constant
 TRUTH      binary table of the simulated galaxies (simulations only)
 =========  ==============================================================================
 
@@ -29,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.atomic import atomic_path
+from bsm_ml.psfmodel import ConstantPSF, PSFExModel, PSFModel, PSFModelError
 
 __all__ = ["Exposure", "ExposureError", "read_exposure", "write_exposure", "psf_centroid_offset"]
 
@@ -100,6 +104,10 @@ class Exposure:
         psf_sign, true_psf_e1, true_psf_e2). Missing keys are treated as observed data.
     truth : DataFrame, optional
         Simulated galaxies (columns ``TRUTH_COLUMNS``); None for observed data.
+    psf_model : bsm_ml.psfmodel.PSFModel, optional
+        The PSF as a function of position (docs/method.md section 12). Default: a
+        ``ConstantPSF`` of ``psf_image``. With a varying model, ``psf_image`` is the model at
+        the image centre (what a centre-only analysis uses).
     """
 
     image: np.ndarray
@@ -111,10 +119,17 @@ class Exposure:
     mask: np.ndarray | None = None
     meta: dict = dataclasses.field(default_factory=dict)
     truth: pd.DataFrame | None = None
+    psf_model: PSFModel | None = None
 
     def __post_init__(self):
         self.image = np.asarray(self.image, dtype=np.float64)
         self.psf_image = np.asarray(self.psf_image, dtype=np.float64)
+        if self.psf_model is None:
+            try:
+                self.psf_model = ConstantPSF(self.psf_image, self.psf_pixel_scale,
+                                             source="Exposure PSF")
+            except PSFModelError:
+                pass        # validate() names the problem of the PSF image
         if np.ndim(self.variance) == 0:
             self.variance = float(self.variance)
         else:
@@ -139,6 +154,12 @@ class Exposure:
             return float(np.sqrt(self.variance))
         good = self.good_pixels()
         return float(np.sqrt(np.median(self.variance[good]))) if good.any() else float("nan")
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """(x, y) of the image centre, 0-based pixels (where ``psf_image`` holds)."""
+        ny, nx = self.image.shape
+        return (nx - 1) / 2.0, (ny - 1) / 2.0
 
     @property
     def psf_oversampling(self) -> float:
@@ -218,6 +239,12 @@ class Exposure:
         if not (abs(dx) < PSF_CENTRE_TOLERANCE_PIX and abs(dy) < PSF_CENTRE_TOLERANCE_PIX):
             fail(f"PSF image is off-centre by (dx, dy) = ({dx:.3f}, {dy:.3f}) PSF pixels; "
                  f"its light centroid must lie on the central pixel (docs/method.md section 10)")
+        m = self.psf_model
+        if not isinstance(m, PSFModel):
+            fail(f"psf_model must be a bsm_ml.psfmodel.PSFModel, got {type(m).__name__}")
+        if not m.pixel_scale <= self.pixel_scale * (1 + 1e-9):
+            fail(f"PSF model pixel scale {m.pixel_scale} arcsec is coarser than the image's "
+                 f"{self.pixel_scale} arcsec")
 
     # -- I/O ----------------------------------------------------------------------------
     def write(self, path) -> None:
@@ -264,6 +291,13 @@ def write_exposure(exposure: Exposure, path) -> None:
     psf = fits.ImageHDU(exposure.psf_image, name="PSF")
     psf.header["PIXSCALE"] = (float(exposure.psf_pixel_scale), "arcsec per PSF pixel")
     hdus.append(psf)
+    model = exposure.psf_model
+    if isinstance(model, PSFExModel):
+        hdus.append(fits.BinTableHDU(data=model.hdu.data, header=model.hdu.header,
+                                     name="PSF_MODEL"))
+    elif not model.is_constant:
+        raise ExposureError(f"{path}: a {type(model).__name__} cannot be stored in an exposure "
+                            "file (only PSFEx models can); keep its own file and pass --psf")
     if exposure.truth is not None:
         hdus.append(fits.BinTableHDU(Table.from_pandas(exposure.truth), name="TRUTH"))
     with atomic_path(path) as tmp:
@@ -316,6 +350,14 @@ def read_exposure(path) -> Exposure:
                 variance = float(variance.flat[0])
         psf_image = np.array(hdul["PSF"].data, dtype=np.float64)
         psf_scale = hdul["PSF"].header.get("PIXSCALE", pixel_scale)
+        psf_model = None
+        if "PSF_MODEL" in names:
+            try:
+                psf_model = PSFExModel(fits.BinTableHDU(data=hdul["PSF_MODEL"].data.copy(),
+                                                        header=hdul["PSF_MODEL"].header.copy()),
+                                       float(pixel_scale), source=f"{path}[PSF_MODEL]")
+            except PSFModelError as err:
+                raise ExposureError(str(err)) from None
         meta = {}
         for key, name in _HEADER_KEYS.items():
             if key in h:
@@ -328,7 +370,8 @@ def read_exposure(path) -> Exposure:
             truth = Table.read(hdul["TRUTH"]).to_pandas()
     fields = dict(image=image, psf_image=psf_image, psf_pixel_scale=float(psf_scale),
                   pixel_scale=float(pixel_scale), variance=variance,
-                  zero_point=float(h.get("ZP", 30.0)), mask=mask, meta=meta, truth=truth)
+                  zero_point=float(h.get("ZP", 30.0)), mask=mask, meta=meta, truth=truth,
+                  psf_model=psf_model)
     try:
         return Exposure(**fields)
     except ExposureError as err:
