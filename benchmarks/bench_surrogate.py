@@ -2,14 +2,14 @@
 
     /tmp/venv/bin/python benchmarks/bench_surrogate.py [--rows 1000000] [--out FILE]
 
-Each model is trained in its own subprocess on the synthetic catalogue of
-tests/test_surrogate_synth.py (``--rows`` noshear rows, seed 100) so that the reported memory
+Each model is trained in its own subprocess on the synthetic catalogue
+``bsm_ml.testing.boost_catalogue`` (``--rows`` noshear rows, seed 100) so that the reported memory
 peak (``ru_maxrss``, which includes the two synthetic catalogues) is that model's alone;
 ``tracemalloc`` gives the peak of the Python/numpy allocations made during ``fit`` (torch's and
 scikit-learn's C allocations are not traced: see the ru_maxrss growth for those). Prediction
 rate is measured on a catalogue of the same size (features included) and on a prebuilt feature
 array (the model alone). Accuracy: the relative correction error ``rel``
-(tests/test_surrogate_models.py) and the largest binned chi^2 on an independent catalogue. A
+(``bsm_ml.testing.recovery``) and the largest binned chi^2 on an independent catalogue. A
 side-by-side ratio checks the NN thread setting: one training step with 1 and with 2 torch
 threads in the same run.
 """
@@ -25,20 +25,16 @@ import sys
 import time
 import tracemalloc
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "..", "tests"))
-
 
 def _phase(kind, rows):
     import numpy as np
-    from test_surrogate_models import evaluate
-    from test_surrogate_synth import make_catalogue
 
     from bsm_ml.surrogate import GBTBoost, NNBoost
     from bsm_ml.surrogate.features import feature_table
+    from bsm_ml.testing import boost_catalogue, recovery
 
-    train, _ = make_catalogue(np.random.default_rng(100), rows)
-    test, b_test = make_catalogue(np.random.default_rng(200), rows)
+    train, _ = boost_catalogue(np.random.default_rng(100), rows)
+    test, b_test = boost_catalogue(np.random.default_rng(200), rows)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     model = GBTBoost() if kind == "gbt" else NNBoost()
     tracemalloc.start()
@@ -55,7 +51,7 @@ def _phase(kind, rows):
     t0 = time.perf_counter()
     model.predict(F)
     t_arr = time.perf_counter() - t0
-    rel, bins = evaluate(model.predict, test, b_test)
+    rel, bins = recovery(model.predict, test, b_test)
     worst = max(bins.items(), key=lambda kv: kv[1]["chi2"])
     return {"model": kind, "rows": rows, "fit_s": t_fit,
             "iterations": getattr(model, "n_iter_", getattr(model, "n_epochs_", None)),

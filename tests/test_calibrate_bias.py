@@ -3,10 +3,10 @@
 import numpy as np
 import pandas as pd
 import pytest
-from synthetic import expected_response, synthetic_catalogue
 
 from bsm_ml.calibrate import Selection, bias, select
 from bsm_ml.catalog import CatalogueError
+from bsm_ml.testing import expected_response, synthetic_catalogue
 
 M_TRUE, C_TRUE, B_TRUE = 0.01, (2e-4, -1.5e-4), 1.3
 

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from synthetic import synthetic_catalogue
 
 from bsm_ml.calibrate import bias, boost, boost_in_bins, select
 from bsm_ml.catalog import CatalogueError
+from bsm_ml.testing import synthetic_catalogue
 
 B_TRUE = 1.3
 

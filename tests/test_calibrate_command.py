@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from synthetic import synthetic_catalogue
 
 from bsm_ml import cli
 from bsm_ml.calibrate import Selection, bias, boost
 from bsm_ml.catalog import write_catalogue
+from bsm_ml.testing import synthetic_catalogue
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@
 import numpy as np
 import pandas as pd
 import pytest
-from synthetic import expected_response, synthetic_catalogue
 
 from bsm_ml.calibrate import (
     PSM_P,
@@ -19,6 +18,7 @@ from bsm_ml.calibrate import (
     shear_response,
 )
 from bsm_ml.catalog import FLAGS, MCAL_TYPES, CatalogueError
+from bsm_ml.testing import expected_response, synthetic_catalogue
 
 
 def test_select_cuts_each_row_on_its_own_values():

@@ -4,9 +4,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic import synthetic_catalogue
 
 from bsm_ml.surrogate import load
+from bsm_ml.testing import synthetic_catalogue
 
 MODELS = sorted(p for p in (Path(__file__).parent.parent / "models").glob("*")
                 if p.suffix in (".json", ".safetensors"))

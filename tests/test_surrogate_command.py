@@ -3,16 +3,16 @@
 import numpy as np
 import pandas as pd
 import pytest
-from test_surrogate_synth import make_catalogue
 
 from bsm_ml.catalog import read_catalogue, write_catalogue
 from bsm_ml.cli import main
 from bsm_ml.surrogate import load
+from bsm_ml.testing import boost_catalogue
 
 
 @pytest.fixture(scope="module")
 def cat_path(tmp_path_factory):
-    cat, _ = make_catalogue(np.random.default_rng(600), 30_000)
+    cat, _ = boost_catalogue(np.random.default_rng(600), 30_000)
     sheared = cat.iloc[:2000].copy()
     sheared["mcal_type"] = np.repeat(["1p", "1m", "2p", "2m"], 500)
     path = tmp_path_factory.mktemp("cat") / "cat.parquet"
@@ -53,7 +53,7 @@ def test_bad_input(tmp_path, cat_path, capsys):
 def test_train_with_psf_sign_truth_on_several_catalogues(tmp_path, capsys):
     """--truth psf-sign: each catalogue's PSF-sign variants give the per-galaxy truth, so a
     simulation model may use chi_par; the truth is simulation-only."""
-    from synthetic import synthetic_catalogue
+    from bsm_ml.testing import synthetic_catalogue
     paths = []
     for i in range(2):
         cat = synthetic_catalogue(np.random.default_rng(700 + i), 6, 300, b_true=1.2,

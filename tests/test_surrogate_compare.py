@@ -1,7 +1,7 @@
 """Data-trained vs simulation-trained b(x) (bsm_ml.surrogate.compare, docs/method.md 8).
 
 The scenarios (also used by training/compare_example.py) are synthetic catalogues from
-test_surrogate_synth.make_catalogue, with their MetaCalibration copies:
+bsm_ml.testing (boost_catalogue, observed_catalogue), with their MetaCalibration copies:
 
 - "null": data and simulations from the same generator, different seeds;
 - "population": the observed galaxies are 20% larger and their b_true has a size dependence
@@ -19,49 +19,38 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy import stats
-from test_surrogate_synth import b_true_of, make_catalogue, with_sheared_copies
 
-from bsm_ml.catalog import TRUTH_COLUMNS, write_catalogue
+from bsm_ml.catalog import write_catalogue
 from bsm_ml.cli import main
 from bsm_ml.surrogate import GBTBoost, compare
 from bsm_ml.surrogate.compare import _studentised, studentised_null
-from bsm_ml.surrogate.features import TRUTH_COLUMNS as SIM_TRUTH
 from bsm_ml.surrogate.features import feature_table, psf_frame
+from bsm_ml.testing import boost_catalogue, size_term
+from bsm_ml.testing import observed_catalogue as observed
 
 SIZE_SCALE = 1.2
-
-
-def SIZE_TERM(r_half_arcsec, amplitude=0.3):
-    """The observed population's extra b(size) (absent from the simulations)."""
-    return amplitude * np.tanh(np.log10(0.22 / r_half_arcsec) / 0.15)
+#: The observed population's extra b(size) (absent from the simulations).
+SIZE_TERM = size_term
 
 
 def simulation_catalogue(seed: int, n: int) -> pd.DataFrame:
     """Nominal simulations (noshear rows are enough to train on)."""
-    return make_catalogue(np.random.default_rng(seed), n)[0]
+    return boost_catalogue(np.random.default_rng(seed), n)[0]
 
 
 def observed_catalogue(case: str, seed: int, n: int, *, c_detector: float = 5e-3,
                        size_amplitude: float = 0.3):
-    """The 'observed' catalogue of a scenario (module docstring), all five mcal types,
-    truth columns dropped."""
+    """The 'observed' catalogue of a scenario (module docstring): bsm_ml.testing's, with all
+    five mcal types and the truth columns dropped."""
     rng = np.random.default_rng(seed)
     if case == "population":
-        def b_true(mag_w, r_half_arcsec, psf_r2_arcsec2, chi_perp):
-            return (b_true_of(mag_w, r_half_arcsec, psf_r2_arcsec2, chi_perp)
-                    + SIZE_TERM(r_half_arcsec, size_amplitude))
-        cat, _ = make_catalogue(rng, n, size_scale=SIZE_SCALE, b_true=b_true)
-    elif case in ("null", "detector"):
-        cat, _ = make_catalogue(rng, n)
-    else:
-        raise ValueError(f"unknown case {case!r}")
-    cat = with_sheared_copies(cat)
+        return observed(rng, n, size_scale=SIZE_SCALE,
+                        extra_b=lambda r: SIZE_TERM(r, size_amplitude))
+    if case == "null":
+        return observed(rng, n)
     if case == "detector":
-        norm = np.hypot(cat["p1"], cat["p2"])
-        for a in "12":
-            cat[f"chi{a}"] += c_detector * cat[f"p{a}"] / norm
-            cat[f"chi_corr{a}"] += c_detector * cat[f"p{a}"] / norm
-    return cat.drop(columns=[c for c in (*TRUTH_COLUMNS, *SIM_TRUTH) if c in cat.columns])
+        return observed(rng, n, c_detector=c_detector)
+    raise ValueError(f"unknown case {case!r}")
 
 
 def quick_gbt(features=("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")):

@@ -3,11 +3,11 @@
 import numpy as np
 import pandas as pd
 import pytest
-from synthetic import expected_response, synthetic_catalogue
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.surrogate.evaluate import evaluate_boosts
 from bsm_ml.surrogate.features import psf_frame
+from bsm_ml.testing import expected_response, synthetic_catalogue
 
 
 def _b_true(props):
@@ -45,7 +45,7 @@ def test_the_true_boost_leaves_no_pattern_and_the_scalar_does(held_out):
 
 
 def test_binned_leakage_of_the_scalar_matches_the_model(held_out):
-    # Independent computation from the model of synthetic.py: in a bin, the scalar b leaves
+    # Independent computation from the model of bsm_ml.testing.synthetic_catalogue: in a bin, the scalar b leaves
     # c_par = <(b_true - b) s> / R over the bin's selected noshear rows, s = P^sm |p| along
     # the PSF (features.psf_frame).
     cat, _, binned = held_out

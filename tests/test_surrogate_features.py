@@ -3,7 +3,6 @@
 import galsim
 import numpy as np
 import pytest
-from test_surrogate_synth import make_catalogue
 
 from bsm_ml.calibrate import Selection
 from bsm_ml.catalog import CatalogueError
@@ -18,6 +17,7 @@ from bsm_ml.surrogate.features import (
     psf_frame,
     training_rows,
 )
+from bsm_ml.testing import boost_catalogue
 
 
 def _rotate(v1, v2, angle2):
@@ -71,7 +71,7 @@ def test_psf_frame_is_rotation_invariant_and_aligned():
 
 
 def test_feature_values_against_independent_definitions():
-    cat, _ = make_catalogue(np.random.default_rng(5), 2000)
+    cat, _ = boost_catalogue(np.random.default_rng(5), 2000)
     F = feature_table(cat, tuple(FEATURES))
     col = dict(zip(FEATURES, F.T))
     np.testing.assert_array_equal(col["mag_w"], cat["mag_w"])
@@ -101,7 +101,7 @@ def test_schema_and_guard():
 
 
 def test_training_rows_and_missing_columns():
-    cat, _ = make_catalogue(np.random.default_rng(6), 5000)
+    cat, _ = boost_catalogue(np.random.default_rng(6), 5000)
     cat.loc[cat.index[:100], "mcal_type"] = "1p"
     rows = training_rows(cat)
     m = cat["mag_w"]
@@ -117,7 +117,7 @@ def test_training_rows_and_missing_columns():
 
 def test_null_target_with_round_psf_truth():
     """With the round-PSF truth the target is the PSF-induced part b_true s (+ truth noise)."""
-    cat, b = make_catalogue(np.random.default_rng(7), 5000, truth_noise=0.0, flagged_fraction=0)
+    cat, b = boost_catalogue(np.random.default_rng(7), 5000, truth_noise=0.0, flagged_fraction=0)
     t, s, has_truth = null_target(cat)
     assert has_truth
     np.testing.assert_allclose(t, b * s, atol=1e-12)

@@ -4,9 +4,10 @@ every feature, where the scalar b_sm fails; tree internals; modes; determinism.
 Recovery metric: the error of the correction relative to the part of it a constant cannot
 capture, ``rel = rms((b - b_true) s) / rms((b_true - b0) s)`` with b0 the best constant in that
 norm (so rel >= 1 for any scalar). Weighting by s is what matters for the additive bias (b is
-unconstrained, and irrelevant, where s -> 0). The synthetic catalogue (test_surrogate_synth.py)
-has b_true varying by rms ~0.34 with s ~ 0.03 against shape noise 0.26 (the power argument is
-in its docstring). Residual bias: 20 quantile bins per feature, chi^2 with p > 0.001 required
+unconstrained, and irrelevant, where s -> 0); it is ``bsm_ml.testing.recovery``. The synthetic
+catalogue (``bsm_ml.testing.boost_catalogue``) has b_true varying by rms ~0.34 with s ~ 0.03
+against shape noise 0.26 (the power argument is in its docstring). Residual bias: 20 quantile
+bins per feature, chi^2 with p > 0.001 required
 on the training catalogue (the use case: a data-trained model corrects the catalogue it was
 trained on) and on an independent catalogue of the same size (generalisation). On the
 independent catalogue the model's own error, learnt from a training catalogue as noisy as the
@@ -21,37 +22,24 @@ import warnings
 import numpy as np
 import pytest
 from scipy import stats
-from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost, NNBoost
 from bsm_ml.surrogate.features import SAFE_FEATURES, feature_table, null_target, training_rows
-from bsm_ml.surrogate.loss import binned_null_chi2
+from bsm_ml.testing import boost_catalogue, recovery
 
 #: features b_true depends on (through them or a correlated one): the scalar must fail there
 DEPENDS = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
 
 
-def evaluate(b_of, cat, b_true):
-    """(rel, {feature: binned chi^2 dict}) of a prediction function on a catalogue."""
-    rows = training_rows(cat)
-    sub, bt = cat[rows], b_true[rows]
-    t, s, _ = null_target(sub)
-    b = b_of(sub)
-    b0 = np.sum(bt * s * s) / np.sum(s * s)
-    rel = np.sqrt(np.mean(((b - bt) * s) ** 2) / np.mean(((bt - b0) * s) ** 2))
-    F = feature_table(sub, SAFE_FEATURES)
-    return rel, {f: binned_null_chi2(F[:, j], t - b * s, 20) for j, f in enumerate(SAFE_FEATURES)}
-
-
 def check_recovery(model, n, rel_max, heldout_var_factor=1.0):
-    train, b_train = make_catalogue(np.random.default_rng(100), n)
-    test, b_test = make_catalogue(np.random.default_rng(200), n)
+    train, b_train = boost_catalogue(np.random.default_rng(100), n)
+    test, b_test = boost_catalogue(np.random.default_rng(200), n)
     model.fit(train)
     scalar = model.metrics_["b_sm_scalar"]
     out = {}
     for name, (cat, bt) in {"train": (train, b_train), "test": (test, b_test)}.items():
-        rel, bins = evaluate(model.predict, cat, bt)
-        rel_s, bins_s = evaluate(lambda c: np.full(len(c), scalar), cat, bt)
+        rel, bins = recovery(model.predict, cat, bt)
+        rel_s, bins_s = recovery(lambda c: np.full(len(c), scalar), cat, bt)
         out[name] = rel
         print(f"{type(model).__name__} n={n} {name}: rel={rel:.3f} (scalar {rel_s:.3f}); "
               "chi2/20 model", {f: round(v["chi2"], 1) for f, v in bins.items()},
@@ -82,7 +70,7 @@ def test_recovery_at_1e6(Model):
 
 @pytest.fixture(scope="module")
 def small():
-    return make_catalogue(np.random.default_rng(300), 30_000)
+    return boost_catalogue(np.random.default_rng(300), 30_000)
 
 
 def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
@@ -150,7 +138,7 @@ def test_data_mode_guard_and_truthless_chi_par_warning(small):
         GBTBoost(mode="simulation", max_iter=2).fit(cat)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        GBTBoost(mode="simulation", max_iter=2).fit(make_catalogue(
+        GBTBoost(mode="simulation", max_iter=2).fit(boost_catalogue(
             np.random.default_rng(1), 5000, truth_noise=0.01)[0])
 
 
@@ -172,10 +160,10 @@ def test_array_fit_drops_nonpositive_s_and_needs_rows():
 def test_simulation_mode_with_truth_learns_the_chi_par_dependence():
     """With round-PSF truth the target has no shape noise: b_true(x) is recovered far better
     than from data alone, with chi_par among the features."""
-    cat, b = make_catalogue(np.random.default_rng(9), 50_000, truth_noise=0.01)
+    cat, b = boost_catalogue(np.random.default_rng(9), 50_000, truth_noise=0.01)
     m = GBTBoost(mode="simulation", max_iter=150, min_samples_leaf=200).fit(cat)
     assert "chi_par" in m.features_
-    rel, _ = evaluate(m.predict, cat, b)
+    rel, _ = recovery(m.predict, cat, b)
     print("simulation mode with truth: rel", rel)
     assert rel < 0.1, rel
 

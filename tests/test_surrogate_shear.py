@@ -12,10 +12,10 @@ g_par for the safe model and vanish for the chi_par model.
 
 import numpy as np
 import pytest
-from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost
 from bsm_ml.surrogate.features import SAFE_FEATURES, null_target, psf_frame, training_rows
+from bsm_ml.testing import boost_catalogue
 
 
 def shear_signal(model, cat):
@@ -31,7 +31,7 @@ def shear_signal(model, cat):
 
 
 def test_chi_par_feature_erases_shear_safe_model_keeps_it():
-    cat, _ = make_catalogue(np.random.default_rng(500), 150_000, shear_sigma=0.05)
+    cat, _ = boost_catalogue(np.random.default_rng(500), 150_000, shear_sigma=0.05)
     safe = GBTBoost(mode="data").fit(cat)
     with pytest.warns(UserWarning, match="erase"):
         leaky = GBTBoost(mode="simulation", features=SAFE_FEATURES + ("chi_par",),

@@ -4,14 +4,14 @@ import json
 
 import numpy as np
 import pytest
-from test_surrogate_synth import make_catalogue
 
 from bsm_ml.surrogate import GBTBoost, ModelFormatError, NNBoost, load, save
+from bsm_ml.testing import boost_catalogue
 
 
 @pytest.fixture(scope="module")
 def cat():
-    return make_catalogue(np.random.default_rng(400), 30_000)[0]
+    return boost_catalogue(np.random.default_rng(400), 30_000)[0]
 
 
 @pytest.fixture(scope="module")

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from synthetic import synthetic_catalogue
 
 from bsm_ml.calibrate import boost
 from bsm_ml.catalog import CatalogueError
 from bsm_ml.surrogate.features import null_target, training_rows
 from bsm_ml.surrogate.truth import psf_sign_truth
+from bsm_ml.testing import synthetic_catalogue
 
 
 def _b_true(props):
@@ -15,7 +15,7 @@ def _b_true(props):
 
 
 def test_truth_isolates_the_psf_induced_polarisation():
-    """Synthetic model (tests/synthetic.py): chi(+/-e) = chi_int + R g + b_i P^sm p(+/-e) + noise
+    """Synthetic model (bsm_ml.testing.synthetic_catalogue): chi(+/-e) = chi_int + R g + b_i P^sm p(+/-e) + noise
     shared by the variants + n_iv, so chi - chi_round = b_i s + (n_iv(+) - n_iv(-))/2 along the
     PSF: per row, t - b_i s scatters by variant_sigma / sqrt(2) only; no shape noise."""
     variant_sigma = 0.01

@@ -14,9 +14,9 @@ Three "observed" catalogues are compared with the same nominal simulations:
    b absorbs as c / s and the simulation-trained b cannot know).
 
 The observed catalogues are treated strictly as data: truth columns are dropped before
-training. The catalogues come from the synthetic generator of the tests
-(tests/test_surrogate_synth.py, scenarios in tests/test_surrogate_compare.py: Gaussian-galaxy
-KSB quantities, a PSF varying between 100 exposures) instead of the full image pipeline,
+training. The catalogues come from the synthetic generator ``bsm_ml.testing`` (Gaussian-galaxy
+KSB quantities, a PSF varying between 100 exposures; the same scenarios as
+tests/test_surrogate_compare.py) instead of the full image pipeline,
 which is too slow for this machine's CPU budget (about 21 CPU-s per Euclid-like field,
 docs/method.md 11, and ~1e5 galaxies per case are needed).
 
@@ -34,14 +34,21 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from bsm_ml.surrogate import GBTBoost, compare
+from bsm_ml.testing import boost_catalogue, observed_catalogue, size_term
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from test_surrogate_compare import observed_catalogue, simulation_catalogue  # noqa: E402
-
-from bsm_ml.surrogate import GBTBoost, compare  # noqa: E402
-
 CASES = ("null", "population", "detector")
+
+
+def case_catalogue(case: str, seed: int, n: int, c_detector: float):
+    """The observed catalogue of a case (module docstring)."""
+    rng = np.random.default_rng(seed)
+    if case == "population":
+        return observed_catalogue(rng, n, size_scale=1.2, extra_b=size_term)
+    return observed_catalogue(rng, n, c_detector=c_detector if case == "detector" else 0.0)
 
 
 def main(argv=None) -> int:
@@ -63,14 +70,14 @@ def main(argv=None) -> int:
     # the default safe features and trees; coarser feature bins make the 2 (n_boot + 1) fits
     # per case affordable (scikit-learn's weighted binning dominates a fit)
     model = GBTBoost(mode="data", max_bins=64)
-    sim = simulation_catalogue(7, args.n)
+    sim = boost_catalogue(np.random.default_rng(7), args.n)[0]
     args.figures.mkdir(parents=True, exist_ok=True)
     summary = {"n": args.n, "n_boot": args.n_boot, "c_detector": args.c_detector,
                "model": {k: v for k, v in model.get_params().items() if v is not None},
                "cases": {}}
     for i, case in enumerate(CASES):
         t0 = time.process_time()
-        data = observed_catalogue(case, 100 + i, args.n, c_detector=args.c_detector)
+        data = case_catalogue(case, 100 + i, args.n, args.c_detector)
         rep = compare(data, sim, model=model, n_boot=args.n_boot, seed=i)
         out = rep.write(args.out / case)
         for kind in ("b", "significance"):
