@@ -5,7 +5,7 @@ Euclid-like stamps (0.1" pixels, sigma_w = 0.2", s = 2 pixels) of noisy Sersic g
 sub-pixel offsets, all quantities (centroid, chi, T, P^sm, P^sh, flux_w). CPU time is
 ``time.process_time`` (all threads), so the figure is stamps per CPU-second.
 
-    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /tmp/venv/bin/python benchmarks/bench_measure.py
+    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 python benchmarks/bench_measure.py
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Euclid-like 1000 x 1000 exposure: 0.1" pixels, Airy 800 nm / 1.2 m / obscuration
 times the pixel, PSF image 5x oversampled (129^2 at 0.02"), noise mu = 27.7 (ZP 30), ~300
 exponential galaxies. Cost does not depend on the content. Run:
 
-    OMP_NUM_THREADS=1 /tmp/venv/bin/python benchmarks/bench_metacal.py
+    OMP_NUM_THREADS=1 python benchmarks/bench_metacal.py
 
 Results are recorded in benchmarks/metacal.md.
 """

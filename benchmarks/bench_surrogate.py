@@ -1,6 +1,6 @@
 """Benchmark of the b_sm(x) models: training time, prediction rate, memory peak, accuracy.
 
-    /tmp/venv/bin/python benchmarks/bench_surrogate.py [--rows 1000000] [--out FILE]
+    python benchmarks/bench_surrogate.py [--rows 1000000] [--out FILE]
 
 Each model is trained in its own subprocess on the synthetic catalogue
 ``bsm_ml.testing.boost_catalogue`` (``--rows`` noshear rows, seed 100) so that the reported memory

@@ -1,13 +1,9 @@
-"""The galaxy-matched split of sigma_m (training/diagnostics/m_noise_budget.py)."""
-
-import sys
-from pathlib import Path
+"""The galaxy-matched split of sigma_m (training.diagnostics.m_noise_budget, docs/method.md 11.1)."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training" / "diagnostics"))
-from m_noise_budget import pair_parts  # noqa: E402
+from training.diagnostics.m_noise_budget import pair_parts
 
 
 def test_pair_parts_split_the_difference_of_weighted_sums():

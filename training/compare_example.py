@@ -1,7 +1,7 @@
 """End-to-end example of ``bsm_ml.surrogate.compare``: data-trained vs simulation-trained b(x)
 (docs/method.md 8, "Uses"), on synthetic catalogues.
 
-    /tmp/venv/bin/python training/compare_example.py [--n 100000] [--n-boot 20] [--quick]
+    python training/compare_example.py [--n 100000] [--n-boot 20] [--quick]
 
 Three "observed" catalogues are compared with the same nominal simulations:
 

@@ -1,6 +1,6 @@
 """Which early-stopping split a b_sm(x) model should use, judged on the training set only.
 
-    python training/diagnostics/cv_validation_split.py CAT [--model nn] [--folds 5]
+    python -m training.diagnostics.cv_validation_split CAT [--model nn] [--folds 5]
         [--param NAME=VALUE ...] [--splits rows,fields] [--json OUT]
 
 K-fold cross-validation by whole fields: each fold's fields are held out, a model is trained
@@ -92,7 +92,7 @@ def main(argv=None):
         print(table.to_string())
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"command": "python training/diagnostics/cv_validation_split.py "
+            json.dump({"command": "python -m training.diagnostics.cv_validation_split "
                        + " ".join(argv if argv is not None else sys.argv[1:]),
                        "table": table.reset_index().to_dict("records")}, fh, indent=1)
     return 0

@@ -1,6 +1,6 @@
 """Where a b_sm(x) model's Delta m comes from, galaxy by galaxy (a diagnostic, not an estimator).
 
-    python training/diagnostics/delta_m_sources.py CAT MODEL --scalar-b B [--component 1]
+    python -m training.diagnostics.delta_m_sources CAT MODEL --scalar-b B [--component 1]
         [--image-size 600] [--n-boot 200] [--seed 0] [--json OUT]
 
 ``bsm_ml.surrogate.evaluate.correction_response`` splits a model's Delta m into T_a, the
@@ -32,12 +32,12 @@ import json
 
 import numpy as np
 import pandas as pd
-from matching import pairs, unlens
 
 from bsm_ml.calibrate import Selection, select
 from bsm_ml.catalog import read_catalogue
 from bsm_ml.surrogate import load
 from bsm_ml.surrogate.features import feature_table
+from training.diagnostics.matching import pairs, unlens
 
 
 def _terms(plus, minus, i, j, F, delta_b, s, model, features):
@@ -156,7 +156,7 @@ def main(argv=None):
         print(table.to_string(index=False))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"command": "python training/diagnostics/delta_m_sources.py "
+            json.dump({"command": "python -m training.diagnostics.delta_m_sources "
                        + " ".join(argv if argv is not None else __import__("sys").argv[1:]),
                        "R": R, "n_fields": len(fields), "terms": table.to_dict("records")},
                       fh, indent=1)

@@ -1,7 +1,7 @@
 """What the noise of m is made of, galaxy by galaxy (a diagnostic, not an estimator;
 docs/method.md 11.1).
 
-    python training/diagnostics/m_noise_budget.py CAT [--lensed-positions] [--image-size 600]
+    python -m training.diagnostics.m_noise_budget CAT [--lensed-positions] [--image-size 600]
         [--match-pix 1.0] [--mag-ramp 0] [--snr-ramp 0] [--first-fields N] [--json OUT]
 
 m_a + 1 = (<e>_+ - <e>_-) / (2 g R_a) (``bsm_ml.calibrate.bias``) is linear, to first order, in
@@ -39,10 +39,10 @@ import sys
 
 import numpy as np
 import pandas as pd
-from matching import pairs, unlens
 
 from bsm_ml.calibrate import Selection, bias, selection_weight
 from bsm_ml.catalog import read_catalogue
+from training.diagnostics.matching import pairs, unlens
 
 PARTS = ("shape", "cut", "flag", "unmatched")
 
@@ -157,7 +157,7 @@ def main(argv=None):
         print(out.to_string(index=False))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"command": "python training/diagnostics/m_noise_budget.py "
+            json.dump({"command": "python -m training.diagnostics.m_noise_budget "
                        + " ".join(argv if argv is not None else sys.argv[1:]),
                        "n_fields": len(combined), "m": ref.m, "m_err_bootstrap": ref.m_err,
                        "sigma_m_linearised": float(np.sqrt(total)),
