@@ -48,3 +48,18 @@ def test_every_method_citation_resolves():
 def test_formats_lists_every_column_and_flag(name):
     text = (ROOT / "docs" / "formats.md").read_text()
     assert f"`{name}`" in text, f"docs/formats.md does not list {name}"
+
+
+def test_every_cited_figure_file_exists():
+    """Images and docs/figures paths named in the README and docs/*.md exist."""
+    missing = []
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")),
+                *sorted((ROOT / "models").glob("*.md"))]:
+        text = doc.read_text()
+        for target in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
+            if not (doc.parent / target).exists():
+                missing.append(f"{doc.name}: {target}")
+        for target in re.findall(r"docs/figures/[\w./-]+\.(?:png|csv|json|txt|md|yaml)", text):
+            if not (ROOT / target).exists():
+                missing.append(f"{doc.name}: {target}")
+    assert not missing, missing

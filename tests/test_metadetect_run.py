@@ -31,7 +31,7 @@ def _draw(objects, shape, psf):
 
 
 def test_noise_free_ring_test_m_below_1e3():
-    """Exponential galaxy, round Gaussian PSF, four orientations, g = 0.02 (issue 4)."""
+    """Exponential galaxy, round Gaussian PSF, four orientations, g = 0.02 (noise-free ring test)."""
     psf = galsim.Gaussian(fwhm=0.2)
     g_true = 0.02
     gammas = []

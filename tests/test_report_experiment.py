@@ -92,7 +92,7 @@ def test_bad_experiment_keys_are_named(tmp_path):
 @pytest.mark.parametrize("path", sorted((ROOT / EXPERIMENT_DIR).glob("*.yaml")),
                          ids=lambda p: p.stem)
 def test_every_experiment_runs_at_quick_size(path, tmp_path, monkeypatch):
-    """Issue 5/6: each experiment at --quick size, end to end, finite numbers with errors."""
+    """Each experiment at --quick size, end to end, finite numbers with errors."""
     from bsm_ml.cli import main
 
     monkeypatch.chdir(ROOT)

@@ -36,7 +36,7 @@ def gaussian_run(**kw):
 
 
 def test_gaussian_psf_gaussian_galaxy_b_is_one():
-    """Issue 5, "Gaussian PSF: b_sm = 1 within 2%": Gaussian galaxies (n = 0.5, ellipticities
+    """Gaussian PSF: b_sm = 1 within 2%. Gaussian galaxies (n = 0.5, ellipticities
     on a 5 x 5 grid in -0.5..0.5) with the Gaussian PSF (FWHM 0.2", 0.1" pixels, eps_PSF = 0.05).
 
     Measured: b - 1 = 2.5e-3 (sigma_w = 0.2") and 1.2e-3 (0.3"). The departure is second order

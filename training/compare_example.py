@@ -21,8 +21,8 @@ which is too slow for this machine's CPU budget (about 21 CPU-s per Euclid-like 
 docs/method.md 11, and ~1e5 galaxies per case are needed).
 
 Writes one report per case (compare_report.md, compare_table.csv, figures) under --out, the
-figures of the docs to docs/figures/compare_<case>_{b,significance}.png and the measured
-numbers to docs/figures/compare_summary.json.
+figures of the docs to docs/figures/compare/compare_<case>_{b,significance}.png and the measured
+numbers to docs/figures/compare/compare_summary.json.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
                         help="additive bias along the PSF in the 'detector' case")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "compare",
                         help="report directory (one sub-directory per case)")
-    parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures",
+    parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures" / "compare",
                         help="where the docs figures and summary go")
     parser.add_argument("--quick", action="store_true",
                         help="3e4 galaxies, n_boot = 6 (a smoke run; weak power)")

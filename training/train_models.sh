@@ -3,7 +3,7 @@
 #
 #   bsm-ml experiment surrogate_train --jobs 2          # Euclid-like training fields
 #   bsm-ml experiment surrogate_train_ground --jobs 2   # ground-based training fields
-#   bsm-ml experiment surrogate_holdout --jobs 2        # Euclid-like held-out fields (session 6: the first 64)
+#   bsm-ml experiment surrogate_holdout --jobs 2        # Euclid-like held-out fields (the evaluation used the first 64)
 #   bsm-ml experiment ground --jobs 2                   # ground-based matched fields (held out)
 #   training/train_models.sh
 #
@@ -16,7 +16,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-runs}
-mkdir -p models docs/figures/surrogate_holdout_v3 docs/figures/surrogate_ground
+mkdir -p models docs/figures/surrogate_holdout docs/figures/surrogate_ground
 for setup in euclid ground; do
   if [ $setup = euclid ]; then train=$RUNS/surrogate_train/all; else train=$RUNS/surrogate_train_ground/all; fi
   bsm-ml train "$train" --model gbt --mode simulation --truth psf-sign \
@@ -26,6 +26,6 @@ for setup in euclid ground; do
       -o models/${setup}_nn.safetensors --card
 done
 bsm-ml evaluate $RUNS/surrogate_holdout/all models/euclid_gbt.json models/euclid_nn.safetensors \
-    --truth -o docs/figures/surrogate_holdout_v3
+    --truth -o docs/figures/surrogate_holdout
 bsm-ml evaluate $RUNS/ground/all models/ground_gbt.json models/ground_nn.safetensors \
     --bins mag_w:5,T_pix2:5 --truth -o docs/figures/surrogate_ground

@@ -1,12 +1,12 @@
 """Residual additive bias with a fixed baseline b_sm against the shape-measurement allocation.
 
-For every point of the experiments given (their ``docs/figures/NAME.json``), the PSF-induced
+For every point of the experiments given (their ``NAME.json`` tables, e.g. ``docs/figures/NAME/NAME.json``), the PSF-induced
 c_psf (half the +eps / -eps difference) and the total c1, c2 left by the fixed baseline boost
 ("bbase", experiment.py), judged against |c| < 5.2e-5 (docs/method.md 9) at two sigma:
 "exceeded" if |c| - 2 sigma > limit, "met" if |c| + 2 sigma < limit, else "not resolved"
 (the error is too large to tell).
 
-    python -m bsm_ml.report.allocation docs/figures/noise_factor.json ... > table.md
+    python -m bsm_ml.report.allocation docs/figures/noise_factor/noise_factor.json ... > table.md
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 M_REQUIREMENT = 2e-3
 C_REQUIREMENT = 5.2e-5
-#: Limits on the changes a perturbation may cause (issue 6: PSF-model errors).
+#: Limits on the changes a perturbation may cause (PSF-model errors, docs/method.md 9).
 DELTA_M_TOLERANCE = 3e-4
 C_TOLERANCE = 7.6e-5
 _B_STYLES = (("b0", "b = 0 (no correction)", "C3"), ("b1", "b = 1 (KSB)", "C0"),

@@ -9,7 +9,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 32               # 32 x 4 points x 8 variants, ~1000 CPU-s (session-6 code)
+  n_fields: 32               # 32 x 4 points x 8 variants, ~1000 CPU-s (code of 2026-12-16)
   seed: 21
 scan:
   key: psf_e1

@@ -11,7 +11,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 24               # 24 x 8 variants, ~900 CPU-s (session-6 code)
+  n_fields: 24               # 24 x 8 variants, ~900 CPU-s (code of 2026-12-16)
   seed: 31
 quick:
   n_fields: 2

@@ -10,7 +10,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation]
-  n_fields: 100              # per point: about half a CPU-hour each (issue 4: at most one CPU-hour)
+  n_fields: 100              # per point: about half a CPU-hour each (both points within one CPU-hour)
   seed: 13
 scan:
   key: lens_positions        # true: blends respond to shear as on the sky; false: the +/-g pairs

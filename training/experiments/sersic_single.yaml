@@ -1,4 +1,4 @@
-# Experiment 1 (issue 5): the boost b of single noise-free Sersic galaxies versus Sersic n.
+# The boost b of single noise-free Sersic galaxies versus Sersic n.
 # Each galaxy is drawn with the anisotropic PSF (sheared by eps_psf along +e1) and with the same
 # PSF made round; b = sum u.(chi_aniso - chi_round) / sum u.(P^sm_diag p) over a 9 x 9 grid of
 # intrinsic ellipticities uniform in -0.5..0.5 per component (bsm_ml/report/single_galaxy.py).

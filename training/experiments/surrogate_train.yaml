@@ -11,7 +11,7 @@ sim:
   density_factor: {uniform: [0.5, 1.5]}
   shear: 0.0                 # b_sm(x) is trained on noshear rows; no shear variants needed
   variants: [psf_sign]
-  n_fields: 600              # the first 300 are the training fields before session 6 (fields do not depend on n_fields)
+  n_fields: 600              # the first 300 are the training fields of 2026-12-15 (fields do not depend on n_fields)
   seed: 71
 quick:
   n_fields: 2
