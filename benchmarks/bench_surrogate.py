@@ -65,11 +65,11 @@ def _thread_ratio():
     import torch
 
     from bsm_ml.surrogate.loss import group_null_loss_torch
-    from bsm_ml.surrogate.nn import _Net, _random_groups
+    from bsm_ml.surrogate.nn import BoostNet, _random_groups
     out = {}
     for nt in (1, 2):
         torch.set_num_threads(nt)
-        net = _Net(8, (32, 32))
+        net = BoostNet(8, (32, 32))
         opt = torch.optim.AdamW(net.parameters(), 1e-3)
         g = torch.Generator().manual_seed(0)
         x = torch.randn(32768, 8, generator=g)

@@ -184,8 +184,8 @@ def test_nn_starts_at_the_scalar_and_leaves_no_files(small, tmp_path, monkeypatc
     writes nothing (no lightning_logs, no checkpoints) in the working directory."""
     import torch
 
-    from bsm_ml.surrogate.nn import _Net
-    net = _Net(3, (8, 8))
+    from bsm_ml.surrogate.nn import BoostNet
+    net = BoostNet(3, (8, 8))
     net.baseline.fill_(1.23)
     assert torch.all(net(torch.randn(50, 3)) == torch.tensor(1.23))
     monkeypatch.chdir(tmp_path)

@@ -1,4 +1,4 @@
-"""End-to-end example of ``bsm_ml.surrogate.compare``: data-trained vs simulation-trained b(x)
+"""End-to-end example of ``bsm_ml.validate.compare``: data-trained vs simulation-trained b(x)
 (docs/method.md 8, "Uses"), on synthetic catalogues.
 
     python training/compare_example.py [--n 100000] [--n-boot 20] [--quick]
@@ -16,7 +16,7 @@ Three "observed" catalogues are compared with the same nominal simulations:
 The observed catalogues are treated strictly as data: truth columns are dropped before
 training. The catalogues come from the synthetic generator ``bsm_ml.testing`` (Gaussian-galaxy
 KSB quantities, a PSF varying between 100 exposures; the same scenarios as
-tests/test_surrogate_compare.py) instead of the full image pipeline,
+tests/test_validate_compare.py) instead of the full image pipeline,
 which is too slow for this machine's CPU budget (about 21 CPU-s per Euclid-like field,
 docs/method.md 11, and ~1e5 galaxies per case are needed).
 
@@ -36,8 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bsm_ml.surrogate import GBTBoost, compare
+from bsm_ml.report.validate import write_compare_report
+from bsm_ml.surrogate import GBTBoost
 from bsm_ml.testing import boost_catalogue, observed_catalogue, size_term
+from bsm_ml.validate import compare
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ("null", "population", "detector")
@@ -79,7 +81,7 @@ def main(argv=None) -> int:
         t0 = time.process_time()
         data = case_catalogue(case, 100 + i, args.n, args.c_detector)
         rep = compare(data, sim, model=model, n_boot=args.n_boot, seed=i)
-        out = rep.write(args.out / case)
+        out = write_compare_report(rep, args.out / case)
         for kind in ("b", "significance"):
             shutil.copy(out.parent / f"compare_{kind}.png",
                         args.figures / f"compare_{case}_{kind}.png")

@@ -1,24 +1,22 @@
 """The learned boost b_sm(x) (docs/method.md section 8): features, null-bias losses, the tree and
-network models, and safe storage.
+network models, and safe storage. Judging a boost on catalogues (held-out evaluation, the
+data-vs-simulation comparison) is the next stage, ``bsm_ml.validate``.
 
     from bsm_ml.surrogate import GBTBoost, NNBoost, save, load
     model = GBTBoost(mode="data").fit(catalogue)     # noshear rows + science selection
     b = model.predict(catalogue)                      # b per row, any mcal_type
     save(model, "b_gbt.json"); model = load("b_gbt.json")
-    report = compare(data_catalogue, sim_catalogue)  # data- vs simulation-trained b(x)
 
 NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
 """
 
-from .compare import CompareReport, compare, compare_models
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
 from .store import ModelFormatError, load, save
 from .truth import psf_sign_truth
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
-           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError",
-           "compare", "compare_models", "CompareReport", "psf_sign_truth"]
+           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError", "psf_sign_truth"]
 
 
 def __getattr__(name):

@@ -35,7 +35,7 @@ from .loss import group_null_loss_torch, null_scalar
 __all__ = ["NNBoost"]
 
 
-class _Net(torch.nn.Module):
+class BoostNet(torch.nn.Module):
     """b(x) = baseline + MLP(standardised x); standardisation and baseline are buffers, so
     they are saved with the weights."""
 
@@ -245,7 +245,7 @@ class NNBoost(BoostModel):
         tr, va = split
         with _quiet_deterministic(self.n_threads):
             pl.seed_everything(self.random_state, verbose=False)
-            net = _Net(F.shape[1], tuple(self.hidden))
+            net = BoostNet(F.shape[1], tuple(self.hidden))
             std = F[tr].std(axis=0)
             net.mean.copy_(torch.as_tensor(F[tr].mean(axis=0)))
             net.std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0)))

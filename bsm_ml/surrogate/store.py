@@ -100,11 +100,11 @@ def _rebuild_gbt(header):
 
 
 def _rebuild_nn(header, tensors):
-    from .nn import NNBoost, _Net
+    from .nn import BoostNet, NNBoost
     config = dict(header["config"])
     config["hidden"] = tuple(config["hidden"])
     model = NNBoost(**config)
-    net = _Net(len(header["features"]), config["hidden"])
+    net = BoostNet(len(header["features"]), config["hidden"])
     net.load_state_dict(tensors)
     model.net_ = net.eval()
     model.best_epoch_ = header["best_epoch"]

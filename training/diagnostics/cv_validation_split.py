@@ -6,7 +6,7 @@
 K-fold cross-validation by whole fields: each fold's fields are held out, a model is trained
 (simulation mode, ``--truth psf-sign`` rows) on the others once with each early-stopping split
 (``validation_by``: rows, or whole fields), and its per-galaxy truth residual
-(``bsm_ml.surrogate.evaluate.truth_residuals``) is binned on the held-out fold. The chi^2 of the
+(``bsm_ml.validate.evaluate.truth_residuals``) is binned on the held-out fold. The chi^2 of the
 folds are independent and are summed per column; ``p_flip`` combines the folds' sign-flip
 p-values (``evaluate._clustered_bins``; Fisher's method), which stay calibrated when a bin of
 a field-level column holds few fields. A feature that takes one value per field
@@ -27,11 +27,11 @@ import pandas as pd
 from bsm_ml.calibrate import shear_response
 from bsm_ml.catalog import read_catalogue
 from bsm_ml.surrogate.command import parse_params
-from bsm_ml.surrogate.evaluate import truth_residuals
-from bsm_ml.surrogate.evaluate_command import DEFAULT_BINS, parse_bins
 from bsm_ml.surrogate.gbt import GBTBoost
 from bsm_ml.surrogate.nn import NNBoost
 from bsm_ml.surrogate.truth import psf_sign_truth
+from bsm_ml.validate.evaluate import truth_residuals
+from bsm_ml.validate.evaluate_command import DEFAULT_BINS, parse_bins
 
 SPLITS = {"rows": None, "fields": "field_id"}
 

@@ -3,7 +3,7 @@
     python -m training.diagnostics.delta_m_sources CAT MODEL --scalar-b B [--component 1]
         [--image-size 600] [--n-boot 200] [--seed 0] [--json OUT]
 
-``bsm_ml.surrogate.evaluate.correction_response`` splits a model's Delta m into T_a, the
+``bsm_ml.validate.evaluate.correction_response`` splits a model's Delta m into T_a, the
 response of its change to the correction, D = (b - b_scalar) P^sm_aa p_a, to the true shear of
 the +-g variants, and M_aa, MetaCalibration's response of the same D (Delta m_a ~ Mbar - T_a).
 This script matches detections (which the estimators never do) to say which part of D makes T

@@ -1,13 +1,13 @@
-"""Held-out evaluation of per-row boosts against a scalar (bsm_ml.surrogate.evaluate)."""
+"""Held-out evaluation of per-row boosts against a scalar (bsm_ml.validate.evaluate)."""
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from bsm_ml.calibrate import Selection, select
-from bsm_ml.surrogate.evaluate import evaluate_boosts
 from bsm_ml.surrogate.features import psf_frame
 from bsm_ml.testing import expected_response, synthetic_catalogue
+from bsm_ml.validate.evaluate import evaluate_boosts
 
 
 def _b_true(props):
@@ -119,8 +119,8 @@ def test_evaluate_command_writes_tables_and_figure(tmp_path, capsys):
 
 
 def test_clustered_errors_reduce_to_the_row_errors_for_one_row_per_cluster():
-    from bsm_ml.surrogate.evaluate import _clustered_bins
     from bsm_ml.surrogate.loss import binned_null_chi2
+    from bsm_ml.validate.evaluate import _clustered_bins
     rng = np.random.default_rng(5)
     x, r = rng.uniform(size=2000), rng.normal(0, 1, 2000)
     ours = _clustered_bins(x, r, np.arange(2000), 4)
@@ -140,7 +140,7 @@ class _TrueBoost:
 
 
 def test_truth_residuals_pass_the_true_boost_and_fail_the_scalar(held_out):
-    from bsm_ml.surrogate.evaluate import truth_residuals
+    from bsm_ml.validate.evaluate import truth_residuals
     cat, _, _ = held_out
     overall, binned = truth_residuals(cat, {"scalar": 1.0, "true": _TrueBoost()},
                                       bins={"mag_w": 5}, response=expected_response())
@@ -164,7 +164,7 @@ def _s1(cat):
 def test_correction_response_of_a_boost_that_sees_the_true_shear(sheared_pairs):
     """b = 1 + k g1 / |g|: D = k (g1 / |g|) s1 responds to the true shear only, so
     T1 = k <s1> / (|g| R), M11 = 0 and Delta m1 = -T1 exactly (the response is unchanged)."""
-    from bsm_ml.surrogate.evaluate import correction_response
+    from bsm_ml.validate.evaluate import correction_response
     cat, k = sheared_pairs, 0.05
     b = 1.0 + k * cat["true_g1"].to_numpy() / 0.01
     out = correction_response(cat, {"scalar": 1.0, "cheat": b}, n_boot=100).iloc[0]
@@ -182,7 +182,7 @@ def test_correction_response_of_a_boost_that_responds_to_chi1(sheared_pairs):
     """b = 1 + k chi1: MetaCalibration sees the response of D = k chi1 s1 as the true shear
     does (M11 = T1 within errors), so only the mean-response term moves m1: Delta m1 ~
     (M11 + M22) / 2 - T1 = -M11 / 2 (M22 = 0: chi1 does not respond to g2)."""
-    from bsm_ml.surrogate.evaluate import correction_response
+    from bsm_ml.validate.evaluate import correction_response
     cat, k = sheared_pairs, 0.5
     b = 1.0 + k * np.nan_to_num(cat["chi1"].to_numpy())
     out = correction_response(cat, {"scalar": 1.0, "chi": b}, n_boot=100).iloc[0]
@@ -208,7 +208,7 @@ def _few_heavy_tailed_fields(rng, trend=0.0):
 
 
 def test_sign_flip_p_value_is_calibrated_where_the_chi2_p_value_is_not():
-    from bsm_ml.surrogate.evaluate import _clustered_bins
+    from bsm_ml.validate.evaluate import _clustered_bins
     rng = np.random.default_rng(7)
     n_sets = 400
     p, p_flip = np.empty(n_sets), np.empty(n_sets)

@@ -45,12 +45,10 @@ from ..calibrate.response import (
 )
 from ..calibrate.selection import Selection, select
 from ..catalog import with_derived_columns
-from .compare import _pyplot
-from .features import psf_frame_view
-from .loss import quantile_bins
+from ..surrogate.features import psf_frame_view
+from ..surrogate.loss import quantile_bins
 
-__all__ = ["evaluate_boosts", "correction_response", "truth_residuals", "plot_evaluation",
-           "plot_truth", "ESTIMATES"]
+__all__ = ["evaluate_boosts", "correction_response", "truth_residuals", "ESTIMATES"]
 
 #: The estimators reported per boost (and per bin).
 ESTIMATES = ("m", "c1", "c2", "c_psf1", "c_psf2", "c_par", "c_perp", "R")
@@ -235,44 +233,6 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
     return pd.DataFrame(rows)
 
 
-def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
-                    allocation: float = 5.2e-5, title: str | None = None) -> None:
-    """c_par and c_perp (along and across the PSF) per bin of every column for each boost
-    (1-sigma error bars), the shape-measurement allocation |c| < ``allocation`` shaded;
-    chi^2 / dof of c_par in the legend."""
-    plt = _pyplot()
-
-    columns = list(dict.fromkeys(binned["column"]))
-    fig, axes = plt.subplots(2, len(columns), figsize=(3.3 * len(columns), 5.2),
-                             squeeze=False, sharey="row")
-    names = list(overall["b"])
-    for k, column in enumerate(columns):
-        t = binned[binned["column"] == column]
-        for row, est in enumerate(("c_par", "c_perp")):
-            ax = axes[row, k]
-            ax.axhspan(-allocation, allocation, color="0.85", lw=0)
-            ax.axhline(0, color="0.5", lw=0.6)
-            for i, name in enumerate(names):
-                u = t[t["b"] == name]
-                shift = (i - (len(names) - 1) / 2) * 0.03 * (u["mean"].max() - u["mean"].min())
-                ax.errorbar(u["mean"] + shift, u[est], u[est + "_err"], fmt="o-", ms=3,
-                            capsize=2, color=f"C{i}",
-                            label=f"{name}: chi2 {u['chi2'].iloc[0]:.1f}/{u['dof'].iloc[0]}")
-            ax.set_xlabel(column)
-            if k == 0:
-                ax.set_ylabel(est)
-            if row == 0:
-                ax.legend(fontsize=6)
-    ref = names[0]
-    d = "; ".join(f"{n} - {ref}: dm = {r['d_m']:.1e} +- {r['d_m_err']:.1e}"
-                  for n, r in overall.set_index("b").iloc[1:].iterrows())
-    fig.suptitle((title or "held-out residual PSF leakage") + (f"\n{d}" if d else ""),
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def _clustered_bins(values, r, clusters, n_bins, *, rng: np.random.Generator | None = None,
                     n_flips: int = 1999):
     """Mean of ``r`` in quantile bins of ``values`` with errors clustered by ``clusters``.
@@ -284,7 +244,7 @@ def _clustered_bins(values, r, clusters, n_bins, *, rng: np.random.Generator | N
     ``p`` compares chi^2 = sum (c / sigma)^2 with the chi^2 distribution, which assumes each
     sigma is known. A bin of a field-level column (noise_sigma, the PSF) holds few whole
     fields, whose sums can be heavy-tailed, so sigma is itself noisy and that ``p`` is too
-    small (tests/test_surrogate_evaluate.py: 20% instead of 5% at six fields per bin). With ``rng``,
+    small (tests/test_validate_evaluate.py: 20% instead of 5% at six fields per bin). With ``rng``,
     ``p_flip`` is the sign-flip (restricted wild cluster bootstrap, Rademacher weights) p-value
     of the same statistic: under the null hypothesis (zero mean residual in every bin, cluster
     sums symmetric about zero) flipping the sign of every row of a cluster together leaves the
@@ -341,8 +301,8 @@ def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: fl
     column's ``chi2``, ``ndof``, ``p`` and, with ``rng``, the sign-flip ``p_flip`` of
     ``_clustered_bins`` (calibrated for bins that hold few fields).
     """
-    from .features import null_target, training_rows
-    from .truth import psf_sign_truth
+    from ..surrogate.features import null_target, training_rows
+    from ..surrogate.truth import psf_sign_truth
 
     rows = psf_sign_truth(cat)
     rows = with_derived_columns(rows, bins, source)
@@ -370,30 +330,3 @@ def truth_residuals(cat: pd.DataFrame, boosts: dict, *, bins: dict, response: fl
                                "chi2": res["chi2"], "ndof": res["ndof"], "p": res["p"],
                                "p_flip": res["p_flip"]})
     return pd.DataFrame(overall), pd.DataFrame(binned)
-
-
-def plot_truth(binned: pd.DataFrame, path, *, allocation: float = 5.2e-5,
-               title: str | None = None) -> None:
-    """The per-galaxy residual with the PSF-sign truth (``truth_residuals``) per bin of every
-    column for each boost, field-clustered 1-sigma errors, the allocation shaded."""
-    plt = _pyplot()
-
-    columns = list(dict.fromkeys(binned["column"]))
-    fig, axes = plt.subplots(1, len(columns), figsize=(3.3 * len(columns), 3.2), squeeze=False,
-                             sharey=True)
-    for ax, column in zip(axes[0], columns):
-        t = binned[binned["column"] == column]
-        ax.axhspan(-allocation, allocation, color="0.85", lw=0)
-        ax.axhline(0, color="0.5", lw=0.6)
-        for i, (name, u) in enumerate(t.groupby("b", sort=False)):
-            x = 0.5 * (u["lo"] + u["hi"])
-            ax.errorbar(x, u["c"], u["sigma"], fmt="o-", ms=3, capsize=2, color=f"C{i}",
-                        label=f"{name}: chi2 {u['chi2'].iloc[0]:.1f}/{u['ndof'].iloc[0]}")
-        ax.set_xlabel(column)
-        ax.legend(fontsize=6)
-    axes[0, 0].set_ylabel("<t - b s> / R (truth)")
-    fig.suptitle(title or "held-out per-galaxy residual PSF leakage (PSF-sign truth)",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

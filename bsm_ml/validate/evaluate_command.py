@@ -1,5 +1,5 @@
 """The ``bsm-ml evaluate`` verb: b_sm(x) models against the scalar b_sm on held-out simulated
-fields (bsm_ml/surrogate/evaluate.py).
+fields (bsm_ml/validate/evaluate.py).
 
     bsm-ml evaluate CAT MODEL [MODEL ...] [--scalar-b B] [--bins mag_w:5,T_pix2:5,...] [--truth]
                     [-o OUT_DIR] [--n-boot N]
@@ -59,14 +59,9 @@ def run(args) -> int:
     import pandas as pd
 
     from ..catalog import read_catalogue
-    from . import load
-    from .evaluate import (
-        correction_response,
-        evaluate_boosts,
-        plot_evaluation,
-        plot_truth,
-        truth_residuals,
-    )
+    from ..report.validate import plot_evaluation, plot_truth
+    from ..surrogate import load
+    from .evaluate import correction_response, evaluate_boosts, truth_residuals
 
     models = {Path(p).stem: load(p) for p in args.models}
     scalar = (args.scalar_b if args.scalar_b is not None

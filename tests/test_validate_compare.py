@@ -1,4 +1,4 @@
-"""Data-trained vs simulation-trained b(x) (bsm_ml.surrogate.compare, docs/method.md 8).
+"""Data-trained vs simulation-trained b(x) (bsm_ml.validate.compare, docs/method.md 8).
 
 The scenarios (also used by training/compare_example.py) are synthetic catalogues from
 bsm_ml.testing (boost_catalogue, observed_catalogue), with their MetaCalibration copies:
@@ -22,11 +22,12 @@ from scipy import stats
 
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.cli import main
-from bsm_ml.surrogate import GBTBoost, compare
-from bsm_ml.surrogate.compare import _studentised, studentised_null
+from bsm_ml.surrogate import GBTBoost
 from bsm_ml.surrogate.features import feature_table, psf_frame
 from bsm_ml.testing import boost_catalogue, size_term
 from bsm_ml.testing import observed_catalogue as observed
+from bsm_ml.validate import compare
+from bsm_ml.validate.compare import _studentised, studentised_null
 
 SIZE_SCALE = 1.2
 #: The observed population's extra b(size) (absent from the simulations).

@@ -60,7 +60,7 @@ first. ``p_global`` is the same simulated null for the global entry alone: the p
 test of an offset the same everywhere (a detector-like bias), which the maximum over ~40
 entries dilutes (in the 1e5-galaxy detector example the overall p ranged 0.002-0.05 over two
 realisations). The test is checked for uniform p on null comparisons in
-tests/test_surrogate_compare.py.
+tests/test_validate_compare.py.
 
 Additive bias
 -------------
@@ -77,7 +77,6 @@ difference c(b_sim) - c(b_data) has a paired error.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -86,8 +85,8 @@ from sklearn.base import clone
 from ..calibrate.response import reduce_catalogue, shear_from_sums
 from ..calibrate.selection import Selection
 from ..catalog import MCAL_TYPES
-from .base import BoostModel, data_hash
-from .features import (
+from ..surrogate.base import BoostModel, data_hash
+from ..surrogate.features import (
     FEATURES,
     TRUTH_COLUMNS,
     check_features,
@@ -96,10 +95,10 @@ from .features import (
     psf_frame_view,
     training_rows,
 )
-from .loss import quantile_bins
+from ..surrogate.loss import quantile_bins
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
-           "studentised_null", "plot_b", "plot_significance", "MIN_FIELDS"]
+           "studentised_null", "MIN_FIELDS"]
 
 #: Fewest distinct fields for a field bootstrap; below it rows are resampled.
 MIN_FIELDS = 10
@@ -334,87 +333,7 @@ class CompareReport:
     def __str__(self) -> str:
         return self.summary()
 
-    def write(self, directory) -> Path:
-        """Write ``compare_report.md``, ``compare_table.csv``, ``compare_b.png`` (b of both
-        models against every feature with error bands) and ``compare_significance.png``
-        (delta / delta_err, feature x bin) into ``directory``; returns the Markdown path."""
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        self.table.to_csv(d / "compare_table.csv", index=False)
-        plot_b(self, d / "compare_b.png")
-        plot_significance(self, d / "compare_significance.png")
-        md = d / "compare_report.md"
-        md.write_text(_markdown(self))
-        return md
-
-
-def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def plot_b(rep: CompareReport, path, title: str | None = None) -> None:
-    """b_data and b_sim (mean over the data rows of each bin, 1-sigma bands) against every
-    feature; significant bins starred."""
-    plt = _pyplot()
-    feats = [f for f in rep.table["feature"].unique() if f != "all"]
-    ncol = min(4, len(feats))
-    nrow = -(-len(feats) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 2.8 * nrow), squeeze=False)
-    for ax, f in zip(axes.flat, feats):
-        t = rep.table[rep.table["feature"] == f]
-        x = t["mean"].to_numpy()
-        for col, label, color in (("b_data", "data-trained", "C0"),
-                                  ("b_sim", "simulation-trained", "C1")):
-            y, e = t[col].to_numpy(), t[col + "_err"].to_numpy()
-            ax.plot(x, y, "o-", color=color, ms=3, label=label)
-            ax.fill_between(x, y - e, y + e, color=color, alpha=0.25, lw=0)
-        sig = t["significant"].to_numpy()
-        if sig.any():
-            top = np.maximum(t["b_data"], t["b_sim"]).to_numpy() + t["delta_err"].to_numpy()
-            ax.plot(x[sig], top[sig], "k*", ms=7, label=f"p_adj < {rep.alpha}")
-        ax.set_xlabel(f)
-        ax.set_ylabel("b, s-weighted mean over data")
-    for ax in axes.flat[len(feats):]:
-        ax.set_visible(False)
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle(title or f"b(x) on the data: overall p = {rep.p_value:.3g} "
-                 f"({rep.error_method} errors)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_significance(rep: CompareReport, path, title: str | None = None) -> None:
-    """Map of (b_data - b_sim) / sigma, feature x quantile bin (the first row: all rows)."""
-    plt = _pyplot()
-    feats = list(rep.table["feature"].unique())
-    n_bins = int(rep.table["bin"].max()) + 1
-    grid = np.full((len(feats), n_bins), np.nan)
-    star = np.zeros_like(grid, bool)
-    for i, f in enumerate(feats):
-        t = rep.table[rep.table["feature"] == f]
-        grid[i, t["bin"]] = t["significance"]
-        star[i, t["bin"]] = t["significant"]
-    fig, ax = plt.subplots(figsize=(1.0 + 0.9 * n_bins, 0.9 + 0.42 * len(feats)))
-    im = ax.imshow(grid, cmap="RdBu_r", vmin=-5, vmax=5, aspect="auto")
-    for i, j in zip(*np.nonzero(np.isfinite(grid))):
-        ax.text(j, i, f"{grid[i, j]:+.1f}{'*' if star[i, j] else ''}", ha="center",
-                va="center", fontsize=7)
-    ax.set_yticks(range(len(feats)), feats, fontsize=8)
-    ax.set_xticks(range(n_bins), [f"q{k + 1}" for k in range(n_bins)], fontsize=8)
-    ax.set_xlabel("quantile bin of the data (low to high)")
-    fig.colorbar(im, ax=ax, label="(b_data - b_sim) / sigma")
-    ax.set_title(title or f"* : p_adj < {rep.alpha}; overall p = {rep.p_value:.3g}",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _fmt(x, spec=".4f"):
+def fmt(x, spec=".4f"):
     return "nan" if not np.isfinite(x) else format(x, spec)
 
 
@@ -477,48 +396,14 @@ def _summary_lines(rep: CompareReport) -> list:
     return lines
 
 
-def _md_table(df: pd.DataFrame) -> str:
-    def cell(v):
-        if isinstance(v, (float, np.floating)):
-            return _fmt(v, ".4g")
-        return str(v)
-    head = "| " + " | ".join(df.columns) + " |"
-    rule = "|" + "---|" * len(df.columns)
-    body = ["| " + " | ".join(cell(v) for v in row) + " |" for row in df.itertuples(index=False)]
-    return "\n".join([head, rule] + body)
-
-
-def _markdown(rep: CompareReport) -> str:
-    parts = ["# Data-trained vs simulation-trained b_sm(x)", "",
-             "```", rep.summary(), "```", "",
-             "Method: both models are evaluated on the data's selected noshear rows; per "
-             "quantile bin of each feature (of the data), the mean b of each model; errors "
-             + ("from refitting each model on bootstrap resamples (by field) of its own "
-                "training catalogue" if rep.error_method == "refit" else
-                "from resampling the evaluation rows only (no training data given): the "
-                "models' estimation noise is NOT included, errors are lower bounds and the "
-                "p-value is too small")
-             + "; the overall p-value is the single-step max-|t| test with a simulated null "
-             "(bsm_ml/surrogate/compare.py).", "",
-             "![b of both models against each feature](compare_b.png)", "",
-             "![delta / sigma per feature bin](compare_significance.png)", ""]
-    if rep.additive_bias is not None:
-        parts += ["## Additive bias left on the data catalogue", "",
-                  _md_table(rep.additive_bias), ""]
-    cols = ["feature", "bin", "lo", "hi", "n", "b_data", "b_data_err", "b_sim", "b_sim_err",
-            "delta", "delta_err", "delta_chi", "significance", "p_adj", "significant"]
-    parts += ["## Per bin", "", _md_table(rep.table[cols]), ""]
-    return "\n".join(parts)
-
-
 # -- the comparison ---------------------------------------------------------------------------
 def _prototype(model, seed) -> BoostModel:
     if isinstance(model, str):
         if model == "gbt":
-            from .gbt import GBTBoost
+            from ..surrogate.gbt import GBTBoost
             return GBTBoost(mode="data", random_state=seed)
         if model == "nn":
-            from .nn import NNBoost
+            from ..surrogate.nn import NNBoost
             return NNBoost(mode="data", random_state=seed)
         raise ValueError(f"compare: model must be 'gbt', 'nn' or a BoostModel, got {model!r}")
     if not isinstance(model, BoostModel):

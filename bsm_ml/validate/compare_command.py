@@ -1,5 +1,5 @@
 """The ``bsm-ml compare`` verb: a data-trained against a simulation-trained b_sm(x) model on
-the observed catalogue (docs/method.md 8; bsm_ml/surrogate/compare.py).
+the observed catalogue (docs/method.md 8; bsm_ml/validate/compare.py).
 
     bsm-ml compare MODEL_DATA MODEL_SIM CAT [-o REPORT_DIR]
                    [--data-train CAT_DATA --sim-train CAT_SIM] [--n-boot N] [--n-bins K]
@@ -43,7 +43,8 @@ def add_arguments(parser):
 
 def run(args) -> int:
     from ..catalog import read_catalogue
-    from . import load
+    from ..report.validate import write_compare_report
+    from ..surrogate import load
     from .compare import TrainingSet, compare_models
 
     if (args.data_train is None) != (args.sim_train is None):
@@ -69,5 +70,5 @@ def run(args) -> int:
             "delta", "delta_err", "significance", "p_adj"]
     print(report.table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     if args.output:
-        print(f"report -> {report.write(args.output)}")
+        print(f"report -> {write_compare_report(report, args.output)}")
     return 0

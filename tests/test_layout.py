@@ -1,0 +1,90 @@
+"""A layout rule of bsm_ml: no module uses another module's private names, neither by import
+(``from .x import _name``, relative or absolute) nor as an attribute (``x._name``, where x is
+a name imported from another bsm_ml module: a module, class or function, whose private
+attributes are private too).
+
+The check reads the source with ``ast`` (nothing is imported), so it also covers lazy imports.
+"""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "bsm_ml"
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _resolve(module: str, node: ast.ImportFrom, is_package: bool) -> str:
+    """The absolute name of ``from <node.module> import ...`` inside ``module``."""
+    if not node.level:
+        return node.module or ""
+    base = module.split(".")
+    base = base[: len(base) - node.level + (1 if is_package else 0)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def private_uses(path: Path, module: str) -> list:
+    """(line, text) of every use of another bsm_ml module's private name in ``path``."""
+    tree = ast.parse(path.read_text(), str(path))
+    is_package = path.name == "__init__.py"
+    out, modules = [], set()          # local names bound to bsm_ml modules
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            source = _resolve(module, node, is_package)
+            if not source.startswith("bsm_ml"):
+                continue
+            for alias in node.names:
+                if _private(alias.name) and source != module:
+                    out.append((node.lineno, f"from {source} import {alias.name}"))
+                if not _private(alias.name):
+                    modules.add(alias.asname or alias.name)
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("bsm_ml"):
+                    modules.add((alias.asname or alias.name).split(".")[0])
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and _private(node.attr)
+                and isinstance(node.value, ast.Name) and node.value.id in modules):
+            out.append((node.lineno, f"{node.value.id}.{node.attr}"))
+    return out
+
+
+def test_the_checker_sees_private_imports(tmp_path):
+    """The checker itself: it flags a relative and an absolute private import and a private
+    attribute of an imported module, and not a module's own private names."""
+    pkg = tmp_path / "bsm_ml" / "stage"
+    pkg.mkdir(parents=True)
+    src = pkg / "mod.py"
+    src.write_text("from .other import _hidden, public\nfrom bsm_ml.x import _y\n"
+                   "from . import other\nimport bsm_ml.calibrate as cal\n"
+                   "def f():\n    return other._z + cal._w + public._attr\n"
+                   "_own = 1\nprint(_own)\n")
+    global PACKAGE
+    saved, PACKAGE = PACKAGE, tmp_path / "bsm_ml"
+    try:
+        found = [text for _, text in private_uses(src, _module_name(src))]
+    finally:
+        PACKAGE = saved
+    assert "from bsm_ml.stage.other import _hidden" in found
+    assert "from bsm_ml.x import _y" in found
+    assert {"other._z", "cal._w", "public._attr"} <= set(found)
+    assert len(found) == 5                      # the module's own _own is not flagged
+
+
+@pytest.mark.parametrize("path", sorted(PACKAGE.rglob("*.py")), ids=lambda p: str(
+    p.relative_to(PACKAGE)))
+def test_no_private_names_across_modules(path):
+    uses = private_uses(path, _module_name(path))
+    assert not uses, f"{path.relative_to(PACKAGE.parent)} uses private names of other modules: " \
+        + "; ".join(f"line {n}: {t}" for n, t in uses)
