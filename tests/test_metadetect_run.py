@@ -4,7 +4,7 @@ import galsim
 import numpy as np
 import pytest
 
-from bsm_ml.catalog import COLUMNS, MCAL_TYPES, TRUTH_COLUMNS
+from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import measure_stamps
 from bsm_ml.metadetect.metacal import metacalibrate
@@ -256,3 +256,99 @@ def test_unflagged_rows_of_a_run_are_usable():
         d = np.hypot(t.x.to_numpy()[:, None] - t.x.to_numpy(), t.y.to_numpy()[:, None]
                      - t.y.to_numpy())
         assert (d + np.eye(len(t)) * 1e9 > 1.0).all()
+
+
+# -- a PSF varying with position (docs/method.md 12) ----------------------------------------
+
+VSCALE = 0.2          # arcsec per pixel of the varying-PSF exposure
+VN = 160              # its width, pixels
+
+
+def _varying_gaussian_model(e1_span=0.12, box=None):
+    """PSFEx model of a Gaussian PSF (FWHM 0.6") whose e1 runs linearly from -e1_span/2 at
+    x = 0 to +e1_span/2 at x = VN - 1, effective PSF (pixel included) at the image scale."""
+    from bsm_ml.psfmodel import PSFExModel, ValidityBox, fit_psfex_basis, psfex_hdu
+
+    def psf_at(x, y):
+        e1 = e1_span * (x / (VN - 1) - 0.5)
+        return galsim.Convolve(galsim.Gaussian(fwhm=0.6).shear(g1=e1), galsim.Pixel(VSCALE)) \
+            .drawImage(nx=25, ny=25, scale=VSCALE, method="no_pixel").array
+
+    box = box or ValidityBox(0, VN - 1, 0, VN - 1)
+    basis, zero, scale = fit_psfex_basis(psf_at, box, degree=3)
+    model = PSFExModel(psfex_hdu(basis, poly_zero=zero, poly_scale=scale, psf_samp=1.0,
+                                 degree=3), image_pixel_scale=VSCALE)
+    return model, psf_at
+
+
+def _varying_exposure(model, psf_at, positions, noise=0.3, seed=3):
+    img = galsim.ImageD(VN, VN, scale=VSCALE)
+    for x, y in positions:
+        e1 = 0.12 * (x / (VN - 1) - 0.5)
+        psf = galsim.Gaussian(fwhm=0.6).shear(g1=e1)
+        gal = galsim.Exponential(half_light_radius=0.3, flux=2000.0)
+        stamp = galsim.Convolve(gal, psf).drawImage(nx=48, ny=48, scale=VSCALE,
+                                                    center=galsim.PositionD(x + 1, y + 1))
+        b = stamp.bounds & img.bounds
+        img[b] += stamp[b]
+    rng = np.random.default_rng(seed)
+    centre = model.image_at((VN - 1) / 2, (VN - 1) / 2)
+    return Exposure(image=img.array + rng.normal(0, noise, (VN, VN)), psf_image=centre,
+                    psf_pixel_scale=VSCALE, pixel_scale=VSCALE, variance=noise**2,
+                    meta={"exposure_id": "v", "sigma_w_arcsec": 0.4}, psf_model=model)
+
+
+_V_POSITIONS = [(20.3, 30.1), (80.0, 80.4), (139.6, 50.2), (50.2, 130.7)]
+_V_CONFIG = {"seed_snr_min": 30.0}    # cells for the galaxies only (one operator per cell)
+
+
+def test_local_psf_columns_per_row_are_the_psf_at_the_row():
+    """Each row's PSF columns are those of its position's PSF dilated by 1 + 2 step (measured
+    here on GalSim's dilation of the model PSF), not the centre's."""
+    from bsm_ml.measure import measure_psf
+
+    model, psf_at = _varying_gaussian_model()
+    exp = _varying_exposure(model, psf_at, _V_POSITIONS)
+    cat = run(exp, config=_V_CONFIG, rng=np.random.default_rng(1))
+    centre = run(exp, config={**_V_CONFIG, "psf_evaluation": "centre"},
+                 rng=np.random.default_rng(1))
+    truth = np.array(_V_POSITIONS)
+    near = np.hypot(cat.x.to_numpy()[:, None] - truth[:, 0],
+                    cat.y.to_numpy()[:, None] - truth[:, 1]).min(axis=1) < 2
+    noshear = cat[(cat.mcal_type == "noshear") & near]
+    assert len(noshear) == len(_V_POSITIONS)      # the galaxies (noise peaks aside)
+
+    def expected(x, y):
+        psf = galsim.InterpolatedImage(galsim.Image(model.image_at(x, y), scale=VSCALE),
+                                       x_interpolant="lanczos15").dilate(1.02)
+        img = psf.drawImage(nx=25, ny=25, scale=VSCALE, method="no_pixel").array
+        return measure_psf(img, psf_pixel_scale=VSCALE, image_pixel_scale=VSCALE,
+                           sigma_w_arcsec=0.4)
+
+    for _, row in noshear.iterrows():
+        want = expected(round(row.x), round(row.y))
+        for key in ("psf_chi1", "psf_chi2", "p1", "psf_T_pix2"):
+            assert row[key] == pytest.approx(want[key], abs=2e-6 * max(1, abs(want[key]))), key
+    # The PSF chi1 follows x (about 2 x 0.12 x (x / VN - 1/2)); the centre-only run has one value.
+    assert np.ptp(noshear.psf_chi1) > 0.1
+    assert np.ptp(centre.psf_chi1) == 0
+    inside = (cat.x >= 0) & (cat.x <= VN - 1) & (cat.y >= 0) & (cat.y <= VN - 1)
+    np.testing.assert_array_equal(cat["flags"] & FLAGS["PSF_EXTRAPOLATED"] == 0, inside)
+
+
+def test_rows_outside_the_psf_validity_are_flagged():
+    from bsm_ml.psfmodel import ValidityBox
+
+    model, psf_at = _varying_gaussian_model(box=ValidityBox(0, 100, 0, VN - 1))
+    exp = _varying_exposure(model, psf_at, _V_POSITIONS)
+    with pytest.warns(UserWarning, match="outside the model's validity box"):
+        cat = run(exp, config=_V_CONFIG, rng=np.random.default_rng(1))
+    flagged = (cat["flags"] & FLAGS["PSF_EXTRAPOLATED"]) != 0
+    assert flagged.any()
+    np.testing.assert_array_equal(flagged, (cat.x > 100) | (cat.y < 0) | (cat.y > VN - 1)
+                                  | (cat.x < 0))
+
+
+def test_psf_evaluation_is_validated():
+    with pytest.raises(ValueError, match="psf_evaluation must be one of"):
+        MetadetectConfig.from_dict({"psf_evaluation": "everywhere"})

@@ -168,6 +168,20 @@ def _check_psf(psf_image, psf_pixel_scale, pixel_scale) -> np.ndarray:
     return np.asarray(p, dtype=np.float64)
 
 
+@functools.lru_cache(maxsize=16)
+def _shared_resampler(shape, padded, s: int, sinv: tuple, order: int):
+    """The resampling matrix of :meth:`MetacalOperator._resampler` (cached across operators)."""
+    # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
+    # fine-grid node m sits at m / s - c.
+    sinv = np.reshape(sinv, (2, 2))
+    m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
+    c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
+    offset = s * c - m_yx @ c
+    jj, ii = np.indices(shape)
+    coords = m_yx @ np.stack([jj.ravel(), ii.ravel()]).astype(np.float64) + offset[:, None]
+    return spline_resampler(coords, (s * padded[0], s * padded[1]), order)
+
+
 class MetacalOperator:
     """The five MetaCalibration maps for one PSF, reusable over many images (cells).
 
@@ -231,6 +245,7 @@ class MetacalOperator:
         self.shears = mcal_shears(self.step)
         self.dilation = 1.0 + 2.0 * abs(self.step)
         self._inverse_shears = {t: np.linalg.inv(shear_matrix(*g)) for t, g in self.shears.items()}
+        self._table = None
         self._build_psf_table()
         self.gauss_sigma = self._gauss_sigma() if target == "gauss" else None
         self._kernels = {}
@@ -256,8 +271,14 @@ class MetacalOperator:
         self._nq = int(np.ceil(qmax / self._dq))
         q = self._dq * np.arange(-self._nq, self._nq + 1)
         table = self._psf_dft(q, q)
-        self._table_re = ndimage.spline_filter(table.real, order=3, mode="nearest")
-        self._table_im = ndimage.spline_filter(table.imag, order=3, mode="nearest")
+        self._table = (ndimage.spline_filter(table.real, order=3, mode="nearest"),
+                       ndimage.spline_filter(table.imag, order=3, mode="nearest"))
+
+    def release_psf_table(self) -> None:
+        """Free the PSF's k-table (tens of MB; rebuilt, identically, when a kernel for a new
+        image shape needs it). MetaDetection with a PSF varying across the exposure keeps one
+        operator per cell, whose kernels are built once."""
+        self._table = None
 
     def psf_k(self, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
         """FT of the lanczos15-interpolated PSF at arbitrary (qx, qy), arcsec^-1 (interpolated)."""
@@ -267,8 +288,11 @@ class MetacalOperator:
                 np.abs(qy) > self._dq * (self._nq - 2)):
             raise AssertionError("PSF k-table too small")  # internal invariant
         coords = np.stack([cy.ravel(), cx.ravel()])
-        re = ndimage.map_coordinates(self._table_re, coords, order=3, prefilter=False)
-        im = ndimage.map_coordinates(self._table_im, coords, order=3, prefilter=False)
+        if self._table is None:
+            self._build_psf_table()
+        table_re, table_im = self._table
+        re = ndimage.map_coordinates(table_re, coords, order=3, prefilter=False)
+        im = ndimage.map_coordinates(table_im, coords, order=3, prefilter=False)
         lk = _lanczos_k(qx * self.psf_pixel_scale) * _lanczos_k(qy * self.psf_pixel_scale)
         return (re + 1j * im).reshape(qx.shape) * lk
 
@@ -336,8 +360,12 @@ class MetacalOperator:
         qx = 2 * np.pi * kx / (nx * p)
         QX, QY = np.meshgrid(qx, qy)
         lk = _lanczos_k(qx * p)[None, :] * _lanczos_k(qy * p)[:, None]
-        den = self._psf_dft(qy, qx) * (_lanczos_k(qx * self.psf_pixel_scale)[None, :]
-                                       * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
+        den_key = ("den", padded)       # the same for every type: computed once per shape
+        if den_key not in self._kernels:
+            self._kernels[den_key] = self._psf_dft(qy, qx) * (
+                _lanczos_k(qx * self.psf_pixel_scale)[None, :]
+                * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
+        den = self._kernels[den_key]
         sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
         num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY, sinv[1, 0] * QX + sinv[1, 1] * QY)
         # Regularised division: exact where |P^| >> psf_kmin, smoothly zero where the PSF
@@ -387,23 +415,14 @@ class MetacalOperator:
         return sfft.irfft2(z, s=(fy, fx))
 
     def _resampler(self, shape, mcal_type: str):
-        """Sparse map from the fine coefficients to the output pixels of a sheared type."""
-        key = ("resample", tuple(shape), mcal_type)
-        if key not in self._kernels:
-            padded = self._padded_shape(shape)
-            s = self.oversample
-            # Output pixel (row j, col i) at x = S^-1 (i - cx, j - cy) about the true centre;
-            # fine-grid node m sits at m / s - c.
-            sinv = self.inverse_shear(mcal_type)
-            m_yx = s * np.array([[sinv[1, 1], sinv[1, 0]], [sinv[0, 1], sinv[0, 0]]])
-            c = np.array([(shape[0] - 1) / 2, (shape[1] - 1) / 2])
-            offset = s * c - m_yx @ c
-            jj, ii = np.indices(shape)
-            coords = m_yx @ np.stack([jj.ravel(), ii.ravel()]).astype(np.float64) \
-                + offset[:, None]
-            self._kernels[key] = spline_resampler(coords, (s * padded[0], s * padded[1]),
-                                                  self.spline_order)
-        return self._kernels[key]
+        """Sparse map from the fine coefficients to the output pixels of a sheared type.
+
+        It depends on the shape, the shear and the spline only, not on the PSF, so operators
+        of different PSFs (one per cell with a varying PSF model) share it
+        (:func:`_shared_resampler`)."""
+        return _shared_resampler(tuple(shape), self._padded_shape(shape), self.oversample,
+                                 tuple(self.inverse_shear(mcal_type).ravel()),
+                                 self.spline_order)
 
     def apply_all(self, images: list) -> list[dict]:
         """MetaCalibration images of every type for several finite images of one shape.

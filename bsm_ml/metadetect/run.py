@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import zlib
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -35,7 +36,15 @@ from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
 from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
-           "quality_flags"]
+           "quality_flags", "Cell", "CellPSF", "cell_psf", "PSF_COLUMNS", "PSF_EVALUATIONS"]
+
+
+#: Where a varying PSF model is evaluated (``MetadetectConfig.psf_evaluation``).
+PSF_EVALUATIONS = ("local", "centre")
+
+#: Catalogue columns that describe the PSF of a row (the reconvolution PSF of its cell).
+PSF_COLUMNS = ("psf_chi1", "psf_chi2", "psf_psm11", "psf_psm22", "psf_T_pix2",
+               "psf_r2_arcsec2", "p1", "p2")
 
 
 @dataclasses.dataclass
@@ -66,6 +75,15 @@ class MetadetectConfig:
         counted from wherever the centroid may move: the stamp is widened by the largest
         centroid shift the measurement allows (``MAX_SHIFT_PIX``).
     detect : sep detection settings.
+    psf_evaluation : ``"local"`` (default) or ``"centre"``. With a PSF model that varies across
+        the exposure (``Exposure.psf_model``; docs/method.md section 12), ``"local"`` evaluates
+        it at every cell's reference point (the seed detection, rounded to a pixel, for object
+        cells; the core centre for tiles): the cell is deconvolved with that PSF, the
+        reconvolution target is built from it, and the rows' PSF columns (psf_chi, psf_psm,
+        p, ...) are measured on that target, so the KSB anisotropy is the PSF's at the galaxy.
+        ``"centre"`` uses ``Exposure.psf_image`` (the PSF at the image centre) everywhere, the
+        centre-only analysis that leaves the PSF pattern in the additive bias (for
+        comparison). A constant PSF gives identical catalogues either way.
     """
 
     step: float = 0.01
@@ -79,6 +97,7 @@ class MetadetectConfig:
     cell_buffer: int = 40
     stamp_sigmas: float = 5.0
     detect: DetectConfig = dataclasses.field(default_factory=DetectConfig)
+    psf_evaluation: str = "local"
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MetadetectConfig":
@@ -94,6 +113,9 @@ class MetadetectConfig:
             raise ValueError("metadetect config: cell_size must be >= 16 and the buffers >= 0")
         if not 0 < cfg.step < 0.1:
             raise ValueError(f"metadetect config: step must be in (0, 0.1), got {cfg.step}")
+        if cfg.psf_evaluation not in PSF_EVALUATIONS:
+            raise ValueError(f"metadetect config: psf_evaluation must be one of "
+                             f"{PSF_EVALUATIONS}, got {cfg.psf_evaluation!r}")
         return cfg
 
 
@@ -198,6 +220,74 @@ def metacal_operator(exposure: Exposure, cfg: "MetadetectConfig") -> MetacalOper
                             float(exposure.pixel_scale), float(cfg.step), cfg.target)
 
 
+class Cell(NamedTuple):
+    """One MetaCalibration cell: ``owns(ux, uy)`` selects the detections (unsheared exposure
+    pixels) of its core, ``extent`` is (y0, y1, x0, x1) in the exposure, ``psf_xy`` the
+    (x, y) where a varying PSF model is evaluated for it."""
+
+    owns: Callable
+    extent: tuple
+    psf_xy: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class CellPSF:
+    """The MetaCalibration operator of a cell and the KSB quantities of its reconvolution PSF
+    (``PSF_COLUMNS``, image pixels; bsm_ml.measure.measure_psf)."""
+
+    operator: MetacalOperator
+    columns: dict
+
+
+@functools.lru_cache(maxsize=8)
+def _exposure_cell_psf(operator: MetacalOperator, pixel_scale: float, sigma_w: float) -> CellPSF:
+    psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
+                      image_pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w)
+    return CellPSF(operator, {k: psf[k] for k in PSF_COLUMNS})
+
+
+#: Local-PSF operators kept per process: the cells of a few exposures (matched variants and
+#: the fields of a grid share cell positions, hence PSFs). Each holds its kernels for the cell
+#: and noise-gain shapes (~4 MB); the PSF k-table is released once they are built.
+_LOCAL_OPERATORS = 256
+
+
+@functools.lru_cache(maxsize=_LOCAL_OPERATORS)
+def _local_cell_psf(psf_bytes: bytes, psf_shape, psf_pixel_scale, pixel_scale, step, target,
+                    sigma_w, cell_shape) -> CellPSF:
+    psf = np.frombuffer(psf_bytes, dtype=np.float64).reshape(psf_shape)
+    operator = MetacalOperator(psf, psf_pixel_scale, pixel_scale, step=step, target=target,
+                               pad=8)
+    # Build every kernel this cell shape needs, then free the PSF's k-table (tens of MB).
+    operator.apply_all([np.zeros(cell_shape)])
+    for t in MCAL_TYPES:
+        operator.noise_gain(t)
+    meta = measure_psf(operator.psf_meta_image, psf_pixel_scale=psf_pixel_scale,
+                       image_pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w)
+    operator.release_psf_table()
+    return CellPSF(operator, {k: meta[k] for k in PSF_COLUMNS})
+
+
+def cell_psf(exposure: Exposure, cfg: "MetadetectConfig", sigma_w: float,
+             cell: Cell | None = None) -> CellPSF:
+    """The MetaCalibration operator and the PSF quantities of a cell (docs/method.md 4, 12).
+
+    With a constant PSF model, ``cfg.psf_evaluation == "centre"`` or no ``cell``: those of
+    ``exposure.psf_image`` (one operator per exposure, cached across exposures). Otherwise the
+    PSF model at ``cell.psf_xy``: its operator (cached by the PSF image, so cells and matched
+    variants with the same PSF share one) and the quantities of its reconvolution PSF.
+    """
+    model = exposure.psf_model
+    if cell is None or cfg.psf_evaluation == "centre" or model.is_constant:
+        return _exposure_cell_psf(metacal_operator(exposure, cfg), float(exposure.pixel_scale),
+                                  float(sigma_w))
+    psf = np.ascontiguousarray(model.image_at(*cell.psf_xy), dtype=np.float64)
+    y0, y1, x0, x1 = cell.extent
+    return _local_cell_psf(psf.tobytes(), psf.shape, float(model.pixel_scale),
+                           float(exposure.pixel_scale), float(cfg.step), cfg.target,
+                           float(sigma_w), (y1 - y0, x1 - x0))
+
+
 def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
     """A Generator for the noise fix of one exposure, from a run seed and the field id.
 
@@ -215,7 +305,7 @@ _STAMPS_PER_BATCH = 1024
 
 
 def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int,
-                 operator: MetacalOperator, unit_noise: np.ndarray) -> list[dict]:
+                 psf: CellPSF, unit_noise: np.ndarray) -> list[dict]:
     """Detections and stamps of one cell's five images (positions in cell pixels).
 
     ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
@@ -224,6 +314,9 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
     are measured later for all cells of the exposure at once (one vectorised call instead of
     thousands of small ones).
     """
+    operator = psf.operator
+    # The cell's own PSF (with a varying model, not the exposure's centre PSF).
+    cell_exp.psf_image, cell_exp.psf_pixel_scale = operator.psf_image, operator.psf_pixel_scale
     mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
                        operator=operator, unit_noise=unit_noise)
     noise_variance = measurement_variance(mc.noise_variance)
@@ -246,7 +339,7 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
         stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
         out.append(dict(det=det, stamps=stamps, stamp_masks=stamp_masks, origins=origins,
                         centres=positions - origins, ext=ext, mcal_type=mcal_type,
-                        noise_variance=noise_variance[mcal_type]))
+                        noise_variance=noise_variance[mcal_type], psf=psf.columns))
     return out
 
 
@@ -275,6 +368,8 @@ def _measured_rows(part: dict, shapes: dict, exposure_shape, size: int,
     rec["snr_w"] = fixed_weight_snr({**shapes, "x": x_cell, "y": y_cell},
                                     part["noise_variance"], s_pix)
     rec["mcal_type"] = np.full(len(det["x"]), part["mcal_type"], dtype=object)
+    for key, value in part["psf"].items():
+        rec[key] = np.full(len(det["x"]), value)
     return rec
 
 
@@ -336,14 +431,16 @@ def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
     return sum_wi / (np.sqrt(var * np.pi) * s_pix)
 
 
-def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> list:
-    """The cells of an exposure: a list of (owns, extent) (see ``MetadetectConfig.cells``).
+def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> list[Cell]:
+    """The cells of an exposure (see ``MetadetectConfig.cells``), as :class:`Cell`.
 
-    ``owns(ux, uy)`` selects the detections (unsheared exposure pixels) of the cell's core;
-    ``extent`` is the cell's (y0, y1, x0, x1) in the exposure.
+    The PSF reference point of a tile is its core's centre; that of an object cell its seed
+    detection rounded to the nearest pixel (the galaxy; rounding lets the matched variants of
+    a field, whose seeds differ by fractions of a pixel, share the cell's PSF and operator).
     """
     if cfg.cells == "tiles":
-        return [(functools.partial(_box_owns, core), ext)
+        return [Cell(functools.partial(_box_owns, core), ext,
+                     ((core[2] + core[3] - 1) / 2.0, (core[0] + core[1] - 1) / 2.0))
                 for core, ext in cells(exposure.shape, cfg.cell_size, cfg.cell_buffer)]
     good = exposure.good_pixels()
     noise = np.sqrt(exposure.variance) if np.ndim(exposure.variance) == 0 else \
@@ -357,7 +454,8 @@ def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> li
         return []
     tree = cKDTree(seeds)
     extent = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale) + 2 * cfg.object_cell_buffer
-    return [(functools.partial(_nearest_seed_owns, tree, i), ext)
+    return [Cell(functools.partial(_nearest_seed_owns, tree, i), ext,
+                 (float(np.round(seeds[i, 0])), float(np.round(seeds[i, 1]))))
             for i, ext in enumerate(object_cells(seeds, exposure.shape, extent))]
 
 
@@ -443,13 +541,13 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     # One noise-fix field for the whole exposure: a pixel gets the same noise in every cell
     # that contains it, whatever the cells are.
     unit_noise = rng.standard_normal(exposure.shape)
-    # The reconvolution PSF and its kernels are the same for every cell and type: build once.
-    operator = metacal_operator(exposure, cfg)
     size = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale)
     parts, pending, n_pending = [], [], 0
-    for i, (owns, (y0, y1, x0, x1)) in enumerate(layout):
-        new = _detect_cell(exposure.cutout(y0, y1, x0, x1), owns, (y0, y1, x0, x1), cfg, size,
-                           operator, unit_noise[y0:y1, x0:x1])
+    for i, cell in enumerate(layout):
+        # One operator for all cells of a constant PSF; one per cell of a varying one.
+        y0, y1, x0, x1 = cell.extent
+        new = _detect_cell(exposure.cutout(y0, y1, x0, x1), cell.owns, cell.extent, cfg, size,
+                           cell_psf(exposure, cfg, sigma_w, cell), unit_noise[y0:y1, x0:x1])
         pending.extend(new)
         n_pending += sum(len(p["centres"]) for p in new)
         # Measure in batches, so the stamps of a large exposure need not all be in memory.
@@ -462,11 +560,11 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
     # measurement, so one DataFrame is built per exposure.
     cat = pd.DataFrame({k: np.concatenate([part[k] for part in parts]) for k in parts[0]})
-    psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
-                      image_pixel_scale=exposure.pixel_scale, sigma_w_arcsec=sigma_w)
-    for key in ("psf_chi1", "psf_chi2", "psf_psm11", "psf_psm22", "psf_T_pix2",
-                "psf_r2_arcsec2", "p1", "p2"):
-        cat[key] = psf[key]
+    model = exposure.psf_model
+    if not model.is_constant:
+        outside = model.extrapolated(cat["x"].to_numpy(), cat["y"].to_numpy())
+        cat["flags"] = cat["flags"].to_numpy(np.int64) | np.where(
+            outside, FLAGS["PSF_EXTRAPOLATED"], 0)
     meta = exposure.meta
     cat["exposure_id"] = exposure.exposure_id
     cat["field_id"] = str(meta.get("field_id", exposure.exposure_id))
