@@ -32,6 +32,15 @@ STEPS = {
 }
 
 
+def euclid_exposure(size: int = 1000):
+    """The benchmark exposure: Euclid-like (Airy, eps = 0.1), random layout, full population to
+    m = 29, seeded (5527 galaxies at 1000 x 1000)."""
+    cfg = SimConfig.from_dict({"setup": "euclid", "layout": "random", "image_size": size,
+                               "psf_e1": 0.1, "variants": [], "n_fields": 1, "seed": 5})
+    field_id, seed, fcfg = cfg.field_configs()[0]
+    return simulate_field(fcfg, np.random.default_rng(seed), field_id, seed=seed)[0]
+
+
 def profile_run(exposure, config):
     prof = cProfile.Profile(time.process_time)  # CPU time, like the total
     t0 = time.process_time()
@@ -53,10 +62,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=0, help="plain timed runs (default 0)")
     ap.add_argument("--time-only", action="store_true", help="no profiled runs")
     args = ap.parse_args()
-    cfg = SimConfig.from_dict({"setup": "euclid", "layout": "random", "image_size": args.size,
-                               "psf_e1": 0.1, "variants": [], "n_fields": 1, "seed": 5})
-    field_id, seed, fcfg = cfg.field_configs()[0]
-    exposure = simulate_field(fcfg, np.random.default_rng(seed), field_id, seed=seed)[0]
+    exposure = euclid_exposure(args.size)
     md = {"cell_size": args.cell_size}
     cat = run(exposure, config=md, rng=np.random.default_rng(0))  # warm-up: kernels, imports
     n_gal = int(exposure.meta.get("n_galaxies", len(exposure.truth)))
