@@ -142,7 +142,8 @@ def detect(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
 
 
 def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: float,
-                  mask: np.ndarray | None = None, config: DetectConfig | None = None) -> dict:
+                  mask: np.ndarray | None = None, config: DetectConfig | None = None,
+                  select=None) -> dict:
     """Detect objects with sep and measure their AUTO photometry (docs/method.md section 5).
 
     A dict of numpy arrays rather than a DataFrame: MetaDetection calls this for every cell
@@ -163,6 +164,11 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
     mask : (ny, nx) bool array, optional
         True = pixel not used for detection or photometry.
     config : DetectConfig
+    select : callable, optional
+        ``select(x, y) -> bool array``: which of sep's detections (positions as sep gives them)
+        to return. The photometry is run on those only; the duplicate flag still compares
+        every detection (a split's brighter twin may be one not selected). MetaDetection
+        passes its cell-ownership test, which keeps about 40% of a cell's detections.
 
     Returns
     -------
@@ -205,11 +211,18 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
             if "pixel buffer full" not in str(exc) or pixstack >= 2 * data.size:
                 raise
             pixstack = min(4 * pixstack, 2 * data.size)
-    n = len(objs)
-    if n == 0:
+    if len(objs) == 0:
         return _empty_arrays()
     x = objs["x"].astype(np.float64)
     y = objs["y"].astype(np.float64)
+    duplicate = _duplicates(np.where(np.isfinite(x), x, 0.0), np.where(np.isfinite(y), y, 0.0),
+                            objs["flux"], cfg.duplicate_dist)
+    if select is not None:
+        keep = np.asarray(select(x, y), dtype=bool)
+        objs, x, y, duplicate = objs[keep], x[keep], y[keep], duplicate[keep]
+    n = len(objs)
+    if n == 0:
+        return _empty_arrays()
     a = objs["a"].astype(np.float64)
     b = objs["b"].astype(np.float64)
     theta = objs["theta"].astype(np.float64)
@@ -235,7 +248,7 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
     flux = np.where(bad, np.nan, flux)
     ferr = np.where(bad, np.nan, ferr)
     rhalf = np.where(bad, np.nan, rhalf)
-    flags[_duplicates(x, y, objs["flux"], cfg.duplicate_dist)] |= FLAGS["SEP_DEBLEND_DUPLICATE"]
+    flags[duplicate] |= FLAGS["SEP_DEBLEND_DUPLICATE"]
     with np.errstate(divide="ignore", invalid="ignore"):
         mag = np.where(flux > 0, zero_point - 2.5 * np.log10(np.where(flux > 0, flux, 1.0)),
                        np.nan)

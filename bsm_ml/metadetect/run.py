@@ -199,6 +199,14 @@ def _box_owns(core, ux, uy):
             & (ux >= core[2] - 0.5) & (ux < core[3] - 0.5))
 
 
+def _owned(owns, inverse, centre, origin, x, y):
+    """``owns`` applied to positions (x, y) of a sheared cell image: mapped back through the
+    shear (``inverse`` = S^-1) about the cell ``centre`` (xc, yc), then shifted by the cell's
+    ``origin`` (x0, y0) to exposure pixels."""
+    ux, uy = _unshear(x, y, inverse, *centre)
+    return owns(ux + origin[0], uy + origin[1])
+
+
 def _nearest_seed_owns(tree, index, ux, uy):
     """Detections whose nearest seed is seed ``index`` (the Voronoi core of its cell)."""
     return tree.query(np.column_stack([ux, uy]))[1] == index
@@ -325,16 +333,14 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
     out = []
     for mcal_type in MCAL_TYPES:
         image = mc.images[mcal_type]
+        # The ownership test before sep's photometry, which then runs on the kept rows only.
+        select = functools.partial(_owned, owns, operator.inverse_shear(mcal_type), (xc, yc),
+                                   (ext[2], ext[0]))
         det = detect_arrays(image, np.sqrt(noise_variance[mcal_type]),
                             pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
-                            mask=mc.mask, config=cfg.detect)
+                            mask=mc.mask, config=cfg.detect, select=select)
         if len(det["x"]) == 0:
             continue
-        ux, uy = _unshear(det["x"], det["y"], operator.inverse_shear(mcal_type), xc, yc)
-        keep = owns(ux + ext[2], uy + ext[0])
-        if not keep.any():
-            continue
-        det = {c: v[keep] for c, v in det.items()}
         positions = np.column_stack([det["x"], det["y"]])
         stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
         out.append(dict(det=det, stamps=stamps, stamp_masks=stamp_masks, origins=origins,
