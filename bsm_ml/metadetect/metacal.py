@@ -65,7 +65,7 @@ from bsm_ml.catalog import MCAL_TYPES
 
 __all__ = [
     "MCAL_TYPES", "MetacalError", "MetacalOperator", "MetacalResult", "metacal_images",
-    "metacalibrate", "metacal_galsim_reference", "mcal_shears",
+    "metacalibrate", "metacalibrate_many", "metacal_galsim_reference", "mcal_shears",
 ]
 
 
@@ -608,22 +608,70 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
     -------
     MetacalResult
     """
-    _check_exposure(exposure)
+    return metacalibrate_many([exposure], step=step, target=target, fixnoise=fixnoise, rng=rng,
+                              method=method, operator=operator,
+                              unit_noises=None if unit_noise is None else [unit_noise])[0]
+
+
+def metacalibrate_many(exposures, *, step: float = 0.01, target: str = "dilate",
+                       fixnoise: bool = True, rng: np.random.Generator | None = None,
+                       method: str = "fourier", operator: MetacalOperator | None = None,
+                       unit_noises=None) -> list[MetacalResult]:
+    """:func:`metacalibrate` of several exposures (cells) with one PSF, one result each.
+
+    The same images as one :func:`metacalibrate` call per exposure, computed together: the
+    inputs of one shape (every cell's image and its noise-fix image) share one sparse
+    resampling product per type (:meth:`MetacalOperator.apply_all`), which for the small cells
+    of MetaDetection costs a quarter of one product per cell. ``operator`` (built from the first
+    exposure if None) must match every exposure's PSF; ``unit_noises`` is None (draws from
+    ``rng``, one per exposure in order) or one field per exposure.
+    """
+    exposures = list(exposures)
+    if unit_noises is not None and len(unit_noises) != len(exposures):
+        raise MetacalError(f"unit_noises has {len(unit_noises)} fields for {len(exposures)} "
+                           f"exposures")
+    if method not in ("fourier", "galsim"):
+        raise MetacalError(f"method must be 'fourier' or 'galsim', got {method!r}")
+    for exposure in exposures:
+        _check_exposure(exposure)
+    if operator is None and exposures:
+        operator = MetacalOperator(exposures[0].psf_image, exposures[0].psf_pixel_scale,
+                                   exposures[0].pixel_scale, step=step, target=target)
+    prepared = [_metacal_inputs(e, operator, step, target, fixnoise, rng,
+                                None if unit_noises is None else unit_noises[i])
+                for i, e in enumerate(exposures)]
+    inputs = [im for p in prepared for im in p["inputs"]]
+    if method == "galsim":
+        outputs = [metacal_galsim_reference(im, operator) for im in inputs]
+    else:
+        outputs = [None] * len(inputs)
+        by_shape = {}
+        for i, im in enumerate(inputs):
+            by_shape.setdefault(im.shape, []).append(i)
+        for index in by_shape.values():
+            for i, out in zip(index, operator.apply_all([inputs[i] for i in index])):
+                outputs[i] = out
+    results, i = [], 0
+    for p in prepared:
+        n = len(p["inputs"])
+        results.append(_metacal_result(p, outputs[i:i + n], operator, step, target, fixnoise))
+        i += n
+    return results
+
+
+def _metacal_inputs(exposure, operator, step, target, fixnoise, rng, unit_noise) -> dict:
+    """Checked inputs of one exposure: its image (bad pixels zeroed) and, with the fix, the
+    90-degree-rotated noise image; plus what :func:`_metacal_result` needs."""
     if unit_noise is not None and np.shape(unit_noise) != np.shape(exposure.image):
         raise MetacalError(f"unit_noise has shape {np.shape(unit_noise)}, the image "
                            f"{np.shape(exposure.image)}")
     if fixnoise and unit_noise is None and not isinstance(rng, np.random.Generator):
         raise MetacalError("fixnoise=True needs rng, a numpy.random.Generator (the noise image "
                            f"must be reproducible); got {type(rng).__name__}")
-    if method not in ("fourier", "galsim"):
-        raise MetacalError(f"method must be 'fourier' or 'galsim', got {method!r}")
-    if operator is None:
-        operator = MetacalOperator(exposure.psf_image, exposure.psf_pixel_scale,
-                                   exposure.pixel_scale, step=step, target=target)
-    elif (operator.step != step or operator.target != target
-          or operator.pixel_scale != exposure.pixel_scale
-          or operator.psf_image.shape != np.shape(exposure.psf_image)
-          or not np.array_equal(operator.psf_image, exposure.psf_image)):
+    if (operator.step != step or operator.target != target
+            or operator.pixel_scale != exposure.pixel_scale
+            or operator.psf_image.shape != np.shape(exposure.psf_image)
+            or not np.array_equal(operator.psf_image, exposure.psf_image)):
         raise MetacalError("operator was built for another PSF, pixel scale, step or target")
 
     image = np.asarray(exposure.image, dtype=np.float64)
@@ -641,17 +689,17 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
             unit_noise = rng.standard_normal(image.shape)
         noise = unit_noise * np.sqrt(np.where(good, var_map, 0.0))
         inputs.append(np.ascontiguousarray(np.rot90(noise)))
-    if method == "galsim":
-        outputs = [metacal_galsim_reference(im, operator) for im in inputs]
-    elif image.shape[0] == image.shape[1]:
-        outputs = operator.apply_all(inputs)
-    else:
-        outputs = [operator.apply_all([im])[0] for im in inputs]
+    return dict(inputs=inputs, good=good, variance=variance, var_map=var_map)
+
+
+def _metacal_result(prepared, outputs, operator, step, target, fixnoise) -> MetacalResult:
+    """The MetacalResult of one exposure from the MetaCalibration images of its inputs."""
     images = outputs[0]
     if fixnoise:
         for t in MCAL_TYPES:
             images[t] = images[t] + np.rot90(outputs[1][t], k=-1)
 
+    variance, var_map, good = prepared["variance"], prepared["var_map"], prepared["good"]
     factor = 2.0 if fixnoise else 1.0
     scalar = np.ndim(variance) == 0
     noise_variance = {t: factor * operator.noise_gain(t) * (float(variance) if scalar
@@ -659,10 +707,10 @@ def metacalibrate(exposure, *, step: float = 0.01, target: str = "dilate",
                       for t in MCAL_TYPES}
 
     if good.all():
-        out_mask = np.zeros(image.shape, dtype=bool)
+        out_mask = np.zeros(good.shape, dtype=bool)
     else:
         # Footprint of masked pixels: impulse-response radius plus the largest shear move.
-        shift = abs(step) * 0.5 * np.hypot(*image.shape) * 1.01 + 1.0
+        shift = abs(step) * 0.5 * np.hypot(*good.shape) * 1.01 + 1.0
         dist = ndimage.distance_transform_edt(good)
         out_mask = dist <= operator.mask_radius + shift
     return MetacalResult(images=images, psf_image=operator.psf_meta_image,

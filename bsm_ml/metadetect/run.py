@@ -32,7 +32,7 @@ from bsm_ml.exposure import Exposure
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
-from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate
+from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate_many
 from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
@@ -312,9 +312,32 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
 _STAMPS_PER_BATCH = 1024
 
 
-def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int,
-                 psf: CellPSF, unit_noise: np.ndarray) -> list[dict]:
-    """Detections and stamps of one cell's five images (positions in cell pixels).
+#: Cells MetaCalibrated together (one sparse resampling product per type and PSF for all of
+#: them; about 60 MB of intermediate arrays for 67-pixel cells).
+_CELLS_PER_BATCH = 64
+
+
+def _metacal_cells(cutouts: list, operators: list, unit_noises: list,
+                   cfg: MetadetectConfig) -> list:
+    """The MetacalResult of every cell, computed together for the cells that share an operator
+    (:func:`metacalibrate_many`); in the order of ``cutouts``."""
+    results = [None] * len(cutouts)
+    groups = {}
+    for i, op in enumerate(operators):
+        groups.setdefault(id(op), []).append(i)
+    for index in groups.values():
+        mcs = metacalibrate_many([cutouts[i] for i in index], step=cfg.step, target=cfg.target,
+                                 fixnoise=cfg.fixnoise, operator=operators[index[0]],
+                                 unit_noises=[unit_noises[i] for i in index])
+        for i, mc in zip(index, mcs):
+            results[i] = mc
+    return results
+
+
+def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size: int,
+                 psf: CellPSF) -> list[dict]:
+    """Detections and stamps of one cell's five MetaCalibration images ``mc`` (positions in
+    cell pixels).
 
     ``owns(ux, uy)`` says which detections, mapped back through the MetaCalibration shear to
     exposure pixels, belong to this cell's core. Each part holds the kept detections' sep
@@ -323,10 +346,6 @@ def _detect_cell(cell_exp: Exposure, owns, ext, cfg: MetadetectConfig, size: int
     thousands of small ones).
     """
     operator = psf.operator
-    # The cell's own PSF (with a varying model, not the exposure's centre PSF).
-    cell_exp.psf_image, cell_exp.psf_pixel_scale = operator.psf_image, operator.psf_pixel_scale
-    mc = metacalibrate(cell_exp, step=cfg.step, target=cfg.target, fixnoise=cfg.fixnoise,
-                       operator=operator, unit_noise=unit_noise)
     noise_variance = measurement_variance(mc.noise_variance)
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
@@ -549,18 +568,30 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     unit_noise = rng.standard_normal(exposure.shape)
     size = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale)
     parts, pending, n_pending = [], [], 0
-    for i, cell in enumerate(layout):
+    for b0 in range(0, len(layout), _CELLS_PER_BATCH):
+        batch = layout[b0:b0 + _CELLS_PER_BATCH]
         # One operator for all cells of a constant PSF; one per cell of a varying one.
-        y0, y1, x0, x1 = cell.extent
-        new = _detect_cell(exposure.cutout(y0, y1, x0, x1), cell.owns, cell.extent, cfg, size,
-                           cell_psf(exposure, cfg, sigma_w, cell), unit_noise[y0:y1, x0:x1])
-        pending.extend(new)
-        n_pending += sum(len(p["centres"]) for p in new)
-        # Measure in batches, so the stamps of a large exposure need not all be in memory.
-        if pending and (i == len(layout) - 1 or n_pending >= _STAMPS_PER_BATCH):
-            parts.extend(_measure_parts(pending, exposure.shape, size, exposure.pixel_scale,
-                                        sigma_w))
-            pending, n_pending = [], 0
+        psfs = [cell_psf(exposure, cfg, sigma_w, cell) for cell in batch]
+        cutouts = []
+        for cell, psf in zip(batch, psfs):
+            cell_exp = exposure.cutout(*cell.extent)
+            # The cell's own PSF (with a varying model, not the exposure's centre PSF).
+            cell_exp.psf_image = psf.operator.psf_image
+            cell_exp.psf_pixel_scale = psf.operator.psf_pixel_scale
+            cutouts.append(cell_exp)
+        mcs = _metacal_cells(cutouts, [psf.operator for psf in psfs],
+                             [unit_noise[y0:y1, x0:x1] for y0, y1, x0, x1 in
+                              (cell.extent for cell in batch)], cfg)
+        for j, (cell, cell_exp, mc, psf) in enumerate(zip(batch, cutouts, mcs, psfs)):
+            new = _detect_cell(cell_exp, mc, cell.owns, cell.extent, cfg, size, psf)
+            pending.extend(new)
+            n_pending += sum(len(p["centres"]) for p in new)
+            # Measure in batches, so the stamps of a large exposure need not all be in memory.
+            last = b0 + j == len(layout) - 1
+            if pending and (last or n_pending >= _STAMPS_PER_BATCH):
+                parts.extend(_measure_parts(pending, exposure.shape, size,
+                                            exposure.pixel_scale, sigma_w))
+                pending, n_pending = [], 0
     if not parts:
         return empty_catalogue()
     # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
