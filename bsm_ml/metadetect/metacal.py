@@ -394,24 +394,24 @@ class MetacalOperator:
 
     def _kept_modes(self, f: np.ndarray, padded) -> np.ndarray:
         """The k-modes the kernels keep (|q| <= q_cut, the same for every type), gathered from
-        the rfft2 ``f`` of an image zero-padded to ``padded``."""
+        the rfft2s ``f`` (n, ...) of n images zero-padded to ``padded``."""
         kern, _, gth = self._kernel(padded, "noshear")
-        spec = np.empty(kern.shape, dtype=np.complex128)
+        spec = np.empty((len(f),) + kern.shape, dtype=np.complex128)
         nd = gth["n_direct"]
-        spec[:, :nd] = f[gth["ky"][:, None], gth["kx_direct"][None, :]]
-        spec[:, nd:] = np.conj(f[gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
+        spec[:, :, :nd] = f[:, gth["ky"][:, None], gth["kx_direct"][None, :]]
+        spec[:, :, nd:] = np.conj(f[:, gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
         return spec
 
     def _fine_coefficients(self, modes: np.ndarray, padded, mcal_type: str) -> np.ndarray:
-        """Q_t on the oversampled grid (B-spline coefficients for the sheared types) from an
-        image's :meth:`_kept_modes`."""
+        """Q_t on the oversampled grid (B-spline coefficients for the sheared types), (n, fy, fx),
+        from n images' :meth:`_kept_modes` (one batched inverse FFT)."""
         kern, ky_max, _ = self._kernel(padded, mcal_type)
         spec = modes * kern
         s = self.oversample
         fy, fx = s * padded[0], s * padded[1]
-        z = np.zeros((fy, fx // 2 + 1), dtype=np.complex128)
-        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
-        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
+        z = np.zeros((len(modes), fy, fx // 2 + 1), dtype=np.complex128)
+        z[:, :ky_max + 1, :kern.shape[1]] = spec[:, :ky_max + 1]
+        z[:, fy - ky_max:, :kern.shape[1]] = spec[:, ky_max + 1:]
         return sfft.irfft2(z, s=(fy, fx))
 
     def _resampler(self, shape, mcal_type: str):
@@ -427,19 +427,19 @@ class MetacalOperator:
     def apply_all(self, images: list) -> list[dict]:
         """MetaCalibration images of every type for several finite images of one shape.
 
-        Returns one ``{type: image}`` per input. Each input is Fourier transformed once for
-        all five types, and the sheared types resample all inputs in one sparse product.
+        Returns one ``{type: image}`` per input. The inputs are Fourier transformed once for
+        all five types (one batched FFT), each type's fine-grid coefficients are one batched
+        inverse FFT, and the sheared types resample all inputs in one sparse product.
         """
         images = [np.asarray(im, dtype=np.float64) for im in images]
         shape = images[0].shape
         if any(im.shape != shape for im in images):
             raise MetacalError("apply_all: the images must have one shape")
         padded = self._padded_shape(shape)
-        modes = [self._kept_modes(sfft.rfft2(im, s=padded), padded) for im in images]
+        modes = self._kept_modes(sfft.rfft2(np.stack(images), s=padded), padded)
         out = [{} for _ in images]
         for t in MCAL_TYPES:
-            pixels = self._to_pixels([self._fine_coefficients(m, padded, t) for m in modes],
-                                     shape, t)
+            pixels = self._to_pixels(self._fine_coefficients(modes, padded, t), shape, t)
             for o, p in zip(out, pixels):
                 o[t] = p
         return out
@@ -451,18 +451,17 @@ class MetacalOperator:
         """
         image = np.asarray(image, dtype=np.float64)
         padded = self._padded_shape(image.shape)
-        modes = self._kept_modes(sfft.rfft2(image, s=padded), padded)
-        return self._to_pixels([self._fine_coefficients(modes, padded, mcal_type)],
+        modes = self._kept_modes(sfft.rfft2(image[None], s=padded), padded)
+        return self._to_pixels(self._fine_coefficients(modes, padded, mcal_type),
                                image.shape, mcal_type)[0]
 
-    def _to_pixels(self, coeffs: list, shape, mcal_type: str) -> list:
-        """Output images of ``shape`` from fine-grid coefficients (one sparse product for all
-        of them; noshear's output pixels are fine-grid nodes and need no resampling)."""
+    def _to_pixels(self, coeffs: np.ndarray, shape, mcal_type: str) -> list:
+        """Output images of ``shape`` from fine-grid coefficients (n, fy, fx) (one sparse product
+        for all n; noshear's output pixels are fine-grid nodes and need no resampling)."""
         s = self.oversample
         if mcal_type == "noshear":
-            return [np.ascontiguousarray(c[:shape[0] * s:s, :shape[1] * s:s]) for c in coeffs]
-        values = self._resampler(shape, mcal_type) @ np.stack([c.ravel() for c in coeffs],
-                                                               axis=1)
+            return list(np.ascontiguousarray(coeffs[:, :shape[0] * s:s, :shape[1] * s:s]))
+        values = self._resampler(shape, mcal_type) @ coeffs.reshape(len(coeffs), -1).T
         return [v.reshape(shape) for v in values.T]
 
     def impulse_response(self, mcal_type: str) -> np.ndarray:
