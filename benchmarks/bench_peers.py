@@ -25,8 +25,11 @@ Codes:
   Settings (not tuned): the detection/measurement kernel sigma = 0.2 arcsec (the project's
   weight width), peak S/N >= 5 (the project's seed threshold), thresholds omega_f = 0.218,
   omega_v = 0.011 (AnaCal's blended-galaxy example, defined at its reference zero point and
-  rescaled by the Task to ours), 64-pixel stamps, 250-pixel cells with 80 pixels of overlap; the
-  PSF is the stored effective PSF sampled at the image pixels.
+  rescaled by the Task to ours), 64-pixel stamps, 250-pixel cells with 80 pixels of overlap,
+  FPFS at the detected centres without AnaCal's Gaussian model fit (``num_epochs=0,
+  force_center=True``, as in its blended-galaxy example: the fit has no counterpart in the
+  project and costs 4x the rest); the PSF is the stored effective PSF sampled at the image
+  pixels.
 """
 
 import os
@@ -102,6 +105,7 @@ class AnaCalCode:
                       * np.sqrt(self.variance)).astype(np.float32)
         self.task = anacal.task.Task(scale=p, sigma_arcsec=0.2, snr_peak_min=5.0,
                                      omega_f=0.218, omega_v=0.011, stamp_size=64,
+                                     num_epochs=0, force_center=True,
                                      mag_zero=float(exposure.zero_point))
         ny, nx = self.image.shape
         self.cells = anacal.geometry.get_cell_list(img_nx=nx, img_ny=ny, cell_nx=250,
