@@ -137,3 +137,35 @@ def test_stamps_round_trip_positions_and_mask_edges():
         assert np.array_equal(stamps[k][ys, xs], image[ys + origins[k, 1], xs + origins[k, 0]])
     assert masks[1, c, c]                                      # the masked pixel
     assert masks[2, -1, :].all() and masks[2, :, 0].any()      # beyond the edges
+
+
+def test_stamps_from_an_image_stack_equal_stamps_from_each_image():
+    rng = np.random.default_rng(9)
+    images = rng.normal(size=(3, 40, 50))
+    mask = rng.random((40, 50)) < 0.05
+    pos = np.array([[10.2, 5.7], [30.0, 20.0], [0.4, 39.4], [49.0, 0.0], [25.5, 12.5]])
+    index = np.array([2, 0, 1, 2, 0])
+    stamps, masks, origins = cut_stamps(images, pos, 21, mask=mask, image_index=index)
+    for k in range(len(pos)):
+        one = cut_stamps(images[index[k]], pos[k:k + 1], 21, mask=mask)
+        assert np.array_equal(stamps[k], one[0][0]) and np.array_equal(masks[k], one[1][0])
+        assert np.array_equal(origins[k], one[2][0])
+    with pytest.raises(ValueError, match="image_index"):
+        cut_stamps(images[0], pos, 21, image_index=index)
+
+
+def test_duplicate_pairs_equal_a_kd_tree_search():
+    """The all-pairs search of small tables and the k-d tree of large ones find the same
+    pairs as scipy's query_pairs."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(10)
+    for n in (2, 30, 300):
+        x, y = rng.uniform(0, np.sqrt(n) * 2, (2, n))
+        flux = rng.uniform(0, 1, n)
+        expected = np.zeros(n, bool)
+        pairs = cKDTree(np.column_stack([x, y])).query_pairs(1.0, output_type="ndarray")
+        if len(pairs):
+            i, j = pairs[:, 0], pairs[:, 1]
+            expected[np.where(flux[i] >= flux[j], j, i)] = True
+        assert np.array_equal(detect_mod._duplicates(x, y, flux, 1.0), expected)
+        assert n < 30 or expected.any()

@@ -8,7 +8,7 @@ from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import measure_stamps
 from bsm_ml.metadetect.metacal import metacalibrate
-from bsm_ml.metadetect.run import MetadetectConfig, cells, run
+from bsm_ml.metadetect.run import MetadetectConfig, cell_layout, cells, run
 
 SCALE = 0.1
 
@@ -86,6 +86,27 @@ def test_close_pair_each_kept_once_in_object_cells():
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
                    variance=1.0, meta={"exposure_id": "pair", "sigma_w_arcsec": 0.2})
     _assert_each_found_once(run(exp, rng=np.random.default_rng(1)), positions)
+
+
+def test_object_cell_ownership_is_the_nearest_seed_of_all():
+    """Each object cell tests ownership against the seeds near it only; for points anywhere
+    in its cell (and a pixel beyond) that gives the nearest seed of the whole exposure, also
+    for cells shifted inwards at the edges."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(12)
+    positions = rng.uniform(2, 248, size=(40, 2))
+    img, psf = _field(rng, n=250, positions=positions)
+    img += rng.normal(0, 1.0, img.shape)
+    exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
+                   variance=1.0, meta={"exposure_id": "dense", "sigma_w_arcsec": 0.2})
+    layout = cell_layout(exp, MetadetectConfig(), 0.2)
+    seeds = np.array([cell.owns.args[0][cell.owns.args[1]] for cell in layout])
+    assert len(seeds) > 20
+    tree = cKDTree(seeds)
+    for i, cell in enumerate(layout):
+        y0, y1, x0, x1 = cell.extent
+        ux, uy = rng.uniform(x0 - 1.5, x1 + 0.5, 400), rng.uniform(y0 - 1.5, y1 + 0.5, 400)
+        np.testing.assert_array_equal(cell.owns(ux, uy), tree.query(np.column_stack([ux, uy]))[1] == i)
 
 
 def _assert_each_found_once(cat, positions):

@@ -264,15 +264,21 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
 
 def _duplicates(x, y, flux, dist) -> np.ndarray:
     """Detections within ``dist`` pixels of a brighter one (ties: the later index)."""
-    from scipy.spatial import cKDTree
-    dup = np.zeros(len(x), dtype=bool)
-    if len(x) < 2 or dist <= 0:
+    n = len(x)
+    dup = np.zeros(n, dtype=bool)
+    if n < 2 or dist <= 0:
         return dup
-    pairs = cKDTree(np.column_stack([x, y])).query_pairs(dist, output_type="ndarray")
-    if len(pairs):
+    if n <= 256:
+        # All pairs at once: a MetaDetection cell has tens of detections, and building a
+        # k-d tree per call cost more than the pairs.
+        i, j = np.triu_indices(n, k=1)
+        close = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 <= dist * dist
+        i, j = i[close], j[close]
+    else:
+        from scipy.spatial import cKDTree
+        pairs = cKDTree(np.column_stack([x, y])).query_pairs(dist, output_type="ndarray")
         i, j = pairs[:, 0], pairs[:, 1]
-        fainter = np.where(flux[i] >= flux[j], j, i)
-        dup[fainter] = True
+    dup[np.where(flux[i] >= flux[j], j, i)] = True
     return dup
 
 
@@ -288,17 +294,20 @@ def stamp_size(sigma_w_arcsec: float, pixel_scale: float, nsigma: float = 5.0,
     return 2 * int(np.ceil(nsigma * sigma_w_arcsec / pixel_scale + margin_pix)) + 1
 
 
-def cut_stamps(image: np.ndarray, positions, size: int, mask: np.ndarray | None = None):
+def cut_stamps(image: np.ndarray, positions, size: int, mask: np.ndarray | None = None,
+               image_index=None):
     """Stamps of ``size`` x ``size`` pixels around ``positions``, vectorised over stamps.
 
     Parameters
     ----------
-    image : (ny, nx) array
+    image : (ny, nx) array, or (n, ny, nx) with ``image_index``
     positions : (N, 2) array of (x, y) pixel positions (x = column, 0-based)
     size : int
         Stamp side in pixels (odd: the position's nearest pixel is the central one).
     mask : (ny, nx) bool array, optional
-        True = bad pixel.
+        True = bad pixel (the same mask for every image of a stack).
+    image_index : (N,) int array, optional
+        Which image of the stack ``image`` each stamp is cut from.
 
     Returns
     -------
@@ -314,7 +323,14 @@ def cut_stamps(image: np.ndarray, positions, size: int, mask: np.ndarray | None 
         raise ValueError(f"stamp size must be positive, got {size}")
     if not np.all(np.isfinite(pos)):
         raise ValueError("positions must be finite")
-    ny, nx = img.shape
+    if image_index is None:
+        img, index = img[None], np.zeros(len(pos), dtype=np.int64)
+    else:
+        index = np.asarray(image_index, dtype=np.int64)
+        if img.ndim != 3 or index.shape != (len(pos),):
+            raise ValueError(f"image_index needs an (n, ny, nx) image stack and one index per "
+                             f"position, got shapes {img.shape} and {index.shape}")
+    ny, nx = img.shape[1:]
     origins = (np.floor(pos + 0.5).astype(np.int64) - size // 2)
     off = np.arange(size)
     cols = origins[:, 0, None] + off          # (N, size)
@@ -322,7 +338,7 @@ def cut_stamps(image: np.ndarray, positions, size: int, mask: np.ndarray | None 
     inside = ((rows >= 0) & (rows < ny))[:, :, None] & ((cols >= 0) & (cols < nx))[:, None, :]
     r = np.clip(rows, 0, ny - 1)[:, :, None]
     c = np.clip(cols, 0, nx - 1)[:, None, :]
-    stamps = np.where(inside, img[r, c], 0.0)
+    stamps = np.where(inside, img[index[:, None, None], r, c], 0.0)
     masks = ~inside
     if mask is not None:
         masks |= np.asarray(mask, dtype=bool)[r, c]

@@ -207,9 +207,16 @@ def _owned(owns, inverse, centre, origin, x, y):
     return owns(ux + origin[0], uy + origin[1])
 
 
-def _nearest_seed_owns(tree, index, ux, uy):
-    """Detections whose nearest seed is seed ``index`` (the Voronoi core of its cell)."""
-    return tree.query(np.column_stack([ux, uy]))[1] == index
+def _nearest_seed_owns(candidates, index, ux, uy):
+    """Detections whose nearest seed is ``candidates[index]`` (the Voronoi core of its cell).
+
+    ``candidates`` (m, 2): the seeds that can be nearer than that one to a detection of its
+    cell (:func:`cell_layout`); a brute-force search over them is a tenth of the cost of a
+    k-d tree query per call.
+    """
+    d2 = ((np.asarray(ux)[:, None] - candidates[None, :, 0]) ** 2
+          + (np.asarray(uy)[:, None] - candidates[None, :, 1]) ** 2)
+    return np.argmin(d2, axis=1) == index
 
 
 @functools.lru_cache(maxsize=8)
@@ -350,21 +357,29 @@ def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size:
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
     out = []
-    for mcal_type in MCAL_TYPES:
-        image = mc.images[mcal_type]
+    for i, mcal_type in enumerate(MCAL_TYPES):
         # The ownership test before sep's photometry, which then runs on the kept rows only.
         select = functools.partial(_owned, owns, operator.inverse_shear(mcal_type), (xc, yc),
                                    (ext[2], ext[0]))
-        det = detect_arrays(image, np.sqrt(noise_variance[mcal_type]),
+        det = detect_arrays(mc.images[mcal_type], np.sqrt(noise_variance[mcal_type]),
                             pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
                             mask=mc.mask, config=cfg.detect, select=select)
         if len(det["x"]) == 0:
             continue
-        positions = np.column_stack([det["x"], det["y"]])
-        stamps, stamp_masks, origins = cut_stamps(image, positions, size, mask=mc.mask)
-        out.append(dict(det=det, stamps=stamps, stamp_masks=stamp_masks, origins=origins,
-                        centres=positions - origins, ext=ext, mcal_type=mcal_type,
-                        noise_variance=noise_variance[mcal_type], psf=psf.columns))
+        out.append(dict(det=det, positions=np.column_stack([det["x"], det["y"]]), image_index=i,
+                        ext=ext, mcal_type=mcal_type, noise_variance=noise_variance[mcal_type],
+                        psf=psf.columns))
+    if out:
+        # The stamps of the five images in one call.
+        images = np.stack([mc.images[t] for t in MCAL_TYPES])
+        counts = [len(p["positions"]) for p in out]
+        stamps, stamp_masks, origins = cut_stamps(
+            images, np.concatenate([p["positions"] for p in out]), size, mask=mc.mask,
+            image_index=np.repeat([p["image_index"] for p in out], counts))
+        bounds = np.cumsum([0] + counts)
+        for p, i0, i1 in zip(out, bounds[:-1], bounds[1:]):
+            p.update(stamps=stamps[i0:i1], stamp_masks=stamp_masks[i0:i1],
+                     origins=origins[i0:i1], centres=p["positions"] - origins[i0:i1])
     return out
 
 
@@ -477,11 +492,15 @@ def cell_layout(exposure: Exposure, cfg: MetadetectConfig, sigma_w: float) -> li
     seeds = np.column_stack([det["x"][keep], det["y"][keep]])
     if len(seeds) == 0:
         return []
-    tree = cKDTree(seeds)
     extent = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale) + 2 * cfg.object_cell_buffer
-    return [Cell(functools.partial(_nearest_seed_owns, tree, i), ext,
+    # A detection of cell i lies inside the cell (moved by the shear by < 1 pixel), at most
+    # the cell's diagonal from seed i, so a seed nearer to it lies within twice that of seed i.
+    reach = 2.0 * (np.sqrt(2.0) * extent + 2.0)
+    neighbours = cKDTree(seeds).query_ball_point(seeds, reach, return_sorted=True)
+    return [Cell(functools.partial(_nearest_seed_owns, seeds[nb], nb.index(i)), ext,
                  (float(np.round(seeds[i, 0])), float(np.round(seeds[i, 1]))))
-            for i, ext in enumerate(object_cells(seeds, exposure.shape, extent))]
+            for i, (nb, ext) in enumerate(zip(neighbours,
+                                              object_cells(seeds, exposure.shape, extent)))]
 
 
 def _stamp_pixels(cfg: MetadetectConfig, sigma_w: float, pixel_scale: float) -> int:
