@@ -146,3 +146,54 @@ def test_airy_whose_fft_grid_hits_galsims_nan_ring_is_redrawn():
     # A fresh profile: GalSim keeps what a drawing at other GSParams computed on the object.
     ref_img = effective_psf_image(nearby.galsim(), pixel, oversampling, stamp)
     np.testing.assert_allclose(psf_img, ref_img, rtol=0, atol=1e-5 * ref_img.max())
+
+
+def test_variation_pattern_at_the_corners():
+    from bsm_ml.sim.psf import PSFVariation
+
+    var = PSFVariation.from_dict({"e1": {"x": 0.12, "yy": 0.08}, "e2": {"xy": 0.2},
+                                  "size": {"y": 0.1}})
+    base = PSFSpec("moffat", e1=0.01, e2=0.0, size_scale=1.5)
+    n = 101                                       # u, v = -1/2 at pixel 0, +1/2 at pixel 100
+    s = var.spec_at(base, 100.0, 0.0, n)          # u = 1/2, v = -1/2
+    assert s.e1 == pytest.approx(0.01 + 0.06 + 0.02)
+    assert s.e2 == pytest.approx(0.2 * -0.25)
+    assert s.size_scale == pytest.approx(1.5 * (1 - 0.05))
+    c = var.spec_at(base, 50.0, 50.0, n)
+    assert (c.e1, c.e2, c.size_scale) == (0.01, 0.0, 1.5)
+    m = var.with_sign(-1).spec_at(base.with_sign(-1), 100.0, 0.0, n)
+    assert (m.e1, m.e2) == pytest.approx((-s.e1, -s.e2))
+    assert PSFVariation.from_dict({"e1": {"x": 0.0}}) is None
+
+
+@pytest.mark.parametrize("pattern, tol_peak, tol_chi", [
+    ({"e1": {"x": 0.12}}, 5e-5, 2e-6),
+    ({"e1": {"xx": 0.2, "yy": -0.2}, "e2": {"xy": 0.4}, "size": {"x": 0.1}}, 3e-4, 3e-5),
+])
+def test_psfex_model_of_a_varying_psf_reproduces_the_drawn_psf(tmp_path, pattern, tol_peak,
+                                                              tol_chi):
+    """The simulation's PSFEx fit (degree 4) against the drawn effective PSF at positions that
+    are not fit nodes; then the file written with astropy, read back by GalSim, gives the
+    same model to 1e-6 of the peak."""
+    from bsm_ml.measure import measure_psf
+    from bsm_ml.psfmodel import read_psf_model, write_psfex
+    from bsm_ml.sim.psf import PSFVariation, varying_psf_model
+
+    var = PSFVariation.from_dict(pattern)
+    base = PSFSpec("moffat", fwhm_arcsec=0.7, beta=2.0)
+    n = 300
+    model = varying_psf_model(base, var, n, 0.2, 1, 41, 4)
+    h = model.hdu.header
+    path = write_psfex(tmp_path / "sim.psf", model.hdu.data["PSF_MASK"][0], degree=4,
+                       poly_zero=(h["POLZERO1"], h["POLZERO2"]),
+                       poly_scale=(h["POLSCAL1"], h["POLSCAL2"]), psf_samp=h["PSF_SAMP"])
+    back = read_psf_model(path, image_pixel_scale=0.2)
+    for x, y in ((0.0, 0.0), (299.0, 150.0), (75.0, 220.0), (160.0, 10.0)):
+        truth = effective_psf_image(var.spec_at(base, x, y, n).galsim(), 0.2, 1, 41)
+        got = model.image_at(x, y)
+        assert np.abs(got - truth).max() < tol_peak * truth.max()
+        a, b = (measure_psf(im, psf_pixel_scale=0.2, image_pixel_scale=0.2, sigma_w_arcsec=0.6)
+                for im in (truth, got))
+        assert abs(a["psf_chi1"] - b["psf_chi1"]) < tol_chi
+        assert abs(a["psf_chi2"] - b["psf_chi2"]) < tol_chi
+        assert np.abs(back.image_at(x, y) - got).max() < 1e-6 * got.max()

@@ -168,3 +168,44 @@ def test_45_degree_shear_has_exactly_zero_g1():
                           variants=["shear_sign"])
     for e in exposures:
         assert e.meta["true_g1"] == 0.0 and abs(e.meta["true_g2"]) == 0.02
+
+
+def test_varying_psf_each_galaxy_drawn_with_the_psf_at_its_position():
+    """Ground Moffat with e1 from -0.06 (x = 0) to +0.06 (x = n - 1): every isolated galaxy
+    is GalSim's drawing with the Moffat sheared by e1(x) at its own x (psf_sign -1 flips the
+    pattern), to the set-up's drawing accuracy; with the centre's PSF instead it is 100x worse.
+    The exposure carries the PSFEx model of the field."""
+    from bsm_ml.psfmodel import PSFExModel
+
+    exps, cfg = _field(noise=False, setup="ground", image_size=100, psf_e1=0.0, psf_e2=0.0,
+                       variants=["psf_sign"], psf_variation={"e1": {"x": 0.12}},
+                       psf_model_degree=2, grid_faint_mag_limit=21.0)
+    n = cfg.image_size
+
+    def reference(e, local):
+        img = galsim.ImageD(n, n, xmin=0, ymin=0, scale=0.2)
+        for _, g in e.truth.iterrows():
+            e1 = e.meta["psf_sign"] * 0.12 * (g.x - (n - 1) / 2) / (n - 1) if local else 0.0
+            psf = galsim.Moffat(beta=2.0, fwhm=0.7).shear(g1=e1)
+            gal = galsim.Sersic(g.sersic_n, half_light_radius=g.r_half_arcsec,
+                                trunc=4.5 * g.r_half_arcsec, flux=g.flux)
+            gal = gal.shear(g1=g.e1_int, g2=g.e2_int).shear(g1=e.meta["true_g1"],
+                                                           g2=e.meta["true_g2"])
+            galsim.Convolve(gal, psf).drawImage(image=img, center=galsim.PositionD(g.x, g.y),
+                                                add_to_image=True, method="auto")
+        return img.array
+
+    for e in exps:
+        assert isinstance(e.psf_model, PSFExModel) and e.meta["psf_varying"]
+        local = np.abs(e.image - reference(e, True)).max() / e.noise_sigma
+        centre = np.abs(e.image - reference(e, False)).max() / e.noise_sigma
+        assert local < 0.05 and local < 0.01 * centre, (local, centre)
+
+
+def test_psf_variation_config_errors_name_the_key():
+    with pytest.raises(ValueError, match="psf_variation: unknown quantity"):
+        SimConfig.from_dict({"psf_variation": {"e3": {"x": 0.1}}})
+    with pytest.raises(ValueError, match="psf_variation: e1 must map terms"):
+        SimConfig.from_dict({"psf_variation": {"e1": {"z": 0.1}}})
+    with pytest.raises(ValueError, match=r"psf_variation: e1.x must be a finite number"):
+        SimConfig.from_dict({"psf_variation": {"e1": {"x": "a"}}})

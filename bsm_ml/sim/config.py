@@ -24,6 +24,12 @@ psf_e1, psf_e2             0.05, 0.0          PSF ellipticity (shear-like)
 psf_size_scale             1.0                dilation of the PSF
 psf_model_delta_e1/_e2     0.0                stored-PSF ellipticity error (image uses truth)
 psf_model_delta_r2         0.0                stored-PSF size error Delta R^2 / R^2
+psf_variation              null               PSF varying across the field: {e1: {x: .., y:
+                                              .., xx: .., xy: .., yy: ..}, e2: {..}, size:
+                                              {..}} (sim.psf.PSFVariation; psf_e1, psf_e2,
+                                              psf_size_scale are the centre's values)
+psf_model_degree           4                  degree of the PSFEx polynomial fitted to a
+                                              varying PSF (the exposure's psf_model)
 shear                      0.01               |g|; equal to the metacal step so selection
                                               noise cancels (docs/method.md section 11)
 shear_angle_deg            [0.0, 45.0]        g = |g| (cos 2phi, sin 2phi); the default list
@@ -65,6 +71,9 @@ DISTRIBUTIONS = ("uniform", "normal", "choice")
 # Keys that describe the whole run and cannot vary per field.
 _RUN_KEYS = ("n_fields", "seed", "variants")
 
+# Keys whose value is itself a mapping (not a per-field distribution).
+_MAPPING_KEYS = ("psf_variation",)
+
 #: Largest ``n_fields`` of one config. Every field is resolved and recorded in
 #: ``config_resolved.yaml`` before a run starts (about 0.5 kB and 0.2 ms per field), so a larger
 #: run is split into several configs with distinct seeds instead.
@@ -89,6 +98,8 @@ class SimConfig:
     psf_model_delta_e1: object = 0.0
     psf_model_delta_e2: object = 0.0
     psf_model_delta_r2: object = 0.0
+    psf_variation: object = None
+    psf_model_degree: object = 4
     shear: object = 0.01
     shear_angle_deg: object = dataclasses.field(default_factory=lambda: [0.0, 45.0])
     lens_positions: object = False
@@ -217,6 +228,13 @@ class SimConfig:
             fail("psf_e1", "and psf_e2 must have |e| < 1")
         number("psf_size_scale", 0, low_open=True)
         number("psf_model_delta_r2", -1, low_open=True)
+        number("psf_model_degree", 0, 11, integer=True)
+        from .psf import PSFVariation
+
+        try:
+            PSFVariation.from_dict(self.psf_variation, f"{source}: psf_variation")
+        except ValueError as err:
+            raise ValueError(str(err)) from None
         number("shear", 0, 1)
         number("shear_angle_deg")
         number("oversampling", 1, optional=True, integer=True)
@@ -244,6 +262,8 @@ def _resolve(key, spec, index, rng, source):
         if not spec:
             raise ValueError(f"{source}: {key} is an empty list")
         return spec[index % len(spec)]
+    if isinstance(spec, dict) and key in _MAPPING_KEYS:
+        return spec
     if isinstance(spec, dict):
         if len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
             raise ValueError(f"{source}: {key} must be a value, a list or one of "

@@ -22,12 +22,13 @@ image-scale drawing ``psf.drawImage(scale=pixel_scale)`` (up to the normalisatio
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import galsim
 import numpy as np
 
 __all__ = ["PSF_KINDS", "PSFSpec", "effective_psf_image", "draw_finite", "psf_wing_bound",
-           "PSF_GSPARAMS"]
+           "PSF_GSPARAMS", "PSFVariation", "VARIATION_TERMS", "varying_psf_model"]
 
 PSF_KINDS = ("airy", "moffat", "double_moffat", "gaussian")
 
@@ -213,3 +214,113 @@ def psf_wing_bound(spec: PSFSpec, pixel_scale: float, r_max_arcsec: float):
         total += np.maximum.accumulate(sb[::-1])[::-1] / spec.size_scale**2
     # 1.05: margin for ring peaks between the radial samples.
     return r + pixel_scale / np.sqrt(2), 1.05 * total * pixel_scale**2
+
+
+#: Monomials of the PSF variation, in the scaled field coordinates u, v (module doc).
+VARIATION_TERMS = ("x", "y", "xx", "xy", "yy")
+VARIATION_QUANTITIES = ("e1", "e2", "size")
+
+
+@dataclasses.dataclass(frozen=True)
+class PSFVariation:
+    """A PSF varying smoothly across the field (docs/method.md sections 6, 12).
+
+    With u = (x - x_c) / (n - 1) and v = (y - y_c) / (n - 1) (0-based pixels, image centre
+    (x_c, y_c), width n: u, v run from -1/2 to +1/2), the PSF at (x, y) is the base PSF with
+
+        e1(x, y) = e1_0 + poly_e1(u, v),    e2(x, y) = e2_0 + poly_e2(u, v),
+        size_scale(x, y) = size_scale_0 (1 + poly_size(u, v)),
+
+    each ``poly`` = c_x u + c_y v + c_xx u^2 + c_xy u v + c_yy v^2 (a linear gradient and a
+    quadratic pattern). Example: e1 from -0.06 to +0.06 across the field is ``e1: {x: 0.12}``
+    with ``psf_e1: 0``. The psf_sign variant flips every ellipticity term (the whole pattern).
+
+    Parameters
+    ----------
+    e1, e2, size : tuple of (term, coefficient) pairs, terms from ``VARIATION_TERMS``.
+    """
+
+    e1: tuple = ()
+    e2: tuple = ()
+    size: tuple = ()
+
+    @classmethod
+    def from_dict(cls, d, source: str = "psf_variation") -> "PSFVariation | None":
+        """From the SimConfig mapping ``{e1: {x: .., xx: ..}, e2: {...}, size: {...}}``;
+        None for an empty or missing mapping (a constant PSF)."""
+        if not d:
+            return None
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: must be a mapping of {list(VARIATION_QUANTITIES)} to "
+                             f"{{term: coefficient}}, got {d!r}")
+        unknown = set(d) - set(VARIATION_QUANTITIES)
+        if unknown:
+            raise ValueError(f"{source}: unknown quantity {sorted(unknown)}; known "
+                             f"{list(VARIATION_QUANTITIES)}")
+        out = {}
+        for q, terms in d.items():
+            if not isinstance(terms, dict) or set(terms) - set(VARIATION_TERMS):
+                raise ValueError(f"{source}: {q} must map terms {list(VARIATION_TERMS)} to "
+                                 f"numbers, got {terms!r}")
+            for t, c in terms.items():
+                if isinstance(c, bool) or not isinstance(c, (int, float)) or not np.isfinite(c):
+                    raise ValueError(f"{source}: {q}.{t} must be a finite number, got {c!r}")
+            out[q] = tuple(sorted((t, float(c)) for t, c in terms.items() if c != 0))
+        var = cls(**out)
+        return var if (var.e1 or var.e2 or var.size) else None
+
+    @staticmethod
+    def _poly(terms, u, v):
+        mono = {"x": u, "y": v, "xx": u * u, "xy": u * v, "yy": v * v}
+        return sum(c * mono[t] for t, c in terms) if terms else 0.0 * u
+
+    def spec_at(self, base: PSFSpec, x, y, image_size: int) -> PSFSpec:
+        """The PSFSpec at pixel (x, y) of a field of width ``image_size``, from ``base`` (whose
+        e1, e2, size_scale are the values at the centre)."""
+        c = (image_size - 1) / 2.0
+        u, v = (x - c) / (image_size - 1), (y - c) / (image_size - 1)
+        return dataclasses.replace(base, e1=float(base.e1 + self._poly(self.e1, u, v)),
+                                   e2=float(base.e2 + self._poly(self.e2, u, v)),
+                                   size_scale=float(base.size_scale
+                                                    * (1 + self._poly(self.size, u, v))))
+
+    def with_sign(self, sign: int) -> "PSFVariation":
+        """The psf_sign variant of the pattern (ellipticity terms times ``sign``)."""
+        flip = lambda terms: tuple((t, sign * c) for t, c in terms)  # noqa: E731
+        return dataclasses.replace(self, e1=flip(self.e1), e2=flip(self.e2))
+
+    def extremes(self, base: PSFSpec, image_size: int) -> list[PSFSpec]:
+        """The specs at the corners, edge midpoints and centre (where a quadratic pattern takes
+        its extremes), for bounds such as the PSF wing extent."""
+        ticks = (0.0, (image_size - 1) / 2.0, image_size - 1.0)
+        return [self.spec_at(base, x, y, image_size) for x in ticks for y in ticks]
+
+
+@functools.lru_cache(maxsize=8)
+def varying_psf_model(base: PSFSpec, variation: PSFVariation, image_size: int,
+                      pixel_scale: float, oversampling: int, stamp_size: int, degree: int):
+    """The PSFEx model (``bsm_ml.psfmodel.PSFExModel``) of a varying simulated PSF.
+
+    The effective PSF images (:func:`effective_psf_image`) of ``variation.spec_at(base, ...)``
+    on a (degree + 2)^2 Chebyshev grid over the image are fitted by the PSFEx polynomial of
+    ``degree`` in (x, y) (``bsm_ml.psfmodel.fit_psfex_basis``); PSF_SAMP = 1 / oversampling.
+    Cached: the fields of a run share it. The fit reproduces the drawn PSF to ~1e-5 of its
+    peak for the experiments' patterns at degree 4 (tests/test_sim_psf.py), about GalSim's own
+    drawing accuracy at PSF_GSPARAMS.
+    """
+    from bsm_ml.psfmodel import PSFExModel, ValidityBox, fit_psfex_basis, psfex_hdu
+
+    drawn = {}
+
+    def psf_at(x, y):
+        spec = variation.spec_at(base, x, y, image_size)
+        if spec not in drawn:
+            drawn[spec] = effective_psf_image(spec.galsim(), pixel_scale, oversampling,
+                                              stamp_size)
+        return drawn[spec]
+
+    box = ValidityBox(0.0, image_size - 1.0, 0.0, image_size - 1.0)
+    basis, zero, scale = fit_psfex_basis(psf_at, box, degree)
+    hdu = psfex_hdu(basis, poly_zero=zero, poly_scale=scale, psf_samp=1.0 / oversampling,
+                    degree=degree)
+    return PSFExModel(hdu, image_pixel_scale=pixel_scale, source="simulated PSF model")

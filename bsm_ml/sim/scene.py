@@ -39,7 +39,14 @@ import pandas as pd
 from ..exposure import Exposure
 from ..parallel import single_threaded
 from .population import Population
-from .psf import PSFSpec, draw_finite, effective_psf_image, psf_wing_bound
+from .psf import (
+    PSFSpec,
+    PSFVariation,
+    draw_finite,
+    effective_psf_image,
+    psf_wing_bound,
+    varying_psf_model,
+)
 
 __all__ = ["Setup", "SETUPS", "VARIANTS", "GSPARAMS_TIERS", "gsparams_index", "SERSIC_TRUNC", "STAMP_TOLERANCE",
            "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
@@ -197,16 +204,20 @@ def field_layout(cfg, setup: Setup, population: Population, rng: np.random.Gener
     return gals
 
 
-def stamp_half_widths(gals: pd.DataFrame, psf: PSFSpec, pixel_scale: float,
+def stamp_half_widths(gals: pd.DataFrame, psf, pixel_scale: float,
                       noise_sigma: float, max_radius_arcsec: float, max_shear: float = 0.0,
                       tolerance: float = STAMP_TOLERANCE) -> np.ndarray:
     """Half-width in pixels of each galaxy's square stamp (see the module doc).
 
     The galaxy's extent is its truncation radius stretched by its intrinsic ellipticity and by
     the largest applied shear; beyond it the PSF wings must fall below ``tolerance`` x
-    ``noise_sigma`` per pixel for the galaxy's flux.
+    ``noise_sigma`` per pixel for the galaxy's flux. ``psf``: a PSFSpec, or a list of them
+    (a varying PSF: the bound is the largest of theirs).
     """
-    rho, frac = psf_wing_bound(psf, pixel_scale, max_radius_arcsec)
+    specs = [psf] if isinstance(psf, PSFSpec) else list(psf)
+    bounds = [psf_wing_bound(spec, pixel_scale, max_radius_arcsec) for spec in specs]
+    rho = bounds[0][0]
+    frac = np.max([b[1] for b in bounds], axis=0)
     e = np.hypot(gals["e1_int"], gals["e2_int"]).to_numpy()
     stretch = np.sqrt((1 + e) / (1 - e)) * np.sqrt((1 + max_shear) / (1 - max_shear))
     extent = SERSIC_TRUNC * gals["r_half_arcsec"].to_numpy() * stretch
@@ -225,17 +236,24 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
     given ``flux``, sheared by its intrinsic (``e1_int``, ``e2_int``) and then by ``shear`` (the
     lensing shear), centred at image position (``x``, ``y``) in pixels (0-based). Stamps are
     squares of half-width ``half_widths`` pixels around the nearest pixel; the GalSim settings
-    follow the flux in units of ``noise_sigma`` (GSPARAMS_TIERS). Returns a (ny, nx) float64
-    array.
+    follow the flux in units of ``noise_sigma`` (GSPARAMS_TIERS). ``psf`` is one GSObject, or
+    a sequence of one per galaxy (a PSF varying across the field, each galaxy drawn with the
+    PSF at its own position). Returns a (ny, nx) float64 array.
     """
     ny, nx = shape
     image = galsim.ImageD(galsim.BoundsI(0, nx - 1, 0, ny - 1), scale=pixel_scale)
     cols = [gals[c].to_numpy() for c in
             ("x", "y", "flux", "r_half_arcsec", "sersic_n", "e1_int", "e2_int")]
     tiers = gsparams_index(cols[2] / noise_sigma)
-    psfs = [psf.withGSParams(gs) for _, gs in GSPARAMS_TIERS]
+    per_galaxy = not isinstance(psf, galsim.GSObject)
+    if per_galaxy:
+        psf_list = list(psf)
+        if len(psf_list) != len(gals):
+            raise ValueError(f"draw_galaxies: {len(psf_list)} PSFs for {len(gals)} galaxies")
+    else:
+        psfs = [psf.withGSParams(gs) for _, gs in GSPARAMS_TIERS]
     g1, g2 = shear
-    for x, y, flux, r_h, n, e1, e2, h, tier in zip(*cols, half_widths, tiers):
+    for i, (x, y, flux, r_h, n, e1, e2, h, tier) in enumerate(zip(*cols, half_widths, tiers)):
         ix, iy = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
         bounds = galsim.BoundsI(ix - h, ix + h, iy - h, iy + h)
         overlap = bounds & image.bounds
@@ -245,7 +263,8 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
         gal = _unit_sersic(n, gs).dilate(r_h).withFlux(flux)
         gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
         stamp = galsim.ImageD(bounds, scale=pixel_scale)
-        draw_finite(galsim.Convolve(gal, psfs[tier], gsparams=gs), stamp,
+        p = psf_list[i].withGSParams(gs) if per_galaxy else psfs[tier]
+        draw_finite(galsim.Convolve(gal, p, gsparams=gs), stamp,
                     center=galsim.PositionD(x, y), method="auto")
         image[overlap] += stamp[overlap]
     return image.array
@@ -287,9 +306,11 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     noise_image = rng.standard_normal(shape) * sigma if noise else 0.0
     base_psf = dataclasses.replace(setup.psf, e1=cfg.psf_e1, e2=cfg.psf_e2,
                                    size_scale=cfg.psf_size_scale)
+    variation = PSFVariation.from_dict(cfg.psf_variation)
     # The +eps and -eps PSFs are rotations of each other (round base profile), so one wing
     # bound serves both, and every variant uses the same stamps.
-    half = stamp_half_widths(gals, base_psf, p, sigma,
+    half = stamp_half_widths(gals, base_psf if variation is None else
+                             variation.extremes(base_psf, cfg.image_size), p, sigma,
                              setup.max_stamp_radius_arcsec, max_shear=abs(cfg.shear))
     centre = (np.array(shape[::-1]) - 1) / 2.0
     phi = np.deg2rad(cfg.shear_angle_deg)
@@ -312,7 +333,20 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
         true_psf = base_psf.with_sign(psf_sign)
         model_psf = true_psf.with_model_error(cfg.psf_model_delta_e1, cfg.psf_model_delta_e2,
                                               cfg.psf_model_delta_r2)
-        image = draw_galaxies(shape, drawn, half, true_psf.galsim(), p, sigma,
+        psf_model = None
+        if variation is None:
+            psf = true_psf.galsim()
+        else:
+            # Each galaxy with the PSF at its own (drawn) position; the exposure's model is
+            # the PSFEx fit of the model PSF (true one plus the model errors) across the field.
+            # psf_image stays the model PSF at the centre, where the variation vanishes.
+            signed = variation.with_sign(psf_sign)
+            psf = [signed.spec_at(true_psf, x, y, cfg.image_size).galsim()
+                   for x, y in zip(drawn["x"], drawn["y"])]
+            psf_model = varying_psf_model(model_psf, signed, int(cfg.image_size), float(p),
+                                          int(oversampling), int(psf_stamp),
+                                          int(cfg.psf_model_degree))
+        image = draw_galaxies(shape, drawn, half, psf, p, sigma,
                               shear=(g1, g2)) + noise_image
         if model_psf not in psf_images:
             psf_images[model_psf] = effective_psf_image(model_psf.galsim(), p, oversampling,
@@ -338,8 +372,10 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
         }
         truth = drawn.copy()
         truth.insert(0, "gal_id", np.arange(len(truth), dtype=np.int64))
+        if variation is not None:
+            meta["psf_varying"] = True
         exposures.append(Exposure(image=image, psf_image=psf_image,
                                   psf_pixel_scale=p / oversampling, pixel_scale=p,
                                   variance=sigma**2, zero_point=setup.zero_point, meta=meta,
-                                  truth=truth.reset_index(drop=True)))
+                                  truth=truth.reset_index(drop=True), psf_model=psf_model))
     return exposures
