@@ -7,8 +7,9 @@ It recognises the three resumable outputs:
 - a ``bsm-ml metadetect`` catalogue directory (``part-*.parquet``): parts and rows; with
   ``--inputs EXPOSURES`` also how many exposures still lack a part;
 - a ``bsm-ml experiment`` run directory (one sub-directory of ``part-<field>.parquet`` per scan
-  point): fields done per scan point; with the experiment (``--experiment NAME``, or found from
-  the directory name ``runs/NAME[_quick]``) also against the fields expected.
+  point, and reduced tables under ``fields/``): fields done per scan point; with the experiment
+  (``--experiment YAML``, or the ``experiment.yaml`` the run wrote into the directory) also
+  against the fields expected.
 
 A finished file is one that exists: every writer writes a temporary file whose name starts with
 ``.`` and renames it into place (``os.replace``), so a killed run leaves at most such hidden
@@ -145,16 +146,15 @@ def metadetect_status(directory: Path, inputs=None) -> Progress:
 
 
 def _find_experiment(directory: Path, experiment, quick):
-    """The experiment of a run directory: given, or from the name ``NAME[_quick]``."""
-    from bsm_ml.report.experiment import EXPERIMENT_DIR, load_experiment
+    """The experiment of a run directory: given, or the ``experiment.yaml`` the run wrote
+    (``--quick`` also when the directory is named ``NAME_quick``)."""
+    from bsm_ml.report.experiment import load_experiment
 
     if experiment is not None:
         return load_experiment(experiment), quick
-    name = directory.name
-    is_quick = name.endswith("_quick")
-    stem = name.removesuffix("_quick")
-    if (EXPERIMENT_DIR / f"{stem}.yaml").exists():
-        return load_experiment(stem), quick or is_quick
+    if (directory / "experiment.yaml").exists():
+        return (load_experiment(directory / "experiment.yaml"),
+                quick or directory.name.endswith("_quick"))
     return None, quick
 
 
@@ -182,11 +182,17 @@ def experiment_status(directory: Path, experiment=None, quick: bool = False) -> 
         d = directory / name
         parts = _parts(d) if d.is_dir() else []
         if fields is not None:
-            parts = [d / f"part-{fid}.parquet" for fid in fields
+            # Done: a catalogue part, or the reduced table (a run without catalogues).
+            reduced = directory / "fields" / name
+            done = [fid for fid in fields if (d / f"part-{fid}.parquet").exists()
+                    or (reduced / f"{fid}.parquet").exists()]
+            parts = [d / f"part-{fid}.parquet" for fid in done
                      if (d / f"part-{fid}.parquet").exists()]
             prog.expected += len(fields)
-        prog.points[name] = (len(parts), None if fields is None else len(fields))
-        prog.done += len(parts)
+        else:
+            done = parts
+        prog.points[name] = (len(done), None if fields is None else len(fields))
+        prog.done += len(done)
         prog.rows += _n_rows(parts)
         prog.leftover_tmp += _n_tmp(d) if d.is_dir() else 0
     return prog
@@ -202,7 +208,8 @@ def status(directory, *, inputs=None, experiment=None, quick: bool = False) -> P
         return simulate_status(directory)
     if _parts(directory) or inputs:
         return metadetect_status(directory, inputs)
-    if experiment is not None or any(d.is_dir() and _parts(d) for d in directory.iterdir()):
+    if experiment is not None or (directory / "experiment.yaml").exists() or any(
+            d.is_dir() and _parts(d) for d in directory.iterdir()):
         return experiment_status(directory, experiment, quick)
     raise ValueError(f"{directory}: not a bsm-ml run directory (no config_resolved.yaml, "
                      f"no part-*.parquet, no scan-point sub-directories with parts)")
@@ -215,8 +222,8 @@ def add_arguments(p) -> None:
                    help="metadetect: the exposure files/directories of the run, to count those "
                         "remaining")
     p.add_argument("--experiment", default=None,
-                   help="experiment: NAME or YAML of the run (default: from the directory "
-                        "name runs/NAME[_quick])")
+                   help="experiment: YAML of the run (default: the experiment.yaml in the "
+                        "directory)")
     p.add_argument("--quick", action="store_true", help="experiment: the --quick size")
 
 

@@ -1,13 +1,14 @@
 """Experiments end to end: simulate -> MetaDetection -> m, c, b_sm, resumable per field."""
 
+import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
 
 from bsm_ml.report.experiment import (
-    EXPERIMENT_DIR,
     Experiment,
     analyse,
     load_experiment,
@@ -16,6 +17,7 @@ from bsm_ml.report.experiment import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENT_DIR = ROOT / "training" / "experiments"
 
 TINY = {
     "name": "tiny",
@@ -23,22 +25,33 @@ TINY = {
             "variants": ["shear_sign", "rotation", "psf_sign"], "n_fields": 2, "seed": 3,
             "shear_angle_deg": [0.0]},  # all along g1: m1 defined in every resample
     "bins": {"mag_w": 2},
+    "selection": {"mag_ramp": 0.2, "snr_ramp": 0.2},
     "n_boot": 50,
 }
+RAMPS = ["--mag-ramp", "0.2", "--snr-ramp", "0.2"]
 
 
-def test_tiny_experiment_runs_resumes_and_reports_errors(tmp_path):
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny experiment run once: (experiment, run, directory)."""
+    tmp_path = tmp_path_factory.mktemp("tiny")
     exp = Experiment.from_dict(TINY)
-    dirs = run_experiment(exp, run_dir=tmp_path / "run", progress=False)
-    assert dirs.pop("_cpu_s") > 0
+    return exp, run_experiment(exp, run_dir=tmp_path / "run", progress=False), tmp_path
+
+
+def test_tiny_experiment_runs_resumes_and_reports_errors(tiny):
+    exp, run, tmp_path = tiny
+    assert run.cpu_s > 0
     parts = sorted((tmp_path / "run" / "all").glob("part-*.parquet"))
     assert len(parts) == 2
+    assert sorted(p.name for p in (tmp_path / "run" / "fields" / "all").iterdir()) == [
+        "f000000.parquet", "f000001.parquet"]
     # A re-run finds every field done and does no work.
-    again = run_experiment(exp, run_dir=tmp_path / "run", progress=False)
-    assert again.pop("_cpu_s") == 0.0
-    from bsm_ml.report.experiment import recorded_cpu_seconds
-    assert recorded_cpu_seconds(dirs) > 0
-    table, binned, slopes = analyse(exp, dirs)
+    again = run_experiment(exp, run_dir=tmp_path / "run", resume=True, progress=False)
+    assert again.cpu_s == 0.0 and again.resumed == 2
+    assert run.recorded_cpu_seconds() > 0
+    assert again.recorded_cpu_seconds() == pytest.approx(run.recorded_cpu_seconds())
+    table, binned, slopes = analyse(exp, run)
     row = table.iloc[0]
     for key in ("b_sm", "b0_c1", "b1_c1", "bsm_c1", "b0_m", "bsm_m"):
         assert np.isfinite(row[key]) and np.isfinite(row[f"{key}_err"]) and row[f"{key}_err"] > 0
@@ -46,9 +59,77 @@ def test_tiny_experiment_runs_resumes_and_reports_errors(tmp_path):
     # difference) is positive and significant; KSB removes most of it.
     assert row["b0_c_psf1"] > 5 * row["b0_c_psf1_err"]
     assert abs(row["b1_c_psf1"]) < 0.5 * row["b0_c_psf1"]
+    assert set(binned) == {"mag_w"} and len(binned["mag_w"]) == 2
     files = write_results(exp, table, binned, tmp_path / "out", quick=False, cpu_s=1.0,
                           command="test")
     assert all(f.exists() for f in files)
+
+
+def _cli_json(tmp_path, name, *args) -> dict:
+    from bsm_ml.cli import main
+
+    out = tmp_path / f"{name}.json"
+    assert main([*args, "--n-boot", "40", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    d.pop("catalogue")
+    return d
+
+
+def test_bias_and_boost_of_reduced_tables_equal_those_of_the_catalogues(tiny, tmp_path):
+    """The experiment's reduced per-field tables give exactly (==) the numbers of its
+    catalogues, for the stored chi_corr, a scalar boost and the boost estimate."""
+    _, _, run_tmp = tiny
+    cats, fields = str(run_tmp / "run" / "all"), str(run_tmp / "run" / "fields" / "all")
+    for verb, extra in (("bias", []), ("bias", ["--boost", "1.2"]), ("boost", [])):
+        from_cats = _cli_json(tmp_path, "c", verb, cats, *RAMPS, *extra)
+        from_fields = _cli_json(tmp_path, "f", verb, fields, *extra)
+        assert from_cats == from_fields, verb
+        assert from_cats["n_fields"] == 2
+    # Selection options on reduced tables must be the ones they were made with.
+    assert _cli_json(tmp_path, "f", "bias", fields, *RAMPS) == _cli_json(tmp_path, "g", "bias",
+                                                                           fields)
+    from bsm_ml.cli import main
+    assert main(["bias", fields, "--mag-ramp", "0.3", "--n-boot", "10"]) == 2
+    assert main(["boost", fields, "--bins", "mag_w:2", "--n-boot", "10"]) == 2
+
+
+def test_resume_skips_reduced_fields_and_checks_their_code_and_settings(tiny, tmp_path,
+                                                                        monkeypatch):
+    """The reduced tables alone (no catalogues: another machine) let a run resume; tables of
+    other settings or another code version are refused unless mixing is allowed."""
+    import shutil
+
+    from bsm_ml.report import experiment
+
+    exp, first, run_tmp = tiny
+    fields = tmp_path / "fields"
+    shutil.copytree(run_tmp / "run" / "fields", fields)
+    kw = dict(run_dir=tmp_path / "run", fields_dir=fields, catalogues=False, progress=False)
+    with pytest.raises(ValueError, match="--resume continues from them"):
+        run_experiment(exp, **kw)
+    again = run_experiment(exp, resume=True, **kw)
+    assert again.cpu_s == 0.0 and again.resumed == 2 and not again.notes
+    table, binned, _ = analyse(exp, again)
+    reference, _, _ = analyse(exp, first)
+    # Without the catalogues the bins are left out, with a note; the rest is identical.
+    assert binned == {} and "bins of ['mag_w'] left out" in again.notes[-1]
+    pd.testing.assert_frame_equal(table, reference)
+    other = Experiment.from_dict({**TINY, "sim": {**TINY["sim"], "psf_e1": 0.11}})
+    with pytest.raises(ValueError, match="made by other code or settings.*other settings"):
+        run_experiment(other, resume=True, **kw)
+    mixed = run_experiment(other, resume=True, allow_mixed=True, **kw)
+    assert mixed.resumed == 2 and "--allow-mixed" in mixed.notes[0]
+    monkeypatch.setattr(experiment, "SCIENCE_VERSION", experiment.SCIENCE_VERSION + 1)
+    with pytest.raises(ValueError, match="made with {'bsm_ml': '.*', 'science': 1}"):
+        run_experiment(exp, resume=True, **kw)
+
+
+def test_reduced_field_tables_are_small(tiny):
+    """A few kB per field: 10,000 fields of the round-Airy grid (2 shear classes, so half the
+    rows of this field with 4) must stay under ~20 MB."""
+    _, run, _ = tiny
+    sizes = [f.stat().st_size for f in run.reduced["all"]]
+    assert max(sizes) < 3000, sizes
 
 
 def test_scan_with_a_reference_gives_paired_changes_and_tolerances(tmp_path):
@@ -60,9 +141,8 @@ def test_scan_with_a_reference_gives_paired_changes_and_tolerances(tmp_path):
             "scan": {"key": "psf_model_delta_e1", "values": [0.0, 0.01]},
             "reference": 0.0, "tolerances": {"c1": 7.6e-5}}
     exp = Experiment.from_dict(spec)
-    dirs = run_experiment(exp, run_dir=tmp_path / "run", progress=False)
-    dirs.pop("_cpu_s")
-    table, _, slopes = analyse(exp, dirs)
+    table, _, slopes = analyse(exp, run_experiment(exp, run_dir=tmp_path / "run",
+                                                   catalogues=False, progress=False))
     moved = table.iloc[1]
     assert table.iloc[0]["d_b1_c1"] == 0.0
     assert moved["d_b1_c1"] < -5 * moved["d_b1_c1_err"]
@@ -86,10 +166,14 @@ def test_bad_experiment_keys_are_named(tmp_path):
         Experiment.from_dict({**TINY, "sim": {**TINY["sim"], "setup": "hubble"}})
     with pytest.raises(FileNotFoundError, match="no such experiment"):
         load_experiment(tmp_path / "nope.yaml")
+    # The library has no default experiments directory: a bare name needs one.
+    with pytest.raises(FileNotFoundError, match="--experiments-dir"):
+        load_experiment("round_airy_grid")
+    assert load_experiment("round_airy_grid", EXPERIMENT_DIR).name == "round_airy_grid"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", sorted((ROOT / EXPERIMENT_DIR).glob("*.yaml")),
+@pytest.mark.parametrize("path", sorted(EXPERIMENT_DIR.glob("*.yaml")),
                          ids=lambda p: p.stem)
 def test_every_experiment_runs_at_quick_size(path, tmp_path, monkeypatch):
     """Each experiment at --quick size, end to end, finite numbers with errors."""

@@ -37,8 +37,8 @@ import pandas as pd
 from bsm_ml.calibrate.response import (
     bootstrap_error,
     bootstrap_weights,
-    reduce_catalogue,
     shear_from_sums,
+    sums_for,
 )
 from bsm_ml.calibrate.selection import Selection
 
@@ -156,31 +156,35 @@ class BiasResult:
         return self.table()
 
 
-def bias(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(), n_boot: int = 500,
+def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
          rng: np.random.Generator, source: str = "catalogue") -> BiasResult:
     """m and c of ``cat`` with bootstrap errors over fields (docs/method.md 5, 6).
 
     Parameters
     ----------
-    cat : catalogue DataFrame (all five mcal_types; truth columns for m).
-    b : None (use the stored chi_corr columns), a float, or a per-row array: the boost.
-    selection : the science cut, applied to each mcal_type's own rows.
+    cat : catalogue DataFrame (all five mcal_types; truth columns for m), or its
+        :class:`~bsm_ml.calibrate.response.CatalogueSums` (e.g. read from reduced tables:
+        the same numbers, see :func:`~bsm_ml.calibrate.response.sums_for`).
+    b : None (use the stored chi_corr columns), a float (applied to the sums), or a per-row
+        array (catalogues only): the boost.
+    selection : the science cut, applied to each mcal_type's own rows (default
+        ``Selection()``; for sums, None or the cut they were made with).
     n_boot : bootstrap resamples of fields.
     rng : numpy Generator for the resampling.
     """
-    sums = reduce_catalogue(cat, b=b, selection=selection, source=source)
-    est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step)
+    sums, b_sums = sums_for(cat, b=b, selection=selection, source=source)
+    est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step, b=b_sums)
     values = {}
     for k in BIAS_ESTIMATES:
         v = est[k][..., 0]
         values[k], values[k + "_err"] = float(v[0]), float(bootstrap_error(v))
     n = int(round(sums.component("n", mcal="noshear")[..., 0].sum()))
-    b_label = "stored" if b is None else ("per-row" if np.ndim(b) else float(b))
+    b_label = sums.boost if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
                       n_boot=n_boot, b=b_label)
 
 
-def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(), n_boot: int,
+def paired_bias_replicates(cats: list, *, b, selection: Selection | None = None, n_boot: int,
                            rng: np.random.Generator, source: str = "catalogue") -> list:
     """Bootstrap replicates of m, c, ... for catalogues made from the same fields, resampled
     with the same field counts.
@@ -188,13 +192,15 @@ def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(),
     For the points of a scan that re-uses the galaxies and the noise (a PSF-model error, say),
     the difference of two points' replicates gives the error of the *change*, in which shape
     and pixel noise cancel; the error of each point alone does not. ``b``: one boost for all
-    catalogues (as in :func:`bias`) or a list with one per catalogue. Returns, per catalogue,
+    catalogues (as in :func:`bias`) or a list with one per catalogue; ``cats`` may also be
+    their :class:`~bsm_ml.calibrate.response.CatalogueSums`. Returns, per catalogue,
     a dict from the names of ``BIAS_ESTIMATES`` to arrays (1 + n_boot,) (index 0 the estimate).
     Raises ValueError if the catalogues do not hold the same fields and variant classes.
     """
     bs = list(b) if isinstance(b, (list, tuple)) else [b] * len(cats)
-    sums = [reduce_catalogue(c, b=bi, selection=selection, source=f"{source}[{i}]")
-            for i, (c, bi) in enumerate(zip(cats, bs))]
+    reduced = [sums_for(c, b=bi, selection=selection, source=f"{source}[{i}]")
+               for i, (c, bi) in enumerate(zip(cats, bs))]
+    sums = [s for s, _ in reduced]
     ref = sums[0]
     for i, s in enumerate(sums[1:], start=1):
         if not np.array_equal(s.fields, ref.fields):
@@ -205,7 +211,7 @@ def paired_bias_replicates(cats: list, *, b, selection: Selection = Selection(),
             raise ValueError(f"{source}[{i}] and {source}[0] hold different variant classes")
     weights = bootstrap_weights(ref.n_fields, n_boot, rng)
     out = []
-    for s in sums:
-        est = bias_from_sums(s.resampled(weights=weights), s.classes, s.step)
+    for s, b_sums in reduced:
+        est = bias_from_sums(s.resampled(weights=weights), s.classes, s.step, b=b_sums)
         out.append({k: est[k][..., 0] for k in BIAS_ESTIMATES})
     return out

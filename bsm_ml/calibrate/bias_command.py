@@ -1,7 +1,9 @@
 """``bsm-ml bias CAT``: m and c with bootstrap errors over fields (docs/method.md 5, 6).
 
 CAT is a catalogue Parquet file or a partitioned Parquet directory (``bsm-ml metadetect``
-output). The table goes to stdout, the full result optionally to a JSON file.
+output), or a reduced table or a directory of them (``bsm_ml.calibrate.reduced``, e.g. an
+experiment's ``fields/`` directory): both give identical numbers. The table goes to stdout,
+the full result optionally to a JSON file.
 """
 
 from __future__ import annotations
@@ -15,16 +17,19 @@ import numpy as np
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate.bias import bias
+from bsm_ml.calibrate.reduced import is_reduced, read_reduced
 from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_args
 from bsm_ml.catalog import read_catalogue
 
-__all__ = ["add_arguments", "run", "add_common_arguments", "write_json"]
+__all__ = ["add_arguments", "run", "add_common_arguments", "write_json", "read_input"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     """CAT, --json, --n-boot, --seed and the selection options (shared with ``boost``)."""
     p.add_argument("catalogue", type=Path, metavar="CAT",
-                   help="catalogue: Parquet file or partitioned Parquet directory")
+                   help="catalogue (Parquet file or partitioned Parquet directory), or reduced "
+                        "table(s) of an experiment (a file or a directory; the selection is "
+                        "then the one they were made with)")
     p.add_argument("--json", type=Path, metavar="OUT", help="write the result as JSON to OUT")
     p.add_argument("--n-boot", type=int, default=500,
                    help="bootstrap resamples of fields (default 500)")
@@ -58,12 +63,29 @@ def write_json(path: Path, obj: dict) -> None:
     write_text_atomic(path, json.dumps(_finite_or_none(obj), indent=2, allow_nan=False) + "\n")
 
 
+def read_input(args):
+    """(catalogue DataFrame or CatalogueSums, Selection) of the CAT argument and the selection
+    options. For reduced tables the selection options, if any are given, must match the one
+    the tables were made with."""
+    selection = selection_from_args(args)
+    if not is_reduced(args.catalogue):
+        return read_catalogue(args.catalogue), selection
+    sums = read_reduced(args.catalogue)
+    given = args.selection or any(getattr(args, k, None) is not None for k in (
+        "mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
+        "snr_ramp"))
+    if given and selection != sums.selection:
+        raise ValueError(f"{args.catalogue}: reduced with the selection "
+                         f"{sums.selection.to_dict()}, not {selection.to_dict()}; give no "
+                         "selection options or reduce the catalogues again")
+    return sums, sums.selection
+
+
 def run(args) -> int:
     if args.n_boot < 2:
         raise ValueError(f"--n-boot must be >= 2, got {args.n_boot}")
-    selection = selection_from_args(args)
-    cat = read_catalogue(args.catalogue)
-    result = bias(cat, b=args.boost, selection=selection, n_boot=args.n_boot,
+    data, selection = read_input(args)
+    result = bias(data, b=args.boost, selection=selection, n_boot=args.n_boot,
                   rng=np.random.default_rng(args.seed), source=str(args.catalogue))
     print(result.table())
     if args.json:

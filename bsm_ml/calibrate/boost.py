@@ -41,6 +41,7 @@ from bsm_ml.calibrate.response import (
     bootstrap_error,
     component,
     reduce_catalogue,
+    sums_for,
 )
 from bsm_ml.calibrate.selection import Selection, select
 from bsm_ml.catalog import CatalogueError, require_columns
@@ -166,10 +167,14 @@ class BoostResult:
         return self.table()
 
 
-def boost(cat: pd.DataFrame, *, selection: Selection = Selection(), n_boot: int = 500,
+def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
           rng: np.random.Generator, source: str = "catalogue") -> BoostResult:
-    """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors."""
-    sums = reduce_catalogue(cat, b=0.0, selection=selection, source=source)
+    """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors.
+
+    ``cat``: a catalogue DataFrame or its ``CatalogueSums`` (e.g. from reduced tables; the
+    same numbers: every b here is applied to the sums). ``selection`` as in ``bias``.
+    """
+    sums, _ = sums_for(cat, b=0.0, selection=selection, source=source)
     est, method = _estimates(sums.resampled(n_boot, rng), sums.classes, sums.step)
     val = {k: (float(v[0, 0]), float(bootstrap_error(v[:, 0]))) for k, v in est.items()}
     out = {}

@@ -2,7 +2,8 @@
 
 Prints b_sm and the additive bias at b = 0, 1, b_sm; ``--json OUT`` writes the result (with
 the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, written as one CSV
-(``--bins-csv``, default OUT with suffix ``_bins.csv``).
+(``--bins-csv``, default OUT with suffix ``_bins.csv``). CAT may also be reduced tables (see
+``bsm-ml bias``; identical numbers, no ``--bins``).
 """
 
 from __future__ import annotations
@@ -14,10 +15,9 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.atomic import atomic_path
-from bsm_ml.calibrate.bias_command import add_common_arguments, write_json
+from bsm_ml.calibrate.bias_command import add_common_arguments, read_input, write_json
 from bsm_ml.calibrate.boost import boost, boost_in_bins
-from bsm_ml.calibrate.selection import selection_from_args
-from bsm_ml.catalog import read_catalogue, require_columns
+from bsm_ml.catalog import require_columns
 
 __all__ = ["add_arguments", "run", "parse_bins"]
 
@@ -42,10 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     if args.n_boot < 2:
         raise ValueError(f"--n-boot must be >= 2, got {args.n_boot}")
-    selection = selection_from_args(args)
-    cat = read_catalogue(args.catalogue)
+    cat, selection = read_input(args)
     source = str(args.catalogue)
-    require_columns(cat, [column for column, _ in args.bins], source)
+    if args.bins and not isinstance(cat, pd.DataFrame):
+        raise ValueError(f"{source}: --bins needs the catalogue (quantile bins of its rows); "
+                         "reduced tables hold sums only")
+    if args.bins:
+        require_columns(cat, [column for column, _ in args.bins], source)
     rng = np.random.default_rng(args.seed)
     result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source)
     print(result.table())

@@ -30,7 +30,8 @@ from bsm_ml.measure.ksb import correct
 
 __all__ = [
     "DEFAULT_STEP", "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "corrected_chi",
-    "mcal_step", "CatalogueSums", "component", "reduce_catalogue", "bootstrap_weights",
+    "mcal_step", "CatalogueSums", "component", "reduce_catalogue", "sums_for",
+    "bootstrap_weights",
     "bootstrap_error", "EnsembleShear", "shear_from_sums", "ShearResponse", "shear_response",
 ]
 
@@ -159,6 +160,9 @@ class CatalogueSums:
     step : float
         MetaCalibration step.
     n_exposures : int
+    selection : the cut the rows were selected with (None if not known).
+    boost : what the chi_corr sums hold: "stored" (the catalogue's chi_corr columns), a float
+        b, or "per-row".
     """
 
     data: np.ndarray
@@ -166,6 +170,8 @@ class CatalogueSums:
     classes: pd.DataFrame
     step: float
     n_exposures: int
+    selection: Selection | None = None
+    boost: float | str = "stored"
 
     @property
     def n_fields(self) -> int:
@@ -299,7 +305,33 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
         data=data.reshape(shape + (len(QUANTITIES),)), fields=np.asarray(fields, dtype=object),
         step=step,
         classes=pd.DataFrame(classes, columns=["g1_sign", "g2_sign", "psf_sign"]),
-        n_exposures=len(exposures))
+        n_exposures=len(exposures), selection=selection,
+        boost="stored" if b is None else ("per-row" if np.ndim(b) else float(b)))
+
+
+def sums_for(data, *, b=None, selection: Selection | None = None,
+             source: str = "catalogue") -> tuple[CatalogueSums, float | None]:
+    """The sums of ``data`` and the boost still to apply to them: (sums, b for the estimators).
+
+    ``data`` is a catalogue DataFrame (reduced here with ``selection``, default
+    ``Selection()``) or a :class:`CatalogueSums` already reduced (e.g. read from reduced
+    tables, ``bsm_ml.calibrate.reduced``; ``selection`` must then be None or the one it was
+    made with). A scalar ``b`` is applied to the sums, chi_corr = chi - b psm_p (exact: the
+    correction is linear in b), so a catalogue and its reduced table give identical numbers;
+    None keeps the chi_corr sums; a per-row array (catalogues only) enters the reduction.
+    """
+    if isinstance(data, CatalogueSums):
+        if selection is not None and data.selection is not None and selection != data.selection:
+            raise ValueError(f"{source}: reduced with the selection {data.selection.to_dict()}, "
+                             f"not {selection.to_dict()}; reduce the catalogue again")
+        if b is not None and np.ndim(b):
+            raise ValueError(f"{source}: a per-row boost needs the catalogue, not its reduced "
+                             "sums")
+        return data, None if b is None else float(b)
+    selection = Selection() if selection is None else selection
+    if b is None or np.ndim(b):
+        return reduce_catalogue(data, b=b, selection=selection, source=source), None
+    return reduce_catalogue(data, b=0.0, selection=selection, source=source), float(b)
 
 
 @dataclasses.dataclass

@@ -1,4 +1,13 @@
-"""``bsm-ml experiment NAME [--quick]``: run one experiment and write its table and figure."""
+"""``bsm-ml experiment EXPERIMENT [--quick]``: run one experiment and write its table and figure.
+
+EXPERIMENT is a YAML path, or a name with ``--experiments-dir DIR`` (DIR/NAME.yaml). Nothing is
+read from or written to fixed places: catalogue parts go to ``--run-dir`` (default
+``runs/NAME[_quick]``), reduced per-field tables to ``--fields-dir`` (default RUN_DIR/fields),
+tables and figures to ``--out`` (default RUN_DIR/report). ``--resume`` continues from the
+reduced tables already in the fields directory (e.g. committed by an earlier run on another
+machine), after checking the code version and settings they were made with; ``--allow-mixed``
+accepts tables of other versions (docs/formats.md 6).
+"""
 
 from __future__ import annotations
 
@@ -10,27 +19,33 @@ from pathlib import Path
 import yaml
 
 from bsm_ml.parallel import add_parallel_arguments
-from bsm_ml.report.experiment import (
-    EXPERIMENT_DIR,
-    analyse,
-    load_experiment,
-    recorded_cpu_seconds,
-    run_experiment,
-    write_results,
-)
+from bsm_ml.report.experiment import analyse, load_experiment, run_experiment, write_results
 
 __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(p) -> None:
-    p.add_argument("name", help="experiment name (training/experiments/NAME.yaml) or a YAML path")
+    p.add_argument("name", metavar="EXPERIMENT",
+                   help="experiment YAML file, or NAME with --experiments-dir (DIR/NAME.yaml)")
+    p.add_argument("--experiments-dir", type=Path, default=None, metavar="DIR",
+                   help="where NAME.yaml is looked up (the repository's: training/experiments)")
     p.add_argument("--quick", action="store_true",
                    help="the small size (minutes on 2 cores) instead of the full one")
     add_parallel_arguments(p)
     p.add_argument("--run-dir", type=Path, default=None,
                    help="where the per-field catalogues go (default runs/NAME[_quick])")
-    p.add_argument("--out", type=Path, default=Path("docs") / "figures",
-                   help="where tables and figures go (default docs/figures)")
+    p.add_argument("--fields-dir", type=Path, default=None,
+                   help="where the reduced per-field tables go (default RUN_DIR/fields)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="where tables and figures go (default RUN_DIR/report)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the reduced tables in the fields directory, skipping "
+                        "their fields (refused if made by another code version or settings)")
+    p.add_argument("--allow-mixed", action="store_true",
+                   help="with --resume: use reduced tables of another code version or other "
+                        "settings anyway (noted in the output)")
+    p.add_argument("--no-catalogues", dest="catalogues", action="store_false",
+                   help="keep only the reduced tables, not the catalogue parts (no bins then)")
 
 
 def _command_line(args) -> str:
@@ -38,28 +53,45 @@ def _command_line(args) -> str:
         "experiment"] else f"bsm-ml experiment {args.name}"
 
 
+def _experiment_path(args) -> Path | None:
+    path = Path(args.name)
+    if not path.suffix and args.experiments_dir is not None:
+        path = args.experiments_dir / f"{args.name}.yaml"
+    return path if path.suffix and path.exists() else None
+
+
 def run(args) -> int:
+    if args.allow_mixed and not args.resume:
+        raise ValueError("--allow-mixed only applies with --resume")
     # A YAML with `kind: single_galaxy` is the single-galaxy experiment (no sims of fields).
-    path = Path(args.name) if Path(args.name).suffix else EXPERIMENT_DIR / f"{args.name}.yaml"
-    if path.exists() and (yaml.safe_load(path.read_text()) or {}).get("kind") == "single_galaxy":
+    path = _experiment_path(args)
+    if path is not None and (yaml.safe_load(path.read_text()) or {}).get(
+            "kind") == "single_galaxy":
         from bsm_ml.report.single_galaxy import run_command
+        if args.out is None:
+            args.out = (args.run_dir or Path("runs") / path.stem) / "report"
         return run_command(args, path, _command_line(args))
-    exp = load_experiment(args.name)
+    exp = load_experiment(args.name, args.experiments_dir)
+    run_dir = args.run_dir or Path("runs") / (exp.name + ("_quick" if args.quick else ""))
     t0 = time.time()
-    dirs = run_experiment(exp, quick=args.quick, run_dir=args.run_dir, jobs=args.jobs,
-                          backend=args.backend, scheduler=args.scheduler)
-    cpu_now = dirs.pop("_cpu_s")
-    cpu = recorded_cpu_seconds(dirs)  # every finished field, this call or an earlier one
-    table, binned, slopes = analyse(exp, dirs)
+    result = run_experiment(exp, quick=args.quick, run_dir=run_dir, fields_dir=args.fields_dir,
+                            resume=args.resume, allow_mixed=args.allow_mixed,
+                            catalogues=args.catalogues, jobs=args.jobs, backend=args.backend,
+                            scheduler=args.scheduler)
+    cpu = result.recorded_cpu_seconds()  # every field, this call or earlier ones
+    table, binned, slopes = analyse(exp, result)
     command = _command_line(args)
-    files = write_results(exp, table, binned, args.out, quick=args.quick, cpu_s=cpu,
-                          command=command, slopes=slopes)
+    files = write_results(exp, table, binned, args.out or run_dir / "report", quick=args.quick,
+                          cpu_s=cpu, command=command, slopes=slopes, notes=result.notes)
     cols = [c for c in ("label", "b_sm", "b_sm_err", "b0_m", "b0_m_err", "b1_m", "b1_m_err",
                         "bsm_m", "bsm_m_err", "b0_c1", "b1_c1", "bsm_c1", "bsm_c1_err", "n")
             if c in table]
     print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    print(f"CPU time of the fields: {cpu:.0f} s recorded, {cpu_now:.0f} s in this call; "
-          f"wall {time.time() - t0:.0f} s")
+    for note in result.notes:
+        print(f"note: {note}")
+    print(f"CPU time of the fields: {cpu:.0f} s recorded, {result.cpu_s:.0f} s in this call "
+          f"({result.resumed} field(s) resumed from reduced tables); wall "
+          f"{time.time() - t0:.0f} s")
     for f in files:
         print(f"wrote {f}")
     return 0

@@ -1,6 +1,6 @@
 """Experiments: simulate -> MetaDetection -> m, c and b_sm, as one resumable, parallel run.
 
-An experiment is a YAML file (``training/experiments/NAME.yaml``)::
+An experiment is a YAML file (the repository's are in ``training/experiments/``)::
 
     name: euclid_grid_eps            # output names
     description: m, c and b_sm versus PSF ellipticity, Euclid-like grid
@@ -28,11 +28,17 @@ bootstrap replicate) and, for each limit in ``tolerances``, the scanned error th
 change within the limit (limit / |slope|) go into the JSON under ``slopes``.
 
 The unit of work is one field: it is simulated in memory, every matched variant is run through
-MetaDetection with b = 1, and its catalogue is written atomically to
-``RUN_DIR/<scan label>/part-<field>.parquet``; a re-run skips finished fields. Because chi_corr
-is linear in b and the selection does not depend on b, the analysis recomputes the catalogues
-for b = 0, 1 and b_sm from the stored columns (``bsm_ml.calibrate``) instead of re-running the
-images.
+MetaDetection with b = 1, its catalogue is written atomically to
+``RUN_DIR/<scan label>/part-<field>.parquet`` (unless catalogues are not kept) and then reduced
+to the sums that ``bias`` and ``boost`` need (``bsm_ml.calibrate.reduced``, a few kB), written
+atomically to ``FIELDS_DIR/<scan label>/<field>.parquet``: a field is done when its reduced
+table exists. The reduced tables record the code version (:func:`code_version`) and a hash of
+the field's resolved settings (:func:`field_settings`), so a run can be committed, moved and
+continued elsewhere (``resume``), refusing tables of other code or settings unless told
+otherwise (docs/formats.md 6). Because chi_corr is linear in b and the selection does not
+depend on b, the analysis computes m, c for b = 0, 1 and b_sm from the sums of chi and
+P^sm p (``bsm_ml.calibrate``) instead of re-running the images; only bins of a column need
+the catalogues.
 
 Every field's seed comes from the experiment's sim seed (``SimConfig.field_configs``), and the
 noise fix of each exposure from ``exposure_rng``: results do not depend on ``--jobs``.
@@ -41,6 +47,7 @@ noise fix of each exposure from ``exposure_rng``: results do not depend on ``--j
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -49,7 +56,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from bsm_ml.atomic import write_text_atomic
+from bsm_ml.atomic import atomic_path, write_text_atomic
 from bsm_ml.calibrate import (
     BIAS_ESTIMATES,
     Selection,
@@ -58,19 +65,24 @@ from bsm_ml.calibrate import (
     boost_in_bins,
     bootstrap_error,
     paired_bias_replicates,
+    reduce_catalogue,
 )
-from bsm_ml.catalog import read_catalogue, with_derived_columns, write_catalogue
+from bsm_ml.calibrate.reduced import read_reduced, read_reduced_metadata, write_reduced
+from bsm_ml.catalog import (
+    read_catalogue,
+    validate_catalogue,
+    with_derived_columns,
+    write_catalogue,
+)
 from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
 from bsm_ml.metadetect.run import run as metadetect_exposure
 from bsm_ml.parallel import map_units
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import simulate_field
 
-__all__ = ["Experiment", "load_experiment", "run_experiment", "analyse", "write_results",
-           "recorded_cpu_seconds", "EXPERIMENT_DIR"]
-
-#: Where ``bsm-ml experiment NAME`` looks for NAME.yaml (relative to the working directory).
-EXPERIMENT_DIR = Path("training") / "experiments"
+__all__ = ["Experiment", "load_experiment", "ExperimentRun", "run_experiment", "analyse",
+           "write_results", "SCIENCE_VERSION", "code_version", "field_settings",
+           "settings_hash"]
 
 
 @dataclasses.dataclass
@@ -133,64 +145,222 @@ class Experiment:
         return out
 
 
-def load_experiment(name_or_path) -> Experiment:
-    """An experiment from a YAML path, or by name from ``training/experiments/``."""
+def load_experiment(name_or_path, experiments_dir=None) -> Experiment:
+    """An experiment from a YAML path, or by NAME from ``experiments_dir/NAME.yaml``.
+
+    The library has no default directory: a bare name needs ``experiments_dir`` (the
+    repository's experiments are in ``training/experiments``).
+    """
     path = Path(name_or_path)
     if not path.suffix:
-        path = EXPERIMENT_DIR / f"{name_or_path}.yaml"
+        if experiments_dir is None:
+            raise FileNotFoundError(f"{name_or_path}: give the experiment's YAML path, or its "
+                                    "name with --experiments-dir DIR")
+        experiments_dir = Path(experiments_dir)
+        path = experiments_dir / f"{name_or_path}.yaml"
+        if not path.exists():
+            known = sorted(p.stem for p in experiments_dir.glob("*.yaml"))
+            raise FileNotFoundError(f"{path}: no such experiment (known in {experiments_dir}: "
+                                    f"{known})")
     if not path.exists():
-        known = sorted(p.stem for p in EXPERIMENT_DIR.glob("*.yaml"))
-        raise FileNotFoundError(f"{path}: no such experiment (known in {EXPERIMENT_DIR}: {known})")
+        raise FileNotFoundError(f"{path}: no such experiment")
     return Experiment.from_dict(yaml.safe_load(path.read_text()) or {}, str(path))
 
 
+#: Version of the science code that turns a field's settings into its catalogue (simulation,
+#: MetaDetection, KSB): raised by hand with every change that alters the numbers a field gives,
+#: so that reduced tables made before it are not silently mixed with new ones. With the
+#: package version it is the "code version" a resumed run checks (docs/formats.md 6).
+SCIENCE_VERSION = 1
+
+
+def code_version() -> dict:
+    """What a reduced field table records as the code that made it."""
+    from bsm_ml import __version__
+
+    return {"bsm_ml": __version__, "science": SCIENCE_VERSION}
+
+
+def field_settings(field_id: str, seed: int, field_cfg: SimConfig, exp: Experiment) -> dict:
+    """Everything that fixes a field's numbers besides the code: its resolved simulation
+    settings and seed, the resolved MetaDetection config, the boost MetaDetection applies and
+    the selection of the reduction. ``n_fields`` is left out: a field does not depend on it,
+    so a run can grow."""
+    sim = {k: v for k, v in field_cfg.to_dict().items() if k != "n_fields"}
+    return {"field_id": field_id, "field_seed": int(seed), "sim": sim,
+            "metadetect": dataclasses.asdict(MetadetectConfig.from_dict(exp.metadetect)),
+            "metadetect_boost": METADETECT_BOOST,
+            "selection": Selection.from_dict(exp.selection).to_dict()}
+
+
+def settings_hash(settings: dict) -> str:
+    """The first 16 hex digits (64 bits) of the SHA-256 of the settings as canonical JSON
+    (sorted keys): enough to tell settings apart, and 48 bytes less in every field table."""
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+#: The boost of the stored chi_corr columns; the analysis recomputes b = 0, 1, b_sm from chi.
+METADETECT_BOOST = 1.0
+
+
+def _reduce_and_write(cat: pd.DataFrame, selection: dict, path, provenance: dict) -> None:
+    write_reduced(reduce_catalogue(cat, selection=Selection.from_dict(selection),
+                                   source=str(path)), path, provenance=provenance)
+
+
 def _run_field(unit) -> float:
-    """Simulate one field, MetaDetect its variants (b = 1), write its part; CPU seconds."""
-    field_id, seed, sim_dict, md_config, out_path = unit
+    """Simulate one field, MetaDetect its variants (b = 1), write its catalogue part (if kept)
+    and then its reduced table, which marks the field done; returns its CPU seconds."""
+    field_id, seed, sim_dict, md_config, part_path, reduced_path, selection, provenance = unit
     t0 = time.process_time()
     cfg = SimConfig.from_dict(sim_dict)
     exposures = simulate_field(cfg, np.random.default_rng(seed), field_id=field_id, seed=seed)
-    cats = [metadetect_exposure(e, boost=1.0, config=md_config, rng=exposure_rng(e, seed))
-            for e in exposures]
+    cats = [metadetect_exposure(e, boost=METADETECT_BOOST, config=md_config,
+                                rng=exposure_rng(e, seed)) for e in exposures]
+    cat = validate_catalogue(pd.concat(cats, ignore_index=True), field_id)
     cpu = time.process_time() - t0
-    # The CPU time goes beside the part, written first, so a finished part always has it.
-    write_text_atomic(Path(out_path).with_suffix(".cpu"), f"{cpu:.3f}\n")
-    write_catalogue(pd.concat(cats, ignore_index=True), out_path)
+    if part_path is not None:
+        # The CPU time goes beside the part, written first, so a finished part always has it.
+        write_text_atomic(Path(part_path).with_suffix(".cpu"), f"{cpu:.3f}\n")
+        write_catalogue(cat, part_path)
+    _reduce_and_write(cat, selection, reduced_path, {**provenance, "cpu_s": round(cpu, 3)})
     return cpu
 
 
-def recorded_cpu_seconds(dirs: dict) -> float:
-    """CPU seconds of every finished field of a run (from the ``.cpu`` files beside parts)."""
-    return sum(float(p.read_text()) for d in dirs.values() if isinstance(d, Path)
-               for p in Path(d).glob("part-*.cpu"))
+@dataclasses.dataclass
+class ExperimentRun:
+    """Where a run's fields are, per scan point label.
+
+    Attributes
+    ----------
+    reduced : label -> list of the reduced-table files of the point's fields (all finished).
+    catalogues : label -> directory of the catalogue parts, or None if they are not kept.
+    cpu_s : CPU seconds of the fields computed in this call.
+    resumed : fields taken from reduced tables that were already there.
+    notes : what the analysis should say (mixed versions, extra tables left out).
+    """
+
+    reduced: dict
+    catalogues: dict
+    cpu_s: float = 0.0
+    resumed: int = 0
+    notes: list = dataclasses.field(default_factory=list)
+
+    def sums(self) -> dict:
+        """label -> the CatalogueSums of the point's fields (from the reduced tables)."""
+        return {label: read_reduced(files) for label, files in self.reduced.items()}
+
+    def recorded_cpu_seconds(self) -> float:
+        """CPU seconds of every field of the run, this call or earlier ones, on any machine."""
+        return sum(float(read_reduced_metadata(f)["provenance"].get("cpu_s", 0.0))
+                   for files in self.reduced.values() for f in files)
+
+    def have_catalogues(self) -> bool:
+        """Whether the catalogue part of every field is on this machine."""
+        return all(d is not None and all((d / f"part-{Path(f).stem}.parquet").exists()
+                                         for f in self.reduced[label])
+                   for label, d in self.catalogues.items())
 
 
-def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, jobs: int = 1,
-                   backend: str = "local", scheduler=None, progress: bool = True) -> dict:
-    """Run (or resume) every field of every scan point; return {label: catalogue directory}.
+def _check_resumed(path: Path, meta: dict, code: dict, digest: str) -> str | None:
+    """Why the reduced table at ``path`` was made by other code or settings (None if not)."""
+    made = meta.get("provenance", {})
+    if made.get("code") != code:
+        return f"{path}: made with {made.get('code')}, this run is {code}"
+    if made.get("settings_sha256") != digest:
+        return (f"{path}: made with other settings (sha256 {made.get('settings_sha256')}, "
+                f"this run {digest})")
+    return None
 
-    Also returns the CPU seconds spent on fields in this call under the key ``"_cpu_s"``.
+
+def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields_dir=None,
+                   resume: bool = False, allow_mixed: bool = False, catalogues: bool = True,
+                   jobs: int = 1, backend: str = "local", scheduler=None,
+                   progress: bool = True) -> ExperimentRun:
+    """Run every field of every scan point that has no reduced table yet.
+
+    Parameters
+    ----------
+    run_dir : catalogue parts go to ``run_dir/<label>/part-<field>.parquet`` (default
+        ``runs/NAME[_quick]`` under the working directory).
+    fields_dir : reduced tables go to ``fields_dir/<label>/<field>.parquet`` (default
+        ``run_dir/fields``); these are what a run keeps across machines.
+    resume : continue from the reduced tables already in ``fields_dir``: their fields are
+        skipped, after checking that each was made by this code version and with this field's
+        settings. Without it, reduced tables already there are an error.
+    allow_mixed : accept reduced tables of other code versions or settings (noted in
+        ``notes``) instead of refusing them.
+    catalogues : keep the catalogue parts (bins and model training need them); without,
+        only the reduced tables are written.
     """
     from tqdm import tqdm
 
     run_dir = Path(run_dir or Path("runs") / (exp.name + ("_quick" if quick else "")))
-    units, dirs = [], {}
+    fields_dir = Path(fields_dir) if fields_dir is not None else run_dir / "fields"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # The experiment beside its run, so that `bsm-ml status RUN_DIR` knows what to expect.
+    write_text_atomic(run_dir / "experiment.yaml",
+                      yaml.safe_dump(dataclasses.asdict(exp), sort_keys=False))
+    code = code_version()
+    units, reduced, parts, mismatched, adopted, notes = [], {}, {}, [], [], []
+    resumed = 0
     for label, sim in exp.sim_configs(quick).items():
-        d = run_dir / label.replace("=", "_")
-        d.mkdir(parents=True, exist_ok=True)
-        dirs[label] = d
+        sub = label.replace("=", "_")
+        fdir, cdir = fields_dir / sub, run_dir / sub if catalogues else None
+        existing = {p.stem: p for p in fdir.glob("*.parquet")} if fdir.is_dir() else {}
+        if existing and not resume:
+            raise ValueError(f"{fdir}: holds {len(existing)} reduced field table(s) of an "
+                             "earlier run; --resume continues from them (checking their code "
+                             "version and settings), or choose another --fields-dir")
+        if cdir is not None:
+            cdir.mkdir(parents=True, exist_ok=True)
+        fdir.mkdir(parents=True, exist_ok=True)
+        reduced[label], parts[label] = [], cdir
+        expected = set()
         for field_id, seed, field_cfg in SimConfig.from_dict(sim).field_configs():
-            part = d / f"part-{field_id}.parquet"
-            if not part.exists():
-                units.append((field_id, seed, field_cfg.to_dict(), exp.metadetect,
-                              str(part.resolve())))  # remote workers: absolute paths
+            expected.add(field_id)
+            path = fdir / f"{field_id}.parquet"
+            digest = settings_hash(field_settings(field_id, seed, field_cfg, exp))
+            provenance = {"code": code, "settings_sha256": digest}
+            reduced[label].append(path)
+            if path.exists():
+                why = _check_resumed(path, read_reduced_metadata(path), code, digest)
+                if why is not None:
+                    mismatched.append(why)
+                resumed += 1
+                continue
+            part = cdir / f"part-{field_id}.parquet" if cdir is not None else None
+            if part is not None and part.exists():
+                # A catalogue finished before its reduced table was written (an interrupted
+                # run, or a run directory of an older version): reduce it, do not redo it.
+                cpu_file = part.with_suffix(".cpu")
+                cpu = float(cpu_file.read_text()) if cpu_file.exists() else 0.0
+                adopted.append((part, path, {**provenance, "cpu_s": cpu}))
+                continue
+            units.append((field_id, seed, field_cfg.to_dict(), exp.metadetect,
+                          None if part is None else str(part.resolve()), str(path.resolve()),
+                          exp.selection, provenance))  # remote workers: absolute paths
+        extra = sorted(set(existing) - expected)
+        if extra:
+            notes.append(f"{fdir}: {len(extra)} reduced table(s) of fields outside this run "
+                         f"left out (e.g. {extra[0]})")
+    if mismatched:
+        if not allow_mixed:
+            raise ValueError(f"{len(mismatched)} reduced table(s) were made by other code or "
+                             f"settings, e.g. {mismatched[0]}; --allow-mixed uses them anyway")
+        notes.append(f"{len(mismatched)} reduced table(s) made by other code or settings "
+                     f"(--allow-mixed), e.g. {mismatched[0]}")
+    for part, path, provenance in adopted:
+        _reduce_and_write(read_catalogue(part), exp.selection, path, provenance)
     cpu = 0.0
     with tqdm(total=len(units), desc=exp.name, unit="field", disable=not progress or None) as bar:
         for _, seconds in map_units(_run_field, units, jobs=jobs, backend=backend,
                                     scheduler=scheduler):
             cpu += seconds
             bar.update(1)
-    return {**dirs, "_cpu_s": cpu}
+    return ExperimentRun(reduced=reduced, catalogues=parts, cpu_s=cpu, resumed=resumed,
+                         notes=notes)
 
 
 def _flatten(prefix: str, result: dict) -> dict:
@@ -203,19 +373,28 @@ def _flatten(prefix: str, result: dict) -> dict:
     return out
 
 
-def analyse(exp: Experiment, dirs: dict, *, seed: int = 0):
+def analyse(exp: Experiment, run: ExperimentRun, *, seed: int = 0):
     """(table, binned, slopes): m, c at b = 0, 1, b_sm per scan point, with the changes against
     the ``reference`` point if there is one; b_sm etc. in bins (dict of tables); the slopes and
-    tolerances of the changes (empty without a reference)."""
+    tolerances of the changes (empty without a reference).
+
+    Everything but the bins comes from the reduced tables (the same numbers as from the
+    catalogues). Bins are quantile bins of the rows, so they need every field's catalogue:
+    without them they are left out, with a line in ``run.notes``.
+    """
     selection = Selection.from_dict(exp.selection)
+    sums = run.sums()
+    with_bins = bool(exp.bins) and run.have_catalogues()
+    if exp.bins and not with_bins:
+        run.notes.append(f"bins of {sorted(exp.bins)} left out: they need the catalogue of "
+                         "every field, and some are not on this machine")
     rows, binned = [], {}
     for label, value in exp.scan_points():
-        cat = with_derived_columns(read_catalogue(dirs[label]), exp.bins, str(dirs[label]))
         rng = np.random.default_rng(seed)
         row = {"label": label}
         if exp.scan is not None:
             row[exp.scan["key"]] = value
-        bst = boost(cat, selection=selection, n_boot=exp.n_boot, rng=rng)
+        bst = boost(sums[label], n_boot=exp.n_boot, rng=rng, source=label)
         row.update(_flatten("", bst.to_dict()))
         corrections = [("b0", 0.0), ("b1", 1.0), ("bsm", bst.b_sm)]
         if exp.baseline_b is not None:
@@ -223,38 +402,40 @@ def analyse(exp: Experiment, dirs: dict, *, seed: int = 0):
         for name, b in corrections:
             if not np.isfinite(b):  # no PSF anisotropy: b_sm is undefined
                 continue
-            res = bias(cat, b=b, selection=selection, n_boot=exp.n_boot,
-                       rng=np.random.default_rng(seed)).to_dict()
+            res = bias(sums[label], b=b, n_boot=exp.n_boot, rng=np.random.default_rng(seed),
+                       source=label).to_dict()
             keep = ("m", "m1", "m2", "c1", "c2", "c_psf1", "c_psf2", "R", "N")
             row.update(_flatten(f"{name}_", {k: res[k] for k in res
                                             if k in keep or k.removesuffix("_err") in keep}))
         rows.append(row)
-        for column, n_bins in exp.bins.items():
-            t = boost_in_bins(cat, column, n_bins, selection=selection, n_boot=exp.n_boot,
-                              rng=np.random.default_rng(seed))
-            t.insert(0, "label", label)
-            binned.setdefault(column, []).append(t)
+        if with_bins:
+            d = run.catalogues[label]
+            cat = with_derived_columns(read_catalogue(d), exp.bins, str(d))
+            for column, n_bins in exp.bins.items():
+                t = boost_in_bins(cat, column, n_bins, selection=selection, n_boot=exp.n_boot,
+                                  rng=np.random.default_rng(seed))
+                t.insert(0, "label", label)
+                binned.setdefault(column, []).append(t)
     table = pd.DataFrame(rows)
     slopes = pd.DataFrame()
     if exp.reference is not None:
-        table, slopes = _paired_changes(exp, dirs, table, selection, seed)
+        table, slopes = _paired_changes(exp, sums, table, seed)
     return table, {k: pd.concat(v, ignore_index=True) for k, v in binned.items()}, slopes
 
 
-def _paired_changes(exp: Experiment, dirs: dict, table: pd.DataFrame, selection: Selection,
-                    seed: int):
+def _paired_changes(exp: Experiment, sums: dict, table: pd.DataFrame, seed: int):
     """Changes of m and c against the reference point, with paired bootstrap errors, and their
     slopes and tolerances (module docstring)."""
     points = exp.scan_points()
     values = np.array([v for _, v in points], dtype=float)
     ref = [v for _, v in points].index(exp.reference)
-    cats = [read_catalogue(dirs[label]) for label, _ in points]
+    point_sums = [sums[label] for label, _ in points]
     fixed = [("b0", 0.0), ("b1", 1.0)] + ([("bbase", float(exp.baseline_b))]
                                           if exp.baseline_b is not None else [])
     dx = values - values[ref]
     slopes = []
     for name, b in fixed:
-        reps = paired_bias_replicates(cats, b=b, selection=selection, n_boot=exp.n_boot,
+        reps = paired_bias_replicates(point_sums, b=b, n_boot=exp.n_boot,
                                       rng=np.random.default_rng(seed))
         for est in BIAS_ESTIMATES:
             d = np.stack([r[est] - reps[ref][est] for r in reps])     # (points, 1 + n_boot)
@@ -274,19 +455,24 @@ def _paired_changes(exp: Experiment, dirs: dict, table: pd.DataFrame, selection:
 
 
 def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *, quick: bool,
-                  cpu_s: float, command: str, slopes: pd.DataFrame | None = None) -> list[Path]:
-    """Tables (CSV + JSON) and figures (PNG) under ``out_dir``; returns the files written."""
+                  cpu_s: float, command: str, slopes: pd.DataFrame | None = None,
+                  notes: list | None = None) -> list[Path]:
+    """Tables (CSV + JSON) and figures (PNG) under ``out_dir``; returns the files written.
+
+    ``notes``: lines about the run that the JSON keeps (e.g. ``ExperimentRun.notes``)."""
     from bsm_ml.report.plots import plot_binned, plot_scan
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = exp.name + ("_quick" if quick else "")
     files = [out_dir / f"{stem}.csv", out_dir / f"{stem}.json"]
-    table.to_csv(files[0], index=False)
+    with atomic_path(files[0]) as tmp:
+        table.to_csv(tmp, index=False)
     meta = {"experiment": exp.name, "description": exp.description, "quick": quick,
             "command": command, "cpu_seconds_fields": round(cpu_s, 1),
             "n_fields_per_point": int(exp.sim_configs(quick)[table["label"].iloc[0]].get(
                 "n_fields", 4)),
+            "code": code_version(), "notes": list(notes or []),
             "results": json.loads(table.to_json(orient="records"))}
     if slopes is not None and len(slopes):
         meta["reference"] = exp.reference
@@ -297,7 +483,8 @@ def write_results(exp: Experiment, table: pd.DataFrame, binned: dict, out_dir, *
                                title=exp.description or exp.name))
     for column, t in binned.items():
         csv = out_dir / f"{stem}_bins_{column}.csv"
-        t.to_csv(csv, index=False)
+        with atomic_path(csv) as tmp:
+            t.to_csv(tmp, index=False)
         files += [csv, plot_binned(t, column, out_dir / f"{stem}_bins_{column}.png",
                                    title=exp.description or exp.name)]
     return files

@@ -1,0 +1,211 @@
+"""Reduced tables: a catalogue's sums on disk, the few kB per field that bias and boost need.
+
+A :class:`~bsm_ml.calibrate.response.CatalogueSums` is everything ``bias`` and ``boost`` read
+from a catalogue (docs/method.md 5-7): per field, variant class (signs of the true shear and of
+the PSF ellipticity) and mcal_type, the selection-weighted sums of the rows' chi_corr, chi,
+P^sm p, true shear and weights. A reduced table stores it; reading the tables of many fields
+back gives the sums of their whole catalogue bit for bit (sums of disjoint fields are only
+stacked, never added), so ``bsm-ml bias`` and ``bsm-ml boost`` give identical numbers from
+either. The file format (schema ``bsm-reduced``, version :data:`SCHEMA_VERSION`) is documented in
+docs/formats.md section 6.
+
+A table can be written for any set of fields; an experiment writes one per field, so that a
+run can be committed field by field and continued on another machine.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bsm_ml.atomic import atomic_path
+from bsm_ml.calibrate.response import QUANTITIES, CatalogueSums
+from bsm_ml.calibrate.selection import Selection
+from bsm_ml.catalog import MCAL_TYPES, CatalogueError
+
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "METADATA_KEY", "write_reduced", "read_reduced",
+           "read_reduced_metadata", "reduced_files", "is_reduced", "stack_sums"]
+
+SCHEMA = "bsm-reduced"
+#: Version of the file layout; a reader refuses other versions.
+SCHEMA_VERSION = 1
+#: Key of the Parquet key-value metadata that holds the table's JSON metadata.
+METADATA_KEY = "bsm_ml.reduced"
+_CLASS_COLUMNS = ("g1_sign", "g2_sign", "psf_sign")
+
+
+def _table(sums: CatalogueSums):
+    """The sums as an Arrow table: one row per (field, class, mcal_type, bin)."""
+    import pyarrow as pa
+
+    n_fields, n_classes, n_types, n_bins, n_q = sums.data.shape
+    field, cls, typ, bin_ = np.meshgrid(np.arange(n_fields), np.arange(n_classes),
+                                        np.arange(n_types), np.arange(n_bins), indexing="ij")
+    columns = {"field_id": pa.array(np.asarray(sums.fields, dtype=str)[field.ravel()])}
+    for name in _CLASS_COLUMNS:
+        columns[name] = pa.array(sums.classes[name].to_numpy(np.int8)[cls.ravel()])
+    columns["mcal_type"] = pa.array(np.asarray(MCAL_TYPES)[typ.ravel()])
+    columns["bin"] = pa.array(bin_.ravel().astype(np.int16))
+    # One list column for the nine sums: a Parquet column costs ~150 bytes of footer.
+    columns["sums"] = pa.FixedSizeListArray.from_arrays(
+        pa.array(sums.data.reshape(-1, n_q).ravel()), n_q)
+    return pa.table(columns)
+
+
+def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) -> None:
+    """Write ``sums`` as a reduced table at ``path`` (Parquet), atomically.
+
+    ``provenance``: JSON-serialisable facts to keep with the table (e.g. the code version and
+    settings an experiment made it with); read back by :func:`read_reduced_metadata`.
+    """
+    import pyarrow.parquet as pq
+
+    if sums.selection is None:
+        raise ValueError("write_reduced: the sums do not record their selection")
+    # The version fixes the layout and the quantities (QUANTITIES) of the sums.
+    meta = {"schema": SCHEMA, "version": SCHEMA_VERSION, "step": sums.step, "n_exposures": int(sums.n_exposures), "n_bins": sums.n_bins,
+            "selection": sums.selection.to_dict(), "boost": sums.boost,
+            "provenance": provenance or {}}
+    table = _table(sums)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        # No statistics and no copy of the Arrow schema (which would repeat the metadata):
+        # together they would double the size of a one-field table.
+        # Uncompressed: the sums do not compress, and compression costs bytes per column.
+        with pq.ParquetWriter(tmp, table.schema, compression="none", write_statistics=False,
+                              store_schema=False) as writer:
+            writer.write_table(table)
+            writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta)})
+
+
+def read_reduced_metadata(path) -> dict:
+    """The JSON metadata of a reduced table; CatalogueError if ``path`` is not one."""
+    import pyarrow.parquet as pq
+
+    try:
+        raw = (pq.ParquetFile(path).metadata.metadata or {}).get(METADATA_KEY.encode())
+    except Exception as err:   # pyarrow raises several types for a file that is not Parquet
+        raise CatalogueError(f"{path}: not a readable Parquet file ({err})") from err
+    if raw is None:
+        raise CatalogueError(f"{path}: not a reduced table (no {METADATA_KEY!r} metadata)")
+    meta = json.loads(raw)
+    if meta.get("schema") != SCHEMA or meta.get("version") != SCHEMA_VERSION:
+        raise CatalogueError(f"{path}: reduced-table schema {meta.get('schema')!r} version "
+                             f"{meta.get('version')!r}; this bsm_ml reads {SCHEMA!r} version "
+                             f"{SCHEMA_VERSION}")
+    return meta
+
+
+def reduced_files(path) -> list[Path]:
+    """The reduced-table files of ``path``: the file itself, or every ``*.parquet`` under a
+    directory (recursively, sorted; hidden temporaries of writes in progress left out)."""
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise CatalogueError(f"{path}: no such reduced table or directory")
+    return sorted(p for p in path.rglob("*.parquet")
+                  if not any(part.startswith(".") for part in p.relative_to(path).parts))
+
+
+def is_reduced(path) -> bool:
+    """Whether ``path`` is a reduced table or a directory whose first Parquet file is one."""
+    files = reduced_files(path) if Path(path).exists() else []
+    if not files:
+        return False
+    try:
+        read_reduced_metadata(files[0])
+    except CatalogueError:
+        return False
+    return True
+
+
+def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
+    import pyarrow.parquet as pq
+
+    meta = read_reduced_metadata(path)
+    t = pq.read_table(path)
+    n_q = len(QUANTITIES)
+    values = np.asarray(t.column("sums").combine_chunks().flatten(), dtype=float)
+    df = t.drop_columns(["sums"]).to_pandas()
+    if values.size != n_q * len(df):
+        raise CatalogueError(f"{path}: column 'sums' must hold {n_q} values per row")
+    fields, field_code = np.unique(df["field_id"].to_numpy(dtype=str), return_inverse=True)
+    labels = df[list(_CLASS_COLUMNS)].to_numpy(int)
+    classes, class_code = np.unique(labels, axis=0, return_inverse=True)
+    type_index = {t: i for i, t in enumerate(MCAL_TYPES)}
+    unknown = set(df["mcal_type"]) - set(type_index)
+    if unknown:
+        raise CatalogueError(f"{path}: unknown mcal_type(s) {sorted(unknown)}")
+    n_bins = int(meta["n_bins"])
+    shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)
+    cell = np.ravel_multi_index((field_code, class_code.ravel(),
+                                 df["mcal_type"].map(type_index).to_numpy(),
+                                 df["bin"].to_numpy(int)), shape)
+    if len(np.unique(cell)) != len(cell) or len(cell) != np.prod(shape):
+        raise CatalogueError(f"{path}: needs exactly one row per (field, class, mcal_type, bin)")
+    data = np.empty((int(np.prod(shape)), n_q))
+    data[cell] = values.reshape(-1, n_q)
+    sums = CatalogueSums(
+        data=data.reshape(shape + (n_q,)), fields=fields.astype(object),
+        classes=pd.DataFrame(classes, columns=list(_CLASS_COLUMNS)), step=float(meta["step"]),
+        n_exposures=int(meta["n_exposures"]), selection=Selection.from_dict(meta["selection"]),
+        boost=meta["boost"])
+    return sums, meta
+
+
+def stack_sums(parts: list, source: str = "reduced tables") -> CatalogueSums:
+    """The sums of the union of disjoint sets of fields, as one reduction of their catalogue
+    would give them: fields sorted by id, variant classes the union (sorted), absent classes 0.
+
+    All parts must share the step, the selection, the bins and the boost of their chi_corr.
+    """
+    if not parts:
+        raise CatalogueError(f"{source}: no reduced tables")
+    first = parts[0]
+    for p in parts[1:]:
+        for what in ("step", "selection", "boost", "n_bins"):
+            if getattr(p, what) != getattr(first, what):
+                raise CatalogueError(f"{source}: tables with different {what} "
+                                     f"({getattr(first, what)!r} and {getattr(p, what)!r})")
+    fields = np.concatenate([p.fields for p in parts]).astype(str)
+    order = np.argsort(fields, kind="stable")
+    if len(np.unique(fields)) != len(fields):
+        dup = sorted({f for f in fields if (fields == f).sum() > 1})
+        raise CatalogueError(f"{source}: field(s) {dup[:5]} appear in more than one table")
+    classes = np.unique(np.concatenate([p.classes[list(_CLASS_COLUMNS)].to_numpy(int)
+                                        for p in parts]), axis=0)
+    shape = first.data.shape[2:]
+    data = np.zeros((len(fields), len(classes)) + shape)
+    start = 0
+    for p in parts:
+        rows = p.classes[list(_CLASS_COLUMNS)].to_numpy(int)
+        where = [int(np.flatnonzero((classes == r).all(axis=1))[0]) for r in rows]
+        data[start:start + p.n_fields][:, where] = p.data
+        start += p.n_fields
+    return CatalogueSums(
+        data=data[order], fields=fields[order].astype(object),
+        classes=pd.DataFrame(classes, columns=list(_CLASS_COLUMNS)), step=first.step,
+        n_exposures=sum(p.n_exposures for p in parts), selection=first.selection,
+        boost=first.boost)
+
+
+def read_reduced(path, *, with_metadata: bool = False):
+    """The :class:`CatalogueSums` of a reduced table, of every table under a directory, or of
+    a list of table files.
+
+    With ``with_metadata``, returns (sums, {file: metadata}).
+    """
+    if isinstance(path, (list, tuple)):
+        files, path = [Path(p) for p in path], f"{len(path)} reduced tables"
+    else:
+        files = reduced_files(path)
+    if not files:
+        raise CatalogueError(f"{path}: holds no reduced tables (*.parquet)")
+    read = [_read_one(f) for f in files]
+    sums = stack_sums([s for s, _ in read], str(path))
+    return (sums, {f: m for f, (_, m) in zip(files, read)}) if with_metadata else sums
