@@ -7,7 +7,7 @@ It recognises the three resumable outputs:
 - a ``bsm-ml metadetect`` catalogue directory (``part-*.parquet``): parts and rows; with
   ``--inputs EXPOSURES`` also how many exposures still lack a part;
 - a ``bsm-ml experiment`` run directory (one sub-directory of ``part-<field>.parquet`` per scan
-  point, and reduced tables under ``fields/``): fields done per scan point; with the experiment
+  point, and reduced tables under ``reduced/NAME/``): fields done per scan point; with the experiment
   (``--experiment YAML``, or the ``experiment.yaml`` the run wrote into the directory) also
   against the fields expected.
 
@@ -183,7 +183,7 @@ def experiment_status(directory: Path, experiment=None, quick: bool = False) -> 
         parts = _parts(d) if d.is_dir() else []
         if fields is not None:
             # Done: a catalogue part, or the reduced table (a run without catalogues).
-            reduced = directory / "fields" / name
+            reduced = directory / "reduced" / exp.name / name
             done = [fid for fid in fields if (d / f"part-{fid}.parquet").exists()
                     or (reduced / f"{fid}.parquet").exists()]
             parts = [d / f"part-{fid}.parquet" for fid in done

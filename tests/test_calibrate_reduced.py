@@ -3,7 +3,6 @@ bit for bit, and files of another kind or version are refused with a clear error
 
 import numpy as np
 import pytest
-from synthetic import synthetic_catalogue
 
 from bsm_ml.calibrate import Selection, bias, boost, paired_bias_replicates, reduce_catalogue
 from bsm_ml.calibrate import reduced as reduced_module
@@ -15,6 +14,7 @@ from bsm_ml.calibrate.reduced import (
     write_reduced,
 )
 from bsm_ml.catalog import CatalogueError
+from bsm_ml.testing import synthetic_catalogue
 
 SELECTION = Selection(mag_ramp=0.2, snr_ramp=0.2)
 
@@ -102,3 +102,18 @@ def test_format_metadata_and_bad_files(catalogue, tmp_path, monkeypatch):
     with pytest.raises(CatalogueError, match="version 2; this bsm_ml reads 'bsm-reduced' "
                                              "version 1"):
         read_reduced(tmp_path / "v2.parquet")
+
+
+def test_a_field_without_selected_rows_has_no_sums(catalogue, tmp_path):
+    """As in the reduction of the whole catalogue, a field whose rows all fail the cut is
+    absent; its table is empty, not an error."""
+    cat = catalogue.copy()
+    cat.loc[cat.field_id == "f0000", "mag_w"] = 40.0
+    for field, rows in cat.groupby("field_id"):
+        write_reduced(reduce_catalogue(rows, selection=SELECTION, require=False),
+                      tmp_path / f"{field}.parquet")
+    sums = read_reduced(tmp_path)
+    full = reduce_catalogue(cat, selection=SELECTION)
+    assert "f0000" not in list(sums.fields) and list(sums.fields) == list(full.fields)
+    np.testing.assert_array_equal(sums.data, full.data)
+    assert sums.n_exposures == full.n_exposures

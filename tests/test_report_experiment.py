@@ -21,8 +21,9 @@ EXPERIMENT_DIR = ROOT / "training" / "experiments"
 
 TINY = {
     "name": "tiny",
-    "sim": {"setup": "euclid", "layout": "grid", "image_size": 400, "psf_e1": 0.1,
-            "variants": ["shear_sign", "rotation", "psf_sign"], "n_fields": 2, "seed": 3,
+    # 3 x 3 galaxies, +-g and +-eps_PSF: the smallest run with m, c_psf and b_sm defined.
+    "sim": {"setup": "euclid", "layout": "grid", "image_size": 300, "psf_e1": 0.1,
+            "variants": ["shear_sign", "psf_sign"], "n_fields": 2, "seed": 3,
             "shear_angle_deg": [0.0]},  # all along g1: m1 defined in every resample
     "bins": {"mag_w": 2},
     "selection": {"mag_ramp": 0.2, "snr_ramp": 0.2},
@@ -44,7 +45,7 @@ def test_tiny_experiment_runs_resumes_and_reports_errors(tiny):
     assert run.cpu_s > 0
     parts = sorted((tmp_path / "run" / "all").glob("part-*.parquet"))
     assert len(parts) == 2
-    assert sorted(p.name for p in (tmp_path / "run" / "fields" / "all").iterdir()) == [
+    assert sorted(p.name for p in (tmp_path / "run" / "reduced" / "tiny" / "all").iterdir()) == [
         "f000000.parquet", "f000001.parquet"]
     # A re-run finds every field done and does no work.
     again = run_experiment(exp, run_dir=tmp_path / "run", resume=True, progress=False)
@@ -79,7 +80,7 @@ def test_bias_and_boost_of_reduced_tables_equal_those_of_the_catalogues(tiny, tm
     """The experiment's reduced per-field tables give exactly (==) the numbers of its
     catalogues, for the stored chi_corr, a scalar boost and the boost estimate."""
     _, _, run_tmp = tiny
-    cats, fields = str(run_tmp / "run" / "all"), str(run_tmp / "run" / "fields" / "all")
+    cats, fields = str(run_tmp / "run" / "all"), str(run_tmp / "run" / "reduced" / "tiny" / "all")
     for verb, extra in (("bias", []), ("bias", ["--boost", "1.2"]), ("boost", [])):
         from_cats = _cli_json(tmp_path, "c", verb, cats, *RAMPS, *extra)
         from_fields = _cli_json(tmp_path, "f", verb, fields, *extra)
@@ -103,7 +104,7 @@ def test_resume_skips_reduced_fields_and_checks_their_code_and_settings(tiny, tm
 
     exp, first, run_tmp = tiny
     fields = tmp_path / "fields"
-    shutil.copytree(run_tmp / "run" / "fields", fields)
+    shutil.copytree(run_tmp / "run" / "reduced" / "tiny", fields)
     kw = dict(run_dir=tmp_path / "run", fields_dir=fields, catalogues=False, progress=False)
     with pytest.raises(ValueError, match="--resume continues from them"):
         run_experiment(exp, **kw)

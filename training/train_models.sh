@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The shipped b_sm(x) models (models/) and their held-out evaluation (docs/results.md 13).
 #
-#   bsm-ml experiment surrogate_train --jobs 2          # Euclid-like training fields
-#   bsm-ml experiment surrogate_train_ground --jobs 2   # ground-based training fields
-#   bsm-ml experiment surrogate_holdout --jobs 2        # Euclid-like held-out fields (the evaluation used the first 64)
-#   bsm-ml experiment ground --jobs 2                   # ground-based matched fields (held out)
+#   bsm-ml experiment training/experiments/surrogate_train.yaml --jobs 2 # Euclid-like training fields
+#   bsm-ml experiment training/experiments/surrogate_train_ground.yaml --jobs 2 # ground-based training fields
+#   bsm-ml experiment training/experiments/surrogate_holdout.yaml --jobs 2 # Euclid-like held-out fields (the evaluation used the first 64)
+#   bsm-ml experiment training/experiments/ground.yaml --jobs 2 # ground-based matched fields (held out)
 #   training/train_models.sh
 #
 # Simulation mode with the per-galaxy truth of the PSF-sign variants (--truth psf-sign).

@@ -15,6 +15,7 @@ run can be committed field by field and continued on another machine.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -134,6 +135,14 @@ def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
     df = t.drop_columns(["sums"]).to_pandas()
     if values.size != n_q * len(df):
         raise CatalogueError(f"{path}: column 'sums' must hold {n_q} values per row")
+    sums = CatalogueSums(
+        data=np.zeros((0, 0, len(MCAL_TYPES), int(meta["n_bins"]), n_q)),
+        fields=np.array([], dtype=object),
+        classes=pd.DataFrame(np.zeros((0, 3), int), columns=list(_CLASS_COLUMNS)),
+        step=float(meta["step"]), n_exposures=int(meta["n_exposures"]),
+        selection=Selection.from_dict(meta["selection"]), boost=meta["boost"])
+    if len(df) == 0:     # a field that keeps no row: no sums, as in the whole reduction
+        return sums, meta
     fields, field_code = np.unique(df["field_id"].to_numpy(dtype=str), return_inverse=True)
     labels = df[list(_CLASS_COLUMNS)].to_numpy(int)
     classes, class_code = np.unique(labels, axis=0, return_inverse=True)
@@ -150,12 +159,9 @@ def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
         raise CatalogueError(f"{path}: needs exactly one row per (field, class, mcal_type, bin)")
     data = np.empty((int(np.prod(shape)), n_q))
     data[cell] = values.reshape(-1, n_q)
-    sums = CatalogueSums(
-        data=data.reshape(shape + (n_q,)), fields=fields.astype(object),
-        classes=pd.DataFrame(classes, columns=list(_CLASS_COLUMNS)), step=float(meta["step"]),
-        n_exposures=int(meta["n_exposures"]), selection=Selection.from_dict(meta["selection"]),
-        boost=meta["boost"])
-    return sums, meta
+    return dataclasses.replace(sums, data=data.reshape(shape + (n_q,)),
+                               fields=fields.astype(object),
+                               classes=pd.DataFrame(classes, columns=list(_CLASS_COLUMNS))), meta
 
 
 def stack_sums(parts: list, source: str = "reduced tables") -> CatalogueSums:

@@ -243,7 +243,7 @@ def _without_rounding_residue(g1: np.ndarray, g2: np.ndarray,
 
 def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Selection(),
                      bin_index: np.ndarray | None = None, n_bins: int = 1,
-                     source: str = "catalogue") -> CatalogueSums:
+                     source: str = "catalogue", require: bool = True) -> CatalogueSums:
     """Select (each mcal_type on its own rows) and reduce ``cat`` to a :class:`CatalogueSums`.
 
     Parameters
@@ -253,6 +253,10 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     selection : the cut, applied row by row.
     bin_index : optional int array of len(cat), the bin of each row (-1: in no bin).
     n_bins : number of bins.
+    require : raise CatalogueError if the selection keeps no row of some mcal_type. False for
+        a part of a catalogue (one field of many), whose sums are stacked with the others'
+        (``bsm_ml.calibrate.reduced``): a field without selected rows then has no sums, as in
+        the reduction of the whole catalogue.
     """
     require_columns(cat, SHAPE_COLUMNS + selection.columns + (() if b is not None else
                                                               ("chi_corr1", "chi_corr2")), source)
@@ -262,7 +266,8 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     if bin_index is not None:
         bin_index = np.asarray(bin_index)
         mask &= bin_index >= 0
-    require_selected(cat, mask, selection, source)
+    if require:
+        require_selected(cat, mask, selection, source)
     if b is not None and np.ndim(b):
         b = np.asarray(b, dtype=float)[mask]
     sub = cat[mask]
@@ -290,7 +295,7 @@ def reduce_catalogue(cat: pd.DataFrame, *, b=None, selection: Selection = Select
     class_code, labels = pd.factorize(label.astype(int), sort=True)
     classes = np.stack([labels // 9 - 1, labels // 3 % 3 - 1, labels % 3 - 1], axis=1)
     type_code, types = pd.factorize(sub["mcal_type"])
-    type_code = np.array([_TYPE_INDEX[t] for t in types])[type_code]
+    type_code = np.array([_TYPE_INDEX[t] for t in types], dtype=int)[type_code]
     bin_code = np.zeros(len(sub), int) if bin_index is None else bin_index[mask]
 
     shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)

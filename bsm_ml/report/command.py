@@ -2,7 +2,8 @@
 
 EXPERIMENT is a YAML path, or a name with ``--experiments-dir DIR`` (DIR/NAME.yaml). Nothing is
 read from or written to fixed places: catalogue parts go to ``--run-dir`` (default
-``runs/NAME[_quick]``), reduced per-field tables to ``--fields-dir`` (default RUN_DIR/fields),
+``runs/NAME[_quick]``), reduced per-field tables to ``--fields-dir`` (default
+RUN_DIR/reduced/NAME),
 tables and figures to ``--out`` (default RUN_DIR/report). ``--resume`` continues from the
 reduced tables already in the fields directory (e.g. committed by an earlier run on another
 machine), after checking the code version and settings they were made with; ``--allow-mixed``
@@ -35,7 +36,7 @@ def add_arguments(p) -> None:
     p.add_argument("--run-dir", type=Path, default=None,
                    help="where the per-field catalogues go (default runs/NAME[_quick])")
     p.add_argument("--fields-dir", type=Path, default=None,
-                   help="where the reduced per-field tables go (default RUN_DIR/fields)")
+                   help="where the reduced per-field tables go (default RUN_DIR/reduced/NAME)")
     p.add_argument("--out", type=Path, default=None,
                    help="where tables and figures go (default RUN_DIR/report)")
     p.add_argument("--resume", action="store_true",

@@ -14,13 +14,7 @@ from pathlib import Path
 
 import yaml
 
-from bsm_ml.report.experiment import (
-    Experiment,
-    analyse,
-    recorded_cpu_seconds,
-    run_experiment,
-    write_results,
-)
+from bsm_ml.report.experiment import Experiment, analyse, run_experiment, write_results
 
 __all__ = ["add_arguments", "run"]
 
@@ -35,10 +29,10 @@ def run(args) -> int:
     text = (resources.files("bsm_ml") / "configs" / "demo.yaml").read_text()
     exp = Experiment.from_dict(yaml.safe_load(text), "demo.yaml")
     t0 = time.time()
-    dirs = run_experiment(exp, run_dir=args.output / "catalogues", jobs=args.jobs)
-    dirs.pop("_cpu_s")
-    cpu = recorded_cpu_seconds(dirs)
-    table, binned, _ = analyse(exp, dirs)
+    done = run_experiment(exp, run_dir=args.output / "catalogues", resume=True,
+                          jobs=args.jobs)
+    cpu = done.recorded_cpu_seconds()
+    table, binned, _ = analyse(exp, done)
     files = write_results(exp, table, binned, args.output, quick=False, cpu_s=cpu,
                           command="bsm-ml demo")
     r = table.iloc[0]

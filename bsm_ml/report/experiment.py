@@ -205,8 +205,10 @@ METADETECT_BOOST = 1.0
 
 
 def _reduce_and_write(cat: pd.DataFrame, selection: dict, path, provenance: dict) -> None:
+    # A field may keep no row of some mcal_type (or none at all): only the whole run must.
     write_reduced(reduce_catalogue(cat, selection=Selection.from_dict(selection),
-                                   source=str(path)), path, provenance=provenance)
+                                   source=str(path), require=False), path,
+                  provenance=provenance)
 
 
 def _run_field(unit) -> float:
@@ -285,7 +287,9 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
     run_dir : catalogue parts go to ``run_dir/<label>/part-<field>.parquet`` (default
         ``runs/NAME[_quick]`` under the working directory).
     fields_dir : reduced tables go to ``fields_dir/<label>/<field>.parquet`` (default
-        ``run_dir/fields``); these are what a run keeps across machines.
+        ``run_dir/reduced/NAME``: per experiment name, since another selection, e.g. the
+        sharp cuts of the same catalogues, gives other sums); these are what a run keeps
+        across machines.
     resume : continue from the reduced tables already in ``fields_dir``: their fields are
         skipped, after checking that each was made by this code version and with this field's
         settings. Without it, reduced tables already there are an error.
@@ -297,7 +301,7 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
     from tqdm import tqdm
 
     run_dir = Path(run_dir or Path("runs") / (exp.name + ("_quick" if quick else "")))
-    fields_dir = Path(fields_dir) if fields_dir is not None else run_dir / "fields"
+    fields_dir = Path(fields_dir) if fields_dir is not None else run_dir / "reduced" / exp.name
     run_dir.mkdir(parents=True, exist_ok=True)
     # The experiment beside its run, so that `bsm-ml status RUN_DIR` knows what to expect.
     write_text_atomic(run_dir / "experiment.yaml",
