@@ -181,16 +181,21 @@ def code_version() -> dict:
     return {"bsm_ml": __version__, "science": SCIENCE_VERSION}
 
 
-def field_settings(field_id: str, seed: int, field_cfg: SimConfig, exp: Experiment) -> dict:
-    """Everything that fixes a field's numbers besides the code: its resolved simulation
-    settings and seed, the resolved MetaDetection config, the boost MetaDetection applies and
-    the selection of the reduction. ``n_fields`` is left out: a field does not depend on it,
-    so a run can grow."""
-    sim = {k: v for k, v in field_cfg.to_dict().items() if k != "n_fields"}
+def field_settings(field_id: str, seed: int, field_cfg: SimConfig, exp: Experiment,
+                   sim_keys) -> dict:
+    """What the experiment sets for one field: its id and seed, the field's values of the
+    simulation keys the experiment gives (``sim_keys``: those of its sim config, with the
+    quick/full overrides and the scan key; each range resolved to the field's value), the
+    MetaDetection keys and the selection keys as given, and the boost MetaDetection applies.
+
+    Defaults are the code's part (:func:`code_version`), so a new config key with a default
+    that keeps the old behaviour does not orphan a run. ``n_fields`` is left out: a field does
+    not depend on it, so a run can grow."""
+    resolved = field_cfg.to_dict()
+    sim = {k: resolved[k] for k in sorted(set(sim_keys) - {"n_fields"})}
     return {"field_id": field_id, "field_seed": int(seed), "sim": sim,
-            "metadetect": dataclasses.asdict(MetadetectConfig.from_dict(exp.metadetect)),
-            "metadetect_boost": METADETECT_BOOST,
-            "selection": Selection.from_dict(exp.selection).to_dict()}
+            "metadetect": exp.metadetect, "metadetect_boost": METADETECT_BOOST,
+            "selection": exp.selection}
 
 
 def settings_hash(settings: dict) -> str:
@@ -325,7 +330,7 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
         for field_id, seed, field_cfg in SimConfig.from_dict(sim).field_configs():
             expected.add(field_id)
             path = fdir / f"{field_id}.parquet"
-            digest = settings_hash(field_settings(field_id, seed, field_cfg, exp))
+            digest = settings_hash(field_settings(field_id, seed, field_cfg, exp, sim))
             provenance = {"code": code, "settings_sha256": digest}
             reduced[label].append(path)
             if path.exists():
