@@ -158,7 +158,8 @@ def _find_experiment(directory: Path, experiment, quick):
     return None, quick
 
 
-def experiment_status(directory: Path, experiment=None, quick: bool = False) -> Progress:
+def experiment_status(directory: Path, experiment=None, quick: bool = False,
+                      fields_dir=None) -> Progress:
     """Fields per scan point of a ``bsm-ml experiment`` run directory.
 
     The layout (``<run dir>/<scan label with '=' as '_'>/part-<field>.parquet``) is the one
@@ -183,7 +184,8 @@ def experiment_status(directory: Path, experiment=None, quick: bool = False) -> 
         parts = _parts(d) if d.is_dir() else []
         if fields is not None:
             # Done: a catalogue part, or the reduced table (a run without catalogues).
-            reduced = directory / "reduced" / exp.name / name
+            reduced = (Path(fields_dir) if fields_dir is not None
+                       else directory / "reduced" / exp.name) / name
             done = [fid for fid in fields if (d / f"part-{fid}.parquet").exists()
                     or (reduced / f"{fid}.parquet").exists()]
             parts = [d / f"part-{fid}.parquet" for fid in done
@@ -198,7 +200,8 @@ def experiment_status(directory: Path, experiment=None, quick: bool = False) -> 
     return prog
 
 
-def status(directory, *, inputs=None, experiment=None, quick: bool = False) -> Progress:
+def status(directory, *, inputs=None, experiment=None, quick: bool = False,
+           fields_dir=None) -> Progress:
     """Progress of a run directory of ``bsm-ml simulate``, ``metadetect`` or ``experiment``
     (the kind is recognised from its files; see the module docstring)."""
     directory = Path(directory)
@@ -210,7 +213,7 @@ def status(directory, *, inputs=None, experiment=None, quick: bool = False) -> P
         return metadetect_status(directory, inputs)
     if experiment is not None or (directory / "experiment.yaml").exists() or any(
             d.is_dir() and _parts(d) for d in directory.iterdir()):
-        return experiment_status(directory, experiment, quick)
+        return experiment_status(directory, experiment, quick, fields_dir)
     raise ValueError(f"{directory}: not a bsm-ml run directory (no config_resolved.yaml, "
                      f"no part-*.parquet, no scan-point sub-directories with parts)")
 
@@ -225,10 +228,13 @@ def add_arguments(p) -> None:
                    help="experiment: YAML of the run (default: the experiment.yaml in the "
                         "directory)")
     p.add_argument("--quick", action="store_true", help="experiment: the --quick size")
+    p.add_argument("--fields-dir", type=Path, default=None,
+                   help="experiment: the reduced tables' directory of the run, if not the "
+                        "default RUN_DIR/reduced/NAME")
 
 
 def run(args) -> int:
     prog = status(args.directory, inputs=args.inputs, experiment=args.experiment,
-                  quick=args.quick)
+                  quick=args.quick, fields_dir=args.fields_dir)
     print("\n".join(prog.lines()), file=sys.stdout)
     return 0

@@ -110,6 +110,9 @@ def test_resume_skips_reduced_fields_and_checks_their_code_and_settings(tiny, tm
         run_experiment(exp, **kw)
     again = run_experiment(exp, resume=True, **kw)
     assert again.cpu_s == 0.0 and again.resumed == 2 and not again.notes
+    from bsm_ml.status import status
+    prog = status(tmp_path / "run", fields_dir=fields)    # finds experiment.yaml in the run
+    assert (prog.done, prog.expected, prog.rows) == (2, 2, 0)
     table, binned, _ = analyse(exp, again)
     reference, _, _ = analyse(exp, first)
     # Without the catalogues the bins are left out, with a note; the rest is identical.
