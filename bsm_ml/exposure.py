@@ -34,7 +34,9 @@ import pandas as pd
 from bsm_ml.atomic import atomic_path
 from bsm_ml.psfmodel import ConstantPSF, PSFExModel, PSFModel, PSFModelError
 
-__all__ = ["Exposure", "ExposureError", "read_exposure", "write_exposure", "psf_centroid_offset"]
+__all__ = ["Exposure", "ExposureError", "read_exposure", "write_exposure", "psf_centroid_offset",
+           "psf_fwhm_arcsec", "header_number", "PSF_FWHM_RANGE_PIX", "hdu_array", "open_fits",
+           "variance_from_maps", "read_header_wcs", "one_line"]
 
 # Header keys of the primary HDU and the metadata names they map to.
 _HEADER_KEYS = {
@@ -56,6 +58,11 @@ TRUTH_COLUMNS = ("x", "y", "mag", "flux", "r_half_arcsec", "sersic_n", "e1_int",
 #: true centre. An off-centre PSF shifts every galaxy in MetaCalibration (docs/method.md section 10).
 PSF_CENTRE_TOLERANCE_PIX = 0.05
 
+#: Plausible FWHM of the effective PSF in image pixels. The pixel response alone has a FWHM of
+#: one pixel, so a smaller value means a wrong PSF pixel scale; more than 25 pixels is no
+#: survey's sampling (a PSF taken at the image scale when it is 5x oversampled gives 5x).
+PSF_FWHM_RANGE_PIX = (0.9, 25.0)
+
 
 class ExposureError(ValueError):
     """Raised for an exposure that would give silently wrong results."""
@@ -76,6 +83,39 @@ def psf_centroid_offset(psf_image: np.ndarray) -> tuple[float, float]:
     if not np.isfinite(norm) or norm <= 0:
         return float("nan"), float("nan")
     return float((w * (x - cx)).sum() / norm), float((w * (y - cy)).sum() / norm)
+
+
+def psf_fwhm_arcsec(psf_image: np.ndarray, psf_pixel_scale: float) -> float:
+    """FWHM (arcsec) of a PSF image from the area above half its peak: 2 sqrt(area / pi).
+
+    Exact for a round profile sampled finely; a few per cent coarse at one pixel per FWHM,
+    enough for sanity checks and flagging radii (not for science).
+    """
+    p = np.asarray(psf_image, dtype=np.float64)
+    peak = p.max() if p.size else 0.0
+    if not (np.isfinite(peak) and peak > 0):
+        return float("nan")
+    area = np.count_nonzero(p >= 0.5 * peak) * psf_pixel_scale**2
+    return float(2.0 * np.sqrt(area / np.pi))
+
+
+def one_line(err) -> str:
+    """An exception's message on one line (astropy and wcslib messages span several)."""
+    return " ".join(str(err).split())
+
+
+def header_number(header, key: str, source: str, default=None, required: bool = True):
+    """A numeric header value as float; an error naming ``source`` and ``key`` if it is missing
+    (and ``required``) or not a finite number (e.g. a string PIXSCALE)."""
+    if key not in header:
+        if required:
+            raise ExposureError(f"{source}: header has no {key}")
+        return default
+    value = header[key]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)) \
+            or not np.isfinite(value):
+        raise ExposureError(f"{source}: header key {key} must be a finite number, got {value!r}")
+    return float(value)
 
 
 @dataclasses.dataclass
@@ -108,6 +148,9 @@ class Exposure:
         The PSF as a function of position (docs/method.md section 12). Default: a
         ``ConstantPSF`` of ``psf_image``. With a varying model, ``psf_image`` is the model at
         the image centre (what a centre-only analysis uses).
+    wcs : astropy.wcs.WCS, optional
+        World coordinates of ``image`` (0-based pixels through ``all_pix2world(x, y, 0)``);
+        gives the catalogue its ra, dec and sky-frame polarisations (``bsm_ml.wcs``).
     """
 
     image: np.ndarray
@@ -120,6 +163,7 @@ class Exposure:
     meta: dict = dataclasses.field(default_factory=dict)
     truth: pd.DataFrame | None = None
     psf_model: PSFModel | None = None
+    wcs: Any = None
 
     def __post_init__(self):
         self.image = np.asarray(self.image, dtype=np.float64)
@@ -220,6 +264,8 @@ class Exposure:
             v = self.variance[good]
             if not (np.all(np.isfinite(v)) and np.all(v > 0)):
                 fail("VARIANCE must be positive and finite on every unmasked pixel")
+        if not good.any():
+            fail("no usable pixels (every pixel is masked or has no positive finite variance)")
         if not (np.isfinite(self.pixel_scale) and self.pixel_scale > 0):
             fail(f"PIXSCALE must be positive, got {self.pixel_scale}")
         if not (np.isfinite(self.psf_pixel_scale) and self.psf_pixel_scale > 0):
@@ -235,6 +281,18 @@ class Exposure:
         total = p.sum()
         if not abs(total - 1.0) < 1e-3:
             fail(f"PSF image must have unit sum, got {total:.6g}")
+        fwhm_pix = psf_fwhm_arcsec(p, self.psf_pixel_scale) / self.pixel_scale
+        lo, hi = PSF_FWHM_RANGE_PIX
+        if not lo <= fwhm_pix <= hi:
+            fail(f"PSF FWHM is {fwhm_pix:.3g} image pixels (PSF PIXSCALE "
+                 f"{self.psf_pixel_scale:g}, image PIXSCALE {self.pixel_scale:g} arcsec), outside "
+                 f"the plausible {lo}-{hi}; check the two pixel scales")
+        if self.wcs is not None:
+            from bsm_ml.wcs import WCSError, check_wcs
+            try:
+                check_wcs(self.wcs, self.image.shape, "IMAGE WCS")
+            except WCSError as err:
+                fail(str(err))
         dx, dy = psf_centroid_offset(p)
         if not (abs(dx) < PSF_CENTRE_TOLERANCE_PIX and abs(dy) < PSF_CENTRE_TOLERANCE_PIX):
             fail(f"PSF image is off-centre by (dx, dy) = ({dx:.3f}, {dy:.3f}) PSF pixels; "
@@ -284,7 +342,10 @@ def write_exposure(exposure: Exposure, path) -> None:
         # Further metadata (PSF parameters and the like) as HIERARCH cards; scalars only.
         if isinstance(v, (str, bool, int, float, np.number, np.bool_)):
             h[f"HIERARCH BSM {k.upper()}"] = _header_value(v)
-    hdus = [primary, fits.ImageHDU(exposure.image, name="IMAGE")]
+    image_hdu = fits.ImageHDU(exposure.image, name="IMAGE")
+    if exposure.wcs is not None:
+        image_hdu.header.update(exposure.wcs.to_header(relax=True))
+    hdus = [primary, image_hdu]
     hdus.append(fits.ImageHDU(exposure.variance_map(), name="VARIANCE"))
     if exposure.mask is not None:
         hdus.append(fits.ImageHDU(exposure.mask.astype(np.int32), name="MASK"))
@@ -304,75 +365,168 @@ def write_exposure(exposure: Exposure, path) -> None:
         fits.HDUList(hdus).writeto(tmp, overwrite=True)
 
 
-def read_exposure(path) -> Exposure:
-    """Read an exposure file (docs/formats.md layout); errors name the file and the HDU."""
+def hdu_array(hdul, hdu, source: str, dtype=np.float64) -> np.ndarray:
+    """The data of HDU ``hdu`` (name or index) as a 2-d array; errors name file and HDU.
+
+    A truncated file fails here (astropy reads the data lazily), not in a later reshape.
+    """
+    try:
+        data = hdul[hdu].data
+    except KeyError:
+        raise ExposureError(f"{source}: no HDU {hdu!r}") from None
+    except Exception as err:  # truncated or damaged data: astropy raises several types
+        raise ExposureError(f"{source}[{hdu}]: data cannot be read ({one_line(err)})") from err
+    if data is None or np.ndim(data) != 2:
+        raise ExposureError(f"{source}[{hdu}]: expected a 2-d image, got "
+                            f"{'no data' if data is None else f'shape {np.shape(data)}'}")
+    return np.array(data, dtype=dtype)
+
+
+def open_fits(path):
+    """astropy HDUList of ``path`` (verified); ExposureError naming the file if unreadable."""
     from astropy.io import fits
-    from astropy.table import Table
 
     path = Path(path)
     if not path.exists():
-        raise ExposureError(f"{path}: no such exposure file")
+        raise ExposureError(f"{path}: no such file")
     try:
         hdul = fits.open(path, memmap=False)
         hdul.verify("exception")
     except Exception as err:  # astropy raises several types for damaged files
-        raise ExposureError(f"{path}: not a readable FITS file ({err})") from err
-    with hdul:
+        raise ExposureError(f"{path}: not a readable FITS file ({one_line(err)})") from err
+    return hdul
+
+
+def variance_from_maps(image_shape, variance=None, weight=None, source: str = "exposure"):
+    """Per-pixel variance and the no-data map from a VARIANCE or a WEIGHT (inverse variance) map.
+
+    Both must have the image's shape. WEIGHT: w > 0 gives 1 / w, w == 0 marks a pixel without
+    data, w < 0 is an error. VARIANCE: v > 0 (finite) is used, v == 0 or +inf marks a pixel
+    without data, v < 0 or NaN is an error. Returns (variance map with 1.0 on no-data pixels,
+    boolean no-data map).
+    """
+    name, arr = ("WEIGHT", weight) if variance is None else ("VARIANCE", variance)
+    if arr.shape != tuple(image_shape):
+        raise ExposureError(f"{source}: {name} shape {arr.shape} differs from IMAGE shape "
+                            f"{tuple(image_shape)}")
+    if name == "WEIGHT":
+        bad = ~np.isfinite(arr) | (arr < 0)
+        no_data = arr == 0
+    else:
+        bad = np.isnan(arr) | (arr < 0)
+        no_data = (arr == 0) | np.isposinf(arr)
+    if bad.any():
+        yx = np.argwhere(bad)[0]
+        raise ExposureError(f"{source}: {name} has {int(bad.sum())} negative or non-finite "
+                            f"pixels (first at row {yx[0]}, column {yx[1]})")
+    with np.errstate(divide="ignore"):
+        var = 1.0 / arr if name == "WEIGHT" else arr
+    return np.where(no_data, 1.0, var), no_data
+
+
+def read_exposure(path) -> Exposure:
+    """Read an exposure file (docs/formats.md layout); errors name the file, HDU and key.
+
+    No silent defaults: the primary header must give PIXSCALE and ZP, the PSF HDU its own
+    PIXSCALE (an oversampled PSF read at the image scale would be several times too large).
+    VARIANCE, WEIGHT and MASK must have the image's shape; pixels without data (zero weight)
+    are masked; an exposure without a usable pixel is an error.
+    """
+    from astropy.io import fits
+    from astropy.table import Table
+
+    path = Path(path)
+    with open_fits(path) as hdul:
         names = {hdu.name for hdu in hdul}
         for required in ("IMAGE", "PSF"):
             if required not in names:
                 raise ExposureError(f"{path}: missing HDU {required!r} (has {sorted(names)})")
         h = hdul[0].header
-        pixel_scale = h.get("PIXSCALE", hdul["IMAGE"].header.get("PIXSCALE"))
-        if pixel_scale is None:
-            raise ExposureError(f"{path}: primary header has no PIXSCALE")
-        image = np.array(hdul["IMAGE"].data, dtype=np.float64)
-        if "VARIANCE" in names:
-            variance = np.array(hdul["VARIANCE"].data, dtype=np.float64)
-        elif "WEIGHT" in names:
-            weight = np.array(hdul["WEIGHT"].data, dtype=np.float64)
-            with np.errstate(divide="ignore"):
-                variance = np.where(weight > 0, 1.0 / weight, np.inf)
-        elif "NOISESIG" in h:
-            variance = float(h["NOISESIG"]) ** 2
+        img_header = hdul["IMAGE"].header
+        key_source = f"{path} (primary HDU)"
+        if "PIXSCALE" not in h and "PIXSCALE" in img_header:
+            h, key_source = img_header, f"{path}[IMAGE]"
+        pixel_scale = header_number(h, "PIXSCALE", key_source)
+        zero_point = header_number(hdul[0].header, "ZP", f"{path} (primary HDU)")
+        image = hdu_array(hdul, "IMAGE", str(path))
+        if "VARIANCE" in names or "WEIGHT" in names:
+            which = "VARIANCE" if "VARIANCE" in names else "WEIGHT"
+            arr = hdu_array(hdul, which, str(path))
+            variance, no_data = variance_from_maps(
+                image.shape, **{which.lower(): arr}, source=f"{path}[{which}]")
+        elif "NOISESIG" in hdul[0].header:
+            variance = header_number(hdul[0].header, "NOISESIG", f"{path} (primary HDU)") ** 2
+            no_data = None
         else:
             raise ExposureError(f"{path}: no VARIANCE or WEIGHT HDU and no NOISESIG header")
-        mask = np.array(hdul["MASK"].data, dtype=np.int32) if "MASK" in names else None
-        if np.ndim(variance) == 2:
+        mask = None
+        if "MASK" in names:
+            mask = hdu_array(hdul, "MASK", str(path), dtype=np.int64).astype(np.int32)
+            if mask.shape != image.shape:
+                raise ExposureError(f"{path}[MASK]: shape {mask.shape} differs from IMAGE "
+                                    f"shape {image.shape}")
+        if no_data is not None:
             # Zero-weight pixels carry no data: mask them rather than reject the file.
-            no_data = ~np.isfinite(variance) | (variance <= 0)
             if no_data.any():
                 mask = np.zeros(image.shape, np.int32) if mask is None else mask.copy()
                 mask[no_data] |= 1
-                variance = np.where(no_data, 1.0, variance)
             # Uniform noise is stored as a map; keep the scalar so files round-trip losslessly.
             if mask is None and np.all(variance == variance.flat[0]):
                 variance = float(variance.flat[0])
-        psf_image = np.array(hdul["PSF"].data, dtype=np.float64)
-        psf_scale = hdul["PSF"].header.get("PIXSCALE", pixel_scale)
+        psf_image = hdu_array(hdul, "PSF", str(path))
+        psf_scale = header_number(hdul["PSF"].header, "PIXSCALE", f"{path}[PSF]")
+        wcs = None
+        if "CTYPE1" in img_header:
+            wcs = read_header_wcs(img_header, image.shape, f"{path}[IMAGE]")
         psf_model = None
         if "PSF_MODEL" in names:
             try:
                 psf_model = PSFExModel(fits.BinTableHDU(data=hdul["PSF_MODEL"].data.copy(),
                                                         header=hdul["PSF_MODEL"].header.copy()),
-                                       float(pixel_scale), source=f"{path}[PSF_MODEL]")
+                                       pixel_scale, source=f"{path}[PSF_MODEL]")
             except PSFModelError as err:
                 raise ExposureError(str(err)) from None
+            except Exception as err:  # damaged table data
+                raise ExposureError(f"{path}[PSF_MODEL]: table cannot be read "
+                                    f"({one_line(err)})") from err
         meta = {}
         for key, name in _HEADER_KEYS.items():
-            if key in h:
-                meta[name] = h[key]
-        for key in h:
+            if key in hdul[0].header:
+                meta[name] = hdul[0].header[key]
+        for key in hdul[0].header:
             if key.startswith("BSM "):
-                meta[key[4:].lower()] = h[key]
+                meta[key[4:].lower()] = hdul[0].header[key]
         truth = None
         if "TRUTH" in names:
-            truth = Table.read(hdul["TRUTH"]).to_pandas()
-    fields = dict(image=image, psf_image=psf_image, psf_pixel_scale=float(psf_scale),
-                  pixel_scale=float(pixel_scale), variance=variance,
-                  zero_point=float(h.get("ZP", 30.0)), mask=mask, meta=meta, truth=truth,
+            try:
+                truth = Table.read(hdul["TRUTH"]).to_pandas()
+            except Exception as err:  # damaged table data
+                raise ExposureError(f"{path}[TRUTH]: table cannot be read ({one_line(err)})") from err
+    fields = dict(image=image, psf_image=psf_image, psf_pixel_scale=psf_scale,
+                  pixel_scale=pixel_scale, variance=variance, zero_point=zero_point,
+                  mask=mask, meta=meta, truth=truth, wcs=wcs,
                   psf_model=psf_model)
     try:
         return Exposure(**fields)
     except ExposureError as err:
         raise ExposureError(f"{path}: {str(err).split(': ', 1)[1]}") from None
+
+
+def read_header_wcs(header, shape, source: str):
+    """The astropy WCS of an image header, checked on the image (``bsm_ml.wcs.check_wcs``)."""
+    import warnings
+
+    from astropy.wcs import WCS
+
+    from bsm_ml.wcs import WCSError, check_wcs
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # astropy's FITSFixedWarning about date keys etc.
+            wcs = WCS(header, naxis=2)
+    except Exception as err:  # astropy raises several types for broken WCS keys
+        raise ExposureError(f"{source}: the header WCS cannot be read ({one_line(err)})") from err
+    try:
+        check_wcs(wcs, shape, source)
+    except WCSError as err:
+        raise ExposureError(str(err)) from None
+    return wcs

@@ -86,6 +86,7 @@ def test_weight_map_zero_weight_becomes_mask(tmp_path):
     psf.header["PIXSCALE"] = 0.1
     prim = fits.PrimaryHDU()
     prim.header["PIXSCALE"] = 0.1
+    prim.header["ZP"] = 30.0
     fits.HDUList([prim, fits.ImageHDU(img, name="IMAGE"), fits.ImageHDU(w, name="WEIGHT"),
                   psf]).writeto(tmp_path / "obs.fits")
     e = read_exposure(tmp_path / "obs.fits")
@@ -111,3 +112,98 @@ def test_cutout_is_a_view_with_the_same_psf_and_noise():
     assert np.shares_memory(cut.image, exp.image)
     assert cut.meta == fresh.meta and cut.shape == (20, 25)
     assert exp.cutout(0, 5, 0, 5).variance.shape == (5, 5)
+
+
+# -- silent wrong results from headers and pixels: every case an error naming file/HDU/key --
+
+def _write_layout(path, image=None, psf_scale=0.02, variance=None, weight=None, mask=None,
+                  primary=None, psf_header=True, image_header=None, psf=None):
+    """A project-layout exposure file built by hand (as a survey user would)."""
+    from astropy.io import fits
+    prim = fits.PrimaryHDU()
+    prim.header.update({"PIXSCALE": 0.1, "ZP": 30.0, "EXPID": "x", "NOISESIG": 1.0,
+                        **(primary or {})})
+    img = fits.ImageHDU(np.zeros((40, 50)) if image is None else image, name="IMAGE")
+    img.header.update(image_header or {})
+    hdus = [prim, img]
+    if variance is not None:
+        hdus.append(fits.ImageHDU(variance, name="VARIANCE"))
+    if weight is not None:
+        hdus.append(fits.ImageHDU(weight, name="WEIGHT"))
+    if mask is not None:
+        hdus.append(fits.ImageHDU(mask, name="MASK"))
+    psf = fits.ImageHDU(_gaussian_psf() if psf is None else psf, name="PSF")
+    if psf_header:
+        psf.header["PIXSCALE"] = psf_scale
+    hdus.append(psf)
+    fits.HDUList(hdus).writeto(path)
+    return path
+
+
+def test_hand_written_layout_reads(tmp_path):
+    e = read_exposure(_write_layout(tmp_path / "ok.fits", variance=np.ones((40, 50))))
+    assert e.variance == 1.0 and e.psf_pixel_scale == 0.02 and e.wcs is None
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(psf_header=False), r"\[PSF\]: header has no PIXSCALE"),
+    # A 5x oversampled 0.57" PSF read at the image scale: FWHM 28 image pixels.
+    (dict(psf=_gaussian_psf(n=101, sigma=12.0), psf_scale=0.1), "PSF FWHM is 28.* image pixels"),
+    (dict(psf_scale=0.0005), "PSF FWHM is .* image pixels"),
+    (dict(variance=np.zeros((40, 50))), "no usable pixels"),
+    (dict(variance=-np.ones((40, 50))), r"\[VARIANCE\]: VARIANCE has 2000 negative"),
+    (dict(weight=np.zeros((40, 50))), "no usable pixels"),
+    (dict(weight=np.where(np.arange(50) == 7, -1.0, 1.0) * np.ones((40, 1))),
+     r"\[WEIGHT\]: WEIGHT has 40 negative .* column 7"),
+    (dict(variance=np.ones((40, 50)), mask=np.ones((40, 50), np.int32)), "no usable pixels"),
+    (dict(variance=np.ones((30, 50))), r"VARIANCE shape \(30, 50\) differs"),
+    (dict(weight=np.ones((50, 40))), r"WEIGHT shape \(50, 40\) differs"),
+    (dict(variance=np.ones((40, 50)), mask=np.zeros((20, 20), np.int32)),
+     r"\[MASK\]: shape \(20, 20\) differs"),
+    (dict(primary={"PIXSCALE": "0.1"}), "header key PIXSCALE must be a finite number"),
+    (dict(primary={"ZP": "thirty"}), "header key ZP must be a finite number"),
+    (dict(image_header={"CTYPE1": "RA---TAN", "CTYPE2": "DEC--TAN", "CD1_1": 0.0,
+                        "CD1_2": 0.0, "CD2_1": 0.0, "CD2_2": 0.0}), "WCS"),
+])
+def test_bad_headers_and_pixels_are_errors_naming_the_file(tmp_path, kw, match):
+    path = _write_layout(tmp_path / "bad.fits", **kw)
+    with pytest.raises(ExposureError, match=match) as err:
+        read_exposure(path)
+    assert "bad.fits" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_missing_zero_point_is_an_error(tmp_path):
+    from astropy.io import fits
+    path = _write_layout(tmp_path / "nozp.fits", variance=np.ones((40, 50)))
+    with fits.open(path, mode="update") as h:
+        del h[0].header["ZP"]
+    with pytest.raises(ExposureError, match=r"nozp.fits \(primary HDU\): header has no ZP"):
+        read_exposure(path)
+
+
+def test_image_nan_where_weight_positive_is_an_error(tmp_path):
+    img = np.zeros((40, 50))
+    img[4, 9] = np.nan
+    path = _write_layout(tmp_path / "nan.fits", image=img, weight=np.ones((40, 50)))
+    with pytest.raises(ExposureError, match=r"nan.fits: 1 non-finite IMAGE .*row 4, column 9"):
+        read_exposure(path)
+
+
+def test_truncated_file_names_the_file_and_hdu(tmp_path):
+    path = _write_layout(tmp_path / "cut.fits", variance=np.ones((40, 50)))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 2880 * 3])   # the PSF's data and part of VARIANCE
+    with pytest.raises(ExposureError, match="cut.fits") as err:
+        read_exposure(path)
+    assert "reshape" not in str(err.value) or "[" in str(err.value)
+
+
+def test_wcs_roundtrips_through_the_exposure_file(tmp_path):
+    from bsm_ml.wcs import pixel_to_radec, tan_wcs
+    w = tan_wcs((40, 50), 0.1, rotation_deg=30.0)
+    e = _exposure(wcs=w)
+    e.write(tmp_path / "w.fits")
+    r = read_exposure(tmp_path / "w.fits")
+    x, y = np.array([0.0, 49.0, 10.5]), np.array([0.0, 39.0, 20.25])
+    np.testing.assert_allclose(pixel_to_radec(r.wcs, x, y), pixel_to_radec(w, x, y),
+                               rtol=0, atol=1e-12)
