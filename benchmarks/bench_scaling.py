@@ -69,7 +69,8 @@ def _unit(unit) -> dict:
 
     path, out_dir = unit
     t0, c0 = time.perf_counter(), time.process_time()
-    _, n_rows = _process((path, out_dir, 1.0, None, {}, 0))
+    _, n_rows, _ = _process((path, out_dir, 1.0, None, {}, 0,
+                             {"sigma_w": None, "background": False, "background_box": 64}))
     return {"file": Path(path).name, "pid": os.getpid(), "rows": n_rows,
             "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
             "maxrss_mb": _maxrss_mb()}

@@ -15,7 +15,7 @@ import pandas as pd
 from bsm_ml.atomic import atomic_path
 
 __all__ = [
-    "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "FLAGS", "CatalogueError",
+    "MCAL_TYPES", "COLUMNS", "TRUTH_COLUMNS", "SKY_COLUMNS", "FLAGS", "CatalogueError",
     "empty_catalogue", "validate_catalogue", "read_catalogue", "write_catalogue",
     "catalogue_parts",
     "require_columns", "DERIVED_COLUMNS", "nearest_neighbour_arcsec", "psf_chi_abs",
@@ -70,6 +70,17 @@ COLUMNS = {
     "mcal_step": ("float64", "MetaCalibration shear step gamma (0.01)"),
 }
 
+#: Sky coordinates and sky-frame polarisations (bsm_ml/wcs.py for the frame and its signs);
+#: NaN when the exposure has no WCS. Not required on read (catalogues older than them).
+SKY_COLUMNS = {
+    "ra": ("float64", "right ascension of (x, y), degrees"),
+    "dec": ("float64", "declination of (x, y), degrees"),
+    "chi1_sky": ("float64", "chi1 in the sky frame: > 0 along ra (east-west)"),
+    "chi2_sky": ("float64", "chi2 in the sky frame: > 0 between +ra and +dec"),
+    "chi_corr1_sky": ("float64", "chi_corr1 in the sky frame"),
+    "chi_corr2_sky": ("float64", "chi_corr2 in the sky frame"),
+}
+
 #: Simulation truth and matched-variant bookkeeping (NaN / empty for observed data).
 TRUTH_COLUMNS = {
     "true_g1": ("float64", "applied shear g1"),
@@ -101,6 +112,10 @@ FLAGS = {
     "DUPLICATE_CENTROID": 1 << 18,
     # The PSF model was asked for a position outside its validity box (bsm_ml.psfmodel).
     "PSF_EXTRAPOLATED": 1 << 13,
+    # A masked pixel within the flagging radius of the centroid (metadetect/masks.py).
+    "MASKED_NEIGHBOUR": 1 << 11,
+    # |chi| > 1 or |chi_corr| > 1: no physical shape has it (noise or a wrong PSF/scale).
+    "CHI_OUT_OF_RANGE": 1 << 12,
 }
 
 

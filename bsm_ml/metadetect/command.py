@@ -1,5 +1,22 @@
 """``bsm-ml metadetect DIR -o CAT``: catalogues from simulated or observed exposures.
 
+Two kinds of input:
+
+- exposure files in the project layout (docs/formats.md; what ``bsm-ml simulate`` writes), given
+  as files or directories;
+- survey products (docs/survey.md): ``--image FILE[HDU]`` with ``--weight`` or ``--variance``,
+  optionally ``--mask`` / ``--bad-bits``, a zero point (``--zero-point`` or ``--zp-key``) and
+  ``--psf``. They are read directly (``bsm_ml.survey.read_survey_exposure``) rather than by a
+  separate ingest step that copies them into the project layout: a survey image is large, its
+  PSF model is a file of its own, and one command leaves nothing half-converted behind.
+
+No silent defaults for foreign data: the weight width comes from ``--sigma-w`` (a number, or
+``auto``: the documented rule of :func:`resolve_sigma_w`, printed), the config, or the exposure
+file's own ``BSM SIGMA_W_ARCSEC`` header (the project's simulations write it); otherwise the
+exposure is an error. An exposure that fails (a bad file, no usable pixels) does not stop the
+others: the failures are listed at the end, the command exits 1, and no part is written for
+them, so a re-run retries them.
+
 The output is a partitioned Parquet dataset: a directory with one ``part-<exposure>.parquet``
 per exposure, each written atomically. A re-run skips exposures whose part exists, so an
 interrupted run resumes where it stopped and loses nothing finished. ``pandas.read_parquet``
@@ -19,18 +36,26 @@ import yaml
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.catalog import write_catalogue
-from bsm_ml.exposure import read_exposure
-from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
+from bsm_ml.exposure import ExposureError, psf_fwhm_arcsec, read_exposure
+from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng, flag_radius_pix
 from bsm_ml.metadetect.run import run as metadetect_exposure
 from bsm_ml.parallel import add_parallel_arguments, map_units
 
 __all__ = ["add_arguments", "run_command", "part_path", "find_exposures", "run_settings",
-           "prepare_output", "file_sha256", "SETTINGS_FILE"]
+           "prepare_output", "file_sha256", "SETTINGS_FILE", "resolve_sigma_w",
+           "SIGMA_W_AUTO_RULE"]
+
+#: ``--sigma-w auto``: sigma_w_arcsec = SIGMA_W_AUTO_FACTOR x the effective PSF's FWHM.
+#: About the project's set-ups (Euclid-like 0.2" on a 0.18" effective FWHM; ground 0.6" on
+#: 0.74"): wide enough for a responsivity well above zero, narrow enough for the noise.
+SIGMA_W_AUTO_FACTOR = 1.0
+SIGMA_W_AUTO_RULE = "sigma_w_arcsec = 1.0 x the effective PSF FWHM (--sigma-w auto)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("inputs", nargs="+", type=Path,
-                   help="exposure FITS files or directories of them (bsm-ml simulate output)")
+    p.add_argument("inputs", nargs="*", type=Path,
+                   help="exposure FITS files or directories of them (bsm-ml simulate output); "
+                        "or none, with --image")
     p.add_argument("-o", "--output", type=Path, required=True,
                    help="output catalogue directory (partitioned Parquet), e.g. cat.parquet")
     g = p.add_mutually_exclusive_group()
@@ -45,7 +70,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="delete a finished or partial catalogue in OUTPUT made with other "
                         "settings, instead of refusing to mix them")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--sigma-w", default=None, metavar="ARCSEC|auto",
+                   help="weight width in arcsec, or 'auto' (" + SIGMA_W_AUTO_RULE + "); "
+                        "required unless the config or the exposure file gives it")
+    p.add_argument("--background", action="store_true",
+                   help="subtract a sep background estimate first (off: the project's "
+                        "simulations are sky-subtracted)")
+    p.add_argument("--background-box", type=int, default=64, metavar="PIX",
+                   help="sep background mesh size in pixels (default 64)")
+    s = p.add_argument_group("survey products (docs/survey.md); FILE or FILE[HDU]")
+    s.add_argument("--image", default=None, help="science image (its header: WCS, PIXSCALE)")
+    s.add_argument("--weight", default=None, help="inverse-variance map (0 = no data)")
+    s.add_argument("--variance", default=None, help="variance map (instead of --weight)")
+    s.add_argument("--mask", default=None, help="integer bit mask, 0 = good")
+    s.add_argument("--bad-bits", type=lambda v: int(v, 0), default=None, metavar="INT",
+                   help="mask bits that make a pixel bad, e.g. 0x5 (default: every non-zero "
+                        "bit except informational planes named in the mask header)")
+    s.add_argument("--zero-point", type=float, default=None, help="magnitude zero point")
+    s.add_argument("--zp-key", default=None, help="image header key holding the zero point")
+    s.add_argument("--psf", default=None, help="PSF image FILE[HDU] (constant PSF)")
+    s.add_argument("--psf-pixel-scale", type=float, default=None, metavar="ARCSEC",
+                   help="arcsec per PSF pixel (default: the PSF header's PIXSCALE, required "
+                        "then)")
+    s.add_argument("--pixel-scale", type=float, default=None, metavar="ARCSEC",
+                   help="arcsec per image pixel, if the image has no WCS and no PIXSCALE")
+    s.add_argument("--exposure-id", default=None,
+                   help="exposure id (default: the image file name without .fits)")
+    s.add_argument("--field-id", default=None,
+                   help="field id (default: the exposure id); with --seed it seeds the noise "
+                        "fix, shared by the exposures of one field")
     add_parallel_arguments(p)
+
+
+_SURVEY_OPTIONS = ("weight", "variance", "mask", "bad_bits", "zero_point", "zp_key", "psf",
+                   "psf_pixel_scale", "pixel_scale", "exposure_id", "field_id")
+
+
+def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
+    """The weight width (arcsec) for an exposure, and a note when a rule chose it.
+
+    ``option`` (--sigma-w: a number or 'auto') first, then the config's ``sigma_w_arcsec``,
+    then the exposure's ``meta['sigma_w_arcsec']`` (header BSM SIGMA_W_ARCSEC); none of them is
+    an ExposureError: there is no default for foreign data.
+    """
+    name = exposure.exposure_id or "exposure"
+    if option is not None and str(option).lower() == "auto":
+        fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
+        value = SIGMA_W_AUTO_FACTOR * fwhm
+        return value, f"{name}: sigma_w_arcsec = {value:.4g} ({SIGMA_W_AUTO_RULE})"
+    if option is not None:
+        try:
+            value = float(option)
+        except ValueError:
+            raise ValueError(f"--sigma-w must be a number of arcsec or 'auto', got "
+                             f"{option!r}") from None
+        if not value > 0:
+            raise ValueError(f"--sigma-w must be positive, got {option!r}")
+        return value, None
+    if config_value is not None:
+        return float(config_value), None
+    if exposure.meta.get("sigma_w_arcsec") is not None:
+        return float(exposure.meta["sigma_w_arcsec"]), None
+    raise ExposureError(f"{name}: no weight width (the file has no BSM SIGMA_W_ARCSEC header); "
+                        f"give --sigma-w ARCSEC or --sigma-w auto")
 
 
 #: The file beside the parts that records the settings they were made with.
@@ -69,7 +156,10 @@ def run_settings(args, config: dict) -> dict:
     boost = ({"boost_model_sha256": file_sha256(args.boost_model)}
              if args.boost_model is not None else {"boost": float(args.boost)})
     return {"bsm_ml_version": __version__, **boost, "seed": int(args.seed),
-            "config": dataclasses.asdict(MetadetectConfig.from_dict(config))}
+            "config": dataclasses.asdict(MetadetectConfig.from_dict(config)),
+            # The options shared by every exposure of a run (the survey files' names and ids
+            # are per exposure: several --image runs may fill one catalogue).
+            **_options(args), "bad_bits": args.bad_bits}
 
 
 def _differences(old: dict, new: dict) -> list[str]:
@@ -118,22 +208,75 @@ def part_path(out_dir: Path, exposure_file: Path) -> Path:
     return Path(out_dir) / f"part-{safe}.parquet"
 
 
-def _process(unit) -> tuple[str, int]:
-    path, out_dir, boost, boost_model, config, seed = unit
-    exposure = read_exposure(path)
+def _prepare(exposure, options: dict, config: dict) -> tuple[object, dict, list[str]]:
+    """Background subtraction and the resolved weight width: (exposure, config, notes)."""
+    notes = []
+    if options["background"]:
+        from bsm_ml.survey import subtract_background
+        exposure, note = subtract_background(exposure, box_size=options["background_box"])
+        notes.append(note)
+    sigma_w, note = resolve_sigma_w(exposure, options["sigma_w"], config.get("sigma_w_arcsec"))
+    notes += [note] if note else []
+    config = {**config, "sigma_w_arcsec": sigma_w}
+    if exposure.mask is not None and (exposure.mask != 0).any():
+        cfg = MetadetectConfig.from_dict(config)
+        notes.append(f"{exposure.exposure_id}: {int((exposure.mask != 0).sum())} masked pixels "
+                     f"({'interpolated' if cfg.interpolate_masked else 'set to zero'}); "
+                     f"MASKED_NEIGHBOUR radius {flag_radius_pix(exposure, cfg, sigma_w):.2f} px")
+    return exposure, config, notes
+
+
+def _measure(exposure, part: Path, boost, boost_model, config, seed, options) -> tuple[int, list]:
+    exposure, config, notes = _prepare(exposure, options, config)
     if boost_model is not None:
         # A trained model is an input to this stage, made by an earlier run of a later stage.
         from bsm_ml.surrogate import load
         boost = load(boost_model)
-    cat = metadetect_exposure(exposure, boost=boost, config=config, rng=exposure_rng(exposure, seed))
-    write_catalogue(cat, part_path(out_dir, Path(path)))
-    return str(path), len(cat)
+    cat = metadetect_exposure(exposure, boost=boost, config=config,
+                              rng=exposure_rng(exposure, seed))
+    write_catalogue(cat, part)
+    return len(cat), notes
+
+
+def _process(unit) -> tuple[str, int | None, list[str]]:
+    """One exposure file; a bad exposure gives (path, None, [its error]) instead of raising,
+    so the others go on."""
+    path, out_dir, boost, boost_model, config, seed, options = unit
+    try:
+        exposure = read_exposure(path)
+        n, notes = _measure(exposure, part_path(out_dir, Path(path)), boost, boost_model,
+                            config, seed, options)
+    except (ExposureError, OSError) as err:
+        return str(path), None, [str(err)]
+    return str(path), n, notes
+
+
+def _survey_run(args, config, out: Path) -> int:
+    from bsm_ml.survey import SurveyInputs, read_survey_exposure
+
+    inputs = SurveyInputs(image=args.image, **{k: getattr(args, k) for k in _SURVEY_OPTIONS})
+    exposure, notes = read_survey_exposure(inputs)
+    prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
+    part = part_path(out, Path(exposure.exposure_id))
+    if part.exists():
+        print(f"{exposure.exposure_id}: already done in {out}; skipping it", file=sys.stderr)
+        return 0
+    n, more = _measure(exposure, part, args.boost, args.boost_model, config, args.seed,
+                       _options(args))
+    for note in notes + more:
+        print(note, file=sys.stderr)
+    print(f"wrote 1 exposure catalogue, {n} rows, to {out}")
+    return 0
+
+
+def _options(args) -> dict:
+    return {"sigma_w": args.sigma_w, "background": args.background,
+            "background_box": args.background_box}
 
 
 def run_command(args) -> int:
     from tqdm import tqdm
 
-    files = find_exposures(args.inputs)
     config = {}
     if args.config is not None:
         try:
@@ -143,6 +286,17 @@ def run_command(args) -> int:
     if args.boost_model is not None and not args.boost_model.exists():
         raise FileNotFoundError(f"{args.boost_model}: no such model file")
     out = args.output
+    survey_given = [f"--{k.replace('_', '-')}" for k in _SURVEY_OPTIONS
+                    if getattr(args, k) is not None]
+    if args.image is not None:
+        if args.inputs:
+            raise ValueError("give exposure files/directories or --image, not both")
+        return _survey_run(args, config, out)
+    if survey_given:
+        raise ValueError(f"{', '.join(survey_given)} need(s) --image")
+    if not args.inputs:
+        raise ValueError("give exposure files or directories, or --image (survey products)")
+    files = find_exposures(args.inputs)
     prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
     todo = [f for f in files if not part_path(out, f).exists()]
     if len(todo) < len(files):
@@ -150,16 +304,28 @@ def run_command(args) -> int:
               f"skipping them", file=sys.stderr)
     # Absolute paths: Dask workers on other hosts need not share this working directory.
     model = None if args.boost_model is None else args.boost_model.resolve()
-    units = [(str(f.resolve()), str(out.resolve()), args.boost, model, config, args.seed)
-             for f in todo]
-    n_rows = 0
+    units = [(str(f.resolve()), str(out.resolve()), args.boost, model, config, args.seed,
+              _options(args)) for f in todo]
+    n_rows, failed, n_done = 0, [], 0
     with tqdm(total=len(units), desc="metadetect", unit="exp",
               disable=True if args.no_progress else None) as bar:
-        for _, (_, n) in map_units(_process, units, jobs=args.jobs, backend=args.backend,
-                                   scheduler=args.scheduler):
-            n_rows += n
+        for _, (_, n, notes) in map_units(_process, units, jobs=args.jobs,
+                                             backend=args.backend, scheduler=args.scheduler):
+            if n is None:
+                failed.append(notes[0])
+            else:
+                n_rows += n
+                n_done += 1
+                for note in notes:
+                    tqdm.write(note, file=sys.stderr)
             bar.update(1)
-    print(f"wrote {len(units)} exposure catalogue(s), {n_rows} rows, to {out}")
+    print(f"wrote {n_done} exposure catalogue(s), {n_rows} rows, to {out}")
+    if failed:
+        print(f"bsm-ml metadetect: {len(failed)} of {len(units)} exposure(s) failed (no "
+              f"catalogue written for them; a re-run retries them):", file=sys.stderr)
+        for msg in failed:
+            print(f"  {msg}", file=sys.stderr)
+        return 1
     return 0
 
 

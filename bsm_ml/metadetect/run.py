@@ -27,16 +27,19 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS, empty_catalogue
-from bsm_ml.exposure import Exposure
+from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, SKY_COLUMNS, TRUTH_COLUMNS, empty_catalogue
+from bsm_ml.exposure import Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
+from bsm_ml.metadetect.masks import fill_masked, mask_flag_radius, masked_neighbour
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate_many
 from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
-           "quality_flags", "Cell", "CellPSF", "cell_psf", "PSF_COLUMNS", "PSF_EVALUATIONS"]
+           "quality_flags", "Cell", "CellPSF", "cell_psf", "PSF_COLUMNS", "PSF_EVALUATIONS",
+           "check_weight_width", "flag_radius_pix", "WEIGHT_WIDTH_MIN_PIX",
+           "WEIGHT_WIDTH_MIN_PSF_FWHM"]
 
 
 #: Where a varying PSF model is evaluated (``MetadetectConfig.psf_evaluation``).
@@ -45,6 +48,14 @@ PSF_EVALUATIONS = ("local", "centre")
 #: Catalogue columns that describe the PSF of a row (the reconvolution PSF of its cell).
 PSF_COLUMNS = ("psf_chi1", "psf_chi2", "psf_psm11", "psf_psm22", "psf_T_pix2",
                "psf_r2_arcsec2", "p1", "p2")
+
+#: The weight must span at least this many image pixels (sigma_w / pixel_scale): a narrower
+#: one samples a pixel or two and its moments are noise. A wrong PIXSCALE (10x too large on
+#: image and PSF) shows up here.
+WEIGHT_WIDTH_MIN_PIX = 1.0
+#: ... and at least this fraction of the effective PSF's FWHM: a weight narrower than the PSF
+#: measures the PSF, and the responsivity R collapses (0.1 for 0.2" on a 0.8" ground PSF).
+WEIGHT_WIDTH_MIN_PSF_FWHM = 0.5
 
 
 @dataclasses.dataclass
@@ -84,6 +95,13 @@ class MetadetectConfig:
         ``"centre"`` uses ``Exposure.psf_image`` (the PSF at the image centre) everywhere, the
         centre-only analysis that leaves the PSF pattern in the additive bias (for
         comparison). A constant PSF gives identical catalogues either way.
+    interpolate_masked : fill masked pixels (noise-consistent interpolation) before
+        MetaCalibration and flag only detections within ``mask_flag_radius`` of a masked pixel
+        (docs/method.md section 12, ``masks.py``); False sets them to zero and flags every
+        detection within the operator's response radius of them (the older behaviour).
+    mask_flag_nsigma : the flagging radius in units of the PSF-broadened weight width
+        sqrt(s^2 + sigma_PSF^2) (``masks.mask_flag_radius``).
+    mask_flag_radius_pix : the flagging radius in image pixels, overriding mask_flag_nsigma.
     """
 
     step: float = 0.01
@@ -98,6 +116,9 @@ class MetadetectConfig:
     stamp_sigmas: float = 5.0
     detect: DetectConfig = dataclasses.field(default_factory=DetectConfig)
     psf_evaluation: str = "local"
+    interpolate_masked: bool = True
+    mask_flag_nsigma: float = 3.0
+    mask_flag_radius_pix: float | None = None
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "MetadetectConfig":
@@ -116,6 +137,10 @@ class MetadetectConfig:
         if cfg.psf_evaluation not in PSF_EVALUATIONS:
             raise ValueError(f"metadetect config: psf_evaluation must be one of "
                              f"{PSF_EVALUATIONS}, got {cfg.psf_evaluation!r}")
+        if not (cfg.mask_flag_nsigma >= 0 and (cfg.mask_flag_radius_pix is None
+                                               or cfg.mask_flag_radius_pix >= 0)):
+            raise ValueError("metadetect config: mask_flag_nsigma and mask_flag_radius_pix must "
+                             "be >= 0")
         return cfg
 
 
@@ -342,7 +367,7 @@ def _metacal_cells(cutouts: list, operators: list, unit_noises: list,
 
 
 def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size: int,
-                 psf: CellPSF) -> list[dict]:
+                 psf: CellPSF, bad: np.ndarray | None = None) -> list[dict]:
     """Detections and stamps of one cell's five MetaCalibration images ``mc`` (positions in
     cell pixels).
 
@@ -350,10 +375,13 @@ def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size:
     exposure pixels, belong to this cell's core. Each part holds the kept detections' sep
     columns, their stamps (``size`` pixels) and what :func:`_measured_rows` needs; the moments
     are measured later for all cells of the exposure at once (one vectorised call instead of
-    thousands of small ones).
+    thousands of small ones). ``bad``: the cell's masked pixels when ``cell_exp`` has them
+    filled (``masks.fill_masked``); detection and moments then exclude them as they are, not
+    spread by the operator's response.
     """
     operator = psf.operator
     noise_variance = measurement_variance(mc.noise_variance)
+    pixel_mask = mc.mask if bad is None else bad
     h, w = cell_exp.image.shape
     xc, yc = (w - 1) / 2.0, (h - 1) / 2.0
     out = []
@@ -363,7 +391,7 @@ def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size:
                                    (ext[2], ext[0]))
         det = detect_arrays(mc.images[mcal_type], np.sqrt(noise_variance[mcal_type]),
                             pixel_scale=cell_exp.pixel_scale, zero_point=cell_exp.zero_point,
-                            mask=mc.mask, config=cfg.detect, select=select)
+                            mask=pixel_mask, config=cfg.detect, select=select)
         if len(det["x"]) == 0:
             continue
         out.append(dict(det=det, positions=np.column_stack([det["x"], det["y"]]), image_index=i,
@@ -374,7 +402,7 @@ def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size:
         images = np.stack([mc.images[t] for t in MCAL_TYPES])
         counts = [len(p["positions"]) for p in out]
         stamps, stamp_masks, origins = cut_stamps(
-            images, np.concatenate([p["positions"] for p in out]), size, mask=mc.mask,
+            images, np.concatenate([p["positions"] for p in out]), size, mask=pixel_mask,
             image_index=np.repeat([p["image_index"] for p in out], counts))
         bounds = np.cumsum([0] + counts)
         for p, i0, i1 in zip(out, bounds[:-1], bounds[1:]):
@@ -564,6 +592,58 @@ def quality_flags(cat: pd.DataFrame, duplicate_dist_pix: float) -> np.ndarray:
     return out
 
 
+def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
+    """ExposureError unless the weight width is plausible for the exposure's pixels and PSF
+    (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``)."""
+    s_pix = sigma_w_arcsec / exposure.pixel_scale
+    fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
+    name = exposure.exposure_id or "exposure"
+    if not s_pix >= WEIGHT_WIDTH_MIN_PIX:
+        raise ExposureError(f"{name}: weight width sigma_w {sigma_w_arcsec:g} arcsec is "
+                            f"{s_pix:.3g} image pixels of {exposure.pixel_scale:g} arcsec, below "
+                            f"{WEIGHT_WIDTH_MIN_PIX}; check PIXSCALE and sigma_w_arcsec")
+    if not sigma_w_arcsec >= WEIGHT_WIDTH_MIN_PSF_FWHM * fwhm:
+        raise ExposureError(f"{name}: weight width sigma_w {sigma_w_arcsec:g} arcsec is below "
+                            f"{WEIGHT_WIDTH_MIN_PSF_FWHM} x the PSF FWHM {fwhm:.3g} arcsec; "
+                            f"give a wider sigma_w_arcsec (or check the PSF pixel scale)")
+
+
+def flag_radius_pix(exposure: Exposure, cfg: MetadetectConfig, sigma_w_arcsec: float) -> float:
+    """The MASKED_NEIGHBOUR flagging radius in image pixels (``masks.mask_flag_radius``, or
+    ``cfg.mask_flag_radius_pix``)."""
+    if cfg.mask_flag_radius_pix is not None:
+        return float(cfg.mask_flag_radius_pix)
+    fwhm_pix = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale) / exposure.pixel_scale
+    return mask_flag_radius(sigma_w_arcsec / exposure.pixel_scale, fwhm_pix, cfg.mask_flag_nsigma)
+
+
+def _filled(exposure: Exposure, bad: np.ndarray, rng: np.random.Generator) -> Exposure:
+    """The exposure with its masked pixels filled (``masks.fill_masked``) and no mask; the
+    interpolation width is the PSF's sigma (at least one pixel)."""
+    fwhm_pix = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale) / exposure.pixel_scale
+    image, variance = fill_masked(exposure.image, exposure.variance, bad,
+                                  max(1.0, fwhm_pix / 2.355), rng)
+    out = exposure.cutout(0, exposure.shape[0], 0, exposure.shape[1])
+    out.image, out.variance, out.mask = image, variance, None
+    return out
+
+
+def _sky_columns(cat: pd.DataFrame, wcs) -> dict:
+    """ra, dec and the sky-frame polarisations of each row (bsm_ml/wcs.py); NaN without WCS."""
+    if wcs is None or len(cat) == 0:
+        return {c: np.full(len(cat), np.nan) for c in SKY_COLUMNS}
+    from bsm_ml.wcs import local_jacobian, pixel_to_radec, sky_polarisation
+
+    x, y = cat["x"].to_numpy(float), cat["y"].to_numpy(float)
+    ra, dec = pixel_to_radec(wcs, x, y)
+    jac = local_jacobian(wcs, x, y)
+    out = {"ra": ra, "dec": dec}
+    for pre in ("chi", "chi_corr"):
+        out[f"{pre}1_sky"], out[f"{pre}2_sky"] = sky_polarisation(
+            jac, cat[f"{pre}1"].to_numpy(float), cat[f"{pre}2"].to_numpy(float))
+    return out
+
+
 @single_threaded
 def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame:
     """MetaDetection catalogue (all five types) of one exposure, in the catalogue schema.
@@ -576,15 +656,28 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
         ``bsm_ml.surrogate`` model), or a callable of the catalogue. A model is evaluated on
         each catalogue's own rows, in all five catalogues, so the response includes it.
     config : MetadetectConfig or dict.
-    rng : np.random.Generator for the correlated-noise fix; default ``exposure_rng(exposure)``.
+    rng : np.random.Generator for the correlated-noise fix (and the fresh noise of masked
+        pixels); default ``exposure_rng(exposure)``.
+
+    The weight width is ``config.sigma_w_arcsec``, else the exposure's
+    ``meta['sigma_w_arcsec']``, else 0.2 arcsec (the project's Euclid-like simulations; the
+    ``bsm-ml metadetect`` command never uses this fallback for a file that does not state it),
+    and must pass :func:`check_weight_width`. Masked pixels: ``MetadetectConfig.interpolate_masked``
+    and ``masks.py``. Rows with |chi| > 1 or |chi_corr| > 1 are flagged CHI_OUT_OF_RANGE.
     """
     cfg = config if isinstance(config, MetadetectConfig) else MetadetectConfig.from_dict(config)
     rng = exposure_rng(exposure) if rng is None else rng
     sigma_w = cfg.sigma_w_arcsec or float(exposure.meta.get("sigma_w_arcsec", 0.2))
+    check_weight_width(sigma_w, exposure)
     layout = cell_layout(exposure, cfg, sigma_w)
     # One noise-fix field for the whole exposure: a pixel gets the same noise in every cell
     # that contains it, whatever the cells are.
     unit_noise = rng.standard_normal(exposure.shape)
+    bad = None if exposure.mask is None else ~exposure.good_pixels()
+    bad = bad if bad is not None and bad.any() else None
+    interpolate = bad is not None and cfg.interpolate_masked
+    # Drawn after unit_noise, and only for masked exposures: unmasked ones keep their draws.
+    source = _filled(exposure, bad, rng) if interpolate else exposure
     size = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale)
     parts, pending, n_pending = [], [], 0
     for b0 in range(0, len(layout), _CELLS_PER_BATCH):
@@ -593,7 +686,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
         psfs = [cell_psf(exposure, cfg, sigma_w, cell) for cell in batch]
         cutouts = []
         for cell, psf in zip(batch, psfs):
-            cell_exp = exposure.cutout(*cell.extent)
+            cell_exp = source.cutout(*cell.extent)
             # The cell's own PSF (with a varying model, not the exposure's centre PSF).
             cell_exp.psf_image = psf.operator.psf_image
             cell_exp.psf_pixel_scale = psf.operator.psf_pixel_scale
@@ -602,7 +695,9 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
                              [unit_noise[y0:y1, x0:x1] for y0, y1, x0, x1 in
                               (cell.extent for cell in batch)], cfg)
         for j, (cell, cell_exp, mc, psf) in enumerate(zip(batch, cutouts, mcs, psfs)):
-            new = _detect_cell(cell_exp, mc, cell.owns, cell.extent, cfg, size, psf)
+            y0, y1, x0, x1 = cell.extent
+            new = _detect_cell(cell_exp, mc, cell.owns, cell.extent, cfg, size, psf,
+                               bad=bad[y0:y1, x0:x1] if interpolate else None)
             pending.extend(new)
             n_pending += sum(len(p["centres"]) for p in new)
             # Measure in batches, so the stamps of a large exposure need not all be in memory.
@@ -612,7 +707,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
                                             exposure.pixel_scale, sigma_w))
                 pending, n_pending = [], 0
     if not parts:
-        return empty_catalogue()
+        return empty_catalogue().assign(**{c: pd.Series(dtype="float64") for c in SKY_COLUMNS})
     # Columns as arrays: thousands of tiny DataFrames per exposure cost more than the
     # measurement, so one DataFrame is built per exposure.
     cat = pd.DataFrame({k: np.concatenate([part[k] for part in parts]) for k in parts[0]})
@@ -639,6 +734,24 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     cat["chi_corr1"], cat["chi_corr2"] = correct(cat["chi1"], cat["chi2"], cat["psm11"],
                                                  cat["psm22"], cat["p1"], cat["p2"],
                                                  cat["b_sm"].to_numpy())
+    flags = cat["flags"].to_numpy(np.int64).copy()
+    radius = flag_radius_pix(exposure, cfg, sigma_w)
+    if bad is not None:
+        if not interpolate:
+            # Zero-filled holes reach the operator's response radius plus the shear's move.
+            ext = layout[0].extent
+            radius += cell_psf(exposure, cfg, sigma_w).operator.mask_radius + abs(cfg.step) * 0.5 * np.hypot(
+                ext[1] - ext[0], ext[3] - ext[2]) * 1.01 + 1.0
+        near = masked_neighbour(bad, cat["x"].to_numpy(), cat["y"].to_numpy(), radius)
+        flags[near] |= FLAGS["MASKED_NEIGHBOUR"]
+    with np.errstate(invalid="ignore"):
+        wild = ((np.hypot(cat["chi1"], cat["chi2"]) > 1)
+                | (np.hypot(cat["chi_corr1"], cat["chi_corr2"]) > 1)).to_numpy()
+    flags[wild] |= FLAGS["CHI_OUT_OF_RANGE"]
+    cat["flags"] = flags
+    cat["mask_flag_radius_pix"] = radius
+    for name, values in _sky_columns(cat, exposure.wcs).items():
+        cat[name] = values
     template = empty_catalogue()
     for name in template.columns:
         if name not in cat.columns:

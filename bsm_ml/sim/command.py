@@ -10,7 +10,14 @@ Writes into DIR:
 - ``truth.parquet``: the truth tables of all exposures with ``exposure_id`` and ``field_id``,
   rebuilt from the FITS files at the end (atomically);
 - ``config_resolved.yaml``: the config and every field's resolved values. A re-run into a DIR
-  whose resolved config differs is refused rather than mixing two runs.
+  whose resolved config differs is refused rather than mixing two runs;
+- with ``--survey-products``, ``survey/{exposure_id}_{sci,wht,mask,psf}.fits``: each exposure as
+  a survey hands it over (``bsm_ml.survey.write_survey_products``: science image with the WCS
+  and ZP in its header, inverse-variance weight, bit mask, PSF image with PIXSCALE; with a
+  varying PSF also ``{exposure_id}.psf``, its PSFEx model), for
+  ``bsm-ml metadetect --image ...`` (docs/survey.md). In a subdirectory, so that ``bsm-ml
+  metadetect DIR`` does not take them for exposures. A re-run with the option writes those
+  still missing.
 
 Fields are the work units, mapped by ``bsm_ml.parallel.map_units`` over local processes or
 Dask workers; every field has its own seed (``config.field_seed``), so the files do not depend
@@ -29,7 +36,10 @@ from ..parallel import add_parallel_arguments, parallel_options
 # GalSim and the stage's modules are imported inside the functions: the CLI builds every verb's
 # parser at start-up, and ``bsm-ml --help`` should not pay for GalSim.
 
-__all__ = ["add_arguments", "run", "run_simulation", "default_config_path"]
+__all__ = ["add_arguments", "run", "run_simulation", "default_config_path", "SURVEY_DIR"]
+
+#: Subdirectory of a simulate output holding the survey-style products.
+SURVEY_DIR = "survey"
 
 
 def default_config_path() -> Path:
@@ -43,6 +53,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--output", required=True, help="output directory")
     add_parallel_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--survey-products", action="store_true",
+                        help="also write survey-style SCI/WHT/MASK/PSF files into DIR/survey/")
 
 
 def run(args) -> int:
@@ -53,7 +65,7 @@ def run(args) -> int:
     path = default_config_path() if args.default else Path(args.config)
     cfg = SimConfig.from_yaml(path)
     done = run_simulation(cfg, args.output, progress=not args.no_progress,
-                          **parallel_options(args))
+                          survey_products=args.survey_products, **parallel_options(args))
     print(f"{done} exposures in {args.output}")
     return 0
 
@@ -69,26 +81,30 @@ def _simulate_and_write(unit) -> list[str]:
     yet on disk."""
     import numpy as np
 
+    from ..survey import write_survey_products
     from .scene import simulate_field
 
-    field_id, seed, cfg, out_dir = unit
+    field_id, seed, cfg, out_dir, survey_products = unit
     out_dir = Path(out_dir)
     written = []
     for exp in simulate_field(cfg, np.random.default_rng(seed), field_id, seed=seed):
         path = out_dir / f"{exp.exposure_id}.fits"
         if not path.exists():
+            if survey_products:
+                write_survey_products(exp, out_dir / SURVEY_DIR)
             exp.write(path)
             written.append(exp.exposure_id)
     return written
 
 
 def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: str = "local",
-                   scheduler: str | None = None) -> int:
+                   scheduler: str | None = None, survey_products: bool = False) -> int:
     """Simulate every field of ``cfg`` (a SimConfig) into ``out_dir``; returns the number of
     exposures there.
 
     Exposures already in ``out_dir`` are kept (resumption); see the module doc. ``jobs``,
-    ``backend`` and ``scheduler`` are those of ``bsm_ml.parallel.map_units``.
+    ``backend`` and ``scheduler`` are those of ``bsm_ml.parallel.map_units``;
+    ``survey_products`` also writes the survey-style files (module doc).
     """
     import yaml
     from tqdm import tqdm
@@ -111,7 +127,8 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: 
 
     fields = cfg.field_configs()
     # An absolute path: Dask workers on other hosts need not share this working directory.
-    todo = [(fid, seed, fcfg, str(out_dir.resolve())) for fid, seed, fcfg in fields
+    todo = [(fid, seed, fcfg, str(out_dir.resolve()), survey_products)
+            for fid, seed, fcfg in fields
             if not all((out_dir / f"{e}.fits").exists() for e in _field_exposure_ids(fid, fcfg))]
     bar = tqdm(total=len(fields), initial=len(fields) - len(todo), unit="field",
                desc="simulate", disable=not progress)
@@ -121,6 +138,15 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: 
     bar.close()
 
     ids = [(fid, e) for fid, _, fcfg in fields for e in _field_exposure_ids(fid, fcfg)]
+    if survey_products:
+        # Exposures of an earlier run without the option: write theirs from the files.
+        from ..exposure import read_exposure
+        from ..survey import survey_product_paths, write_survey_products
+        for _, eid in ids:
+            paths = survey_product_paths(out_dir / SURVEY_DIR, eid)
+            if not all(paths[k].exists() for k in ("sci", "wht", "mask", "psf")):
+                write_survey_products(read_exposure(out_dir / f"{eid}.fits"),
+                                      out_dir / SURVEY_DIR)
     write_truth_table(out_dir, ids)
     return len(ids)
 

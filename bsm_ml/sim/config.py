@@ -49,6 +49,9 @@ faint_mag_limit            29.0               faintest galaxies (random layout)
 grid_faint_mag_limit       25.5               faintest galaxies on a grid: fainter ones would
                                               take grid cells but are never detected
 faint_slope                null (= 0.3742)    d log10 N / dm fainter than m = 24.5
+wcs_rotation_deg           0.0                TAN WCS of the images (centre ra 150, dec 2
+                                              deg): position angle of +y from north
+                                              through east; 0 = north up, east left
 =========================  =================  ================================================
 
 Seeds: field i is simulated from ``np.random.default_rng(field_seed(seed, i))``, a SeedSequence
@@ -113,6 +116,7 @@ class SimConfig:
     faint_mag_limit: object = 29.0
     grid_faint_mag_limit: object = 25.5
     faint_slope: object = None
+    wcs_rotation_deg: object = 0.0
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -244,6 +248,7 @@ class SimConfig:
         number("faint_mag_limit", self.bright_mag_limit, 32.0, low_open=True)
         number("grid_faint_mag_limit", self.bright_mag_limit, 32.0, low_open=True)
         number("faint_slope", optional=True)
+        number("wcs_rotation_deg")
 
 
 def field_seed(seed: int, index: int) -> int:

@@ -38,6 +38,7 @@ import pandas as pd
 
 from ..exposure import Exposure
 from ..parallel import single_threaded
+from ..wcs import tan_wcs
 from .population import Population
 from .psf import (
     PSFSpec,
@@ -111,6 +112,9 @@ SETUPS = {
 }
 
 VARIANTS = ("shear_sign", "rotation", "psf_sign")
+
+#: (ra, dec) in degrees of every simulated image's centre (its TAN WCS, ``wcs_rotation_deg``).
+SKY_CENTRE_DEG = (150.0, 2.0)
 
 #: Galaxy drawing settings, by flux in units of the noise sigma: (largest flux / sigma,
 #: GSParams). The stamp (sized by STAMP_TOLERANCE) bounds the FFT box, so GalSim's own box-size
@@ -318,6 +322,8 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     # cos(90 deg) is 6e-17, not 0: a 45-degree shear must not look like a tiny g1.
     g_unit[np.abs(g_unit) < 1e-12] = 0.0
 
+    wcs = tan_wcs(shape, p, ra_deg=SKY_CENTRE_DEG[0], dec_deg=SKY_CENTRE_DEG[1],
+                  rotation_deg=cfg.wcs_rotation_deg)
     exposures = []
     psf_images = {}
     for shear_sign, rotated, psf_sign in variant_list(cfg.variants):
@@ -377,5 +383,6 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
         exposures.append(Exposure(image=image, psf_image=psf_image,
                                   psf_pixel_scale=p / oversampling, pixel_scale=p,
                                   variance=sigma**2, zero_point=setup.zero_point, meta=meta,
-                                  truth=truth.reset_index(drop=True), psf_model=psf_model))
+                                  truth=truth.reset_index(drop=True), psf_model=psf_model,
+                                  wcs=wcs))
     return exposures

@@ -1,0 +1,208 @@
+"""Survey products in (bsm_ml/survey.py, metadetect --image): the round trip from simulate's
+survey-style files, explicit zero point / PSF scale / weight width, mask bits, bad exposures."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from astropy.io import fits
+
+from bsm_ml.catalog import read_catalogue
+from bsm_ml.cli import main
+from bsm_ml.exposure import ExposureError
+from bsm_ml.survey import SurveyInputs, bad_pixel_mask, read_survey_exposure
+
+TINY = {"setup": "euclid", "image_size": 96, "n_fields": 1, "layout": "random",
+        "density_factor": 0.5, "variants": ["shear_sign"], "seed": 3, "wcs_rotation_deg": 30.0}
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("survey")
+    cfg = tmp / "c.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    assert main(["simulate", str(cfg), "-o", str(tmp / "sim"), "--no-progress",
+                 "--survey-products"]) == 0
+    return tmp
+
+
+def _survey_args(d, eid):
+    s = d / "sim" / "survey"
+    return ["--image", f"{s}/{eid}_sci.fits", "--weight", f"{s}/{eid}_wht.fits[0]",
+            "--mask", f"{s}/{eid}_mask.fits", "--psf", f"{s}/{eid}_psf.fits",
+            "--zp-key", "ZP", "--sigma-w", "0.2"]
+
+
+def test_survey_files_give_the_project_layout_catalogue(sim):
+    assert main(["metadetect", str(sim / "sim"), "-o", str(sim / "cat_layout")]) == 0
+    layout = read_catalogue(sim / "cat_layout")
+    eids = sorted(layout.exposure_id.unique())
+    assert len(eids) == 2 and len(layout) > 10
+    for eid in eids:
+        assert main(["metadetect", *_survey_args(sim, eid), "--exposure-id", eid, "--field-id", "f000000",
+                     "-o", str(sim / "cat_survey")]) == 0
+    survey = read_catalogue(sim / "cat_survey")
+    key = ["exposure_id", "mcal_type", "x", "y"]
+    a = layout.sort_values(key).reset_index(drop=True)
+    b = survey.sort_values(key).reset_index(drop=True)
+    assert len(a) == len(b)
+    np.testing.assert_array_equal(a["flags"], b["flags"])
+    # Identical up to the rounding of variance -> 1 / weight -> variance (1 ulp).
+    for col in ("x", "y", "chi1", "chi2", "chi_corr1", "chi_corr2", "snr_w", "mag_w", "ra",
+                "dec", "chi_corr1_sky", "chi_corr2_sky"):
+        np.testing.assert_allclose(b[col], a[col], rtol=1e-9, atol=1e-12, err_msg=col)
+    # Observed data carry no truth; the sky columns exist and are finite.
+    assert b.true_g1.isna().all() and np.isfinite(b.ra).all()
+
+
+def test_sky_columns_rotate_with_the_wcs(sim):
+    cat = read_catalogue(sim / "cat_layout")
+    ok = cat[(cat["flags"] == 0) & (cat.mcal_type == "noshear")]
+    # North up, east left, turned by t = 30 degrees: J = R(-t) diag(-1, 1) in (u, v), i.e. a
+    # mirror (chi -> conj chi) and a rotation by -t (spin 2: chi -> chi exp(-2it)).
+    t = np.deg2rad(30.0)
+    c = ok.chi_corr1.to_numpy() - 1j * ok.chi_corr2.to_numpy()
+    expect = c * np.exp(-2j * t)
+    np.testing.assert_allclose(ok.chi_corr1_sky, expect.real, atol=1e-6)
+    np.testing.assert_allclose(ok.chi_corr2_sky, expect.imag, atol=1e-6)
+
+
+def _files(tmp_path, psf_scale=0.02, psf_header=True, zp=30.0, mask=None, mask_header=None,
+           psf=None):
+    img = np.zeros((60, 60))
+    fits.PrimaryHDU(img, header=fits.Header({"PIXSCALE": 0.1, "MAGZP": zp})).writeto(
+        tmp_path / "sci.fits", overwrite=True)
+    fits.PrimaryHDU(np.ones((60, 60))).writeto(tmp_path / "wht.fits", overwrite=True)
+    if psf is None:
+        y, x = np.mgrid[0:25, 0:25] - 12
+        psf = np.exp(-(x**2 + y**2) / (2 * 3.0**2))        # peak-normalised
+    h = fits.Header({"PIXSCALE": psf_scale}) if psf_header else fits.Header()
+    fits.HDUList([fits.PrimaryHDU(), fits.ImageHDU(psf, header=h, name="PSF")]).writeto(
+        tmp_path / "psf.fits", overwrite=True)
+    if mask is not None:
+        fits.PrimaryHDU(mask, header=fits.Header(mask_header or {})).writeto(
+            tmp_path / "mask.fits", overwrite=True)
+    return SurveyInputs(image=str(tmp_path / "sci.fits"), weight=str(tmp_path / "wht.fits"),
+                        psf=str(tmp_path / "psf.fits[PSF]"), zp_key="MAGZP",
+                        mask=None if mask is None else str(tmp_path / "mask.fits"))
+
+
+def test_reads_and_states_every_rule(tmp_path):
+    e, notes = read_survey_exposure(_files(tmp_path))
+    assert e.zero_point == 30.0 and e.pixel_scale == 0.1 and e.psf_pixel_scale == 0.02
+    assert abs(e.psf_image.sum() - 1) < 1e-12 and e.exposure_id == "sci"
+    text = " ".join(notes)
+    assert "rescaled to unit sum" in text and "from header PIXSCALE" in text
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(zp_key=None), "--zero-point and --zp-key"),
+    (dict(zp_key="NOPE"), r"sci.fits\[0\] \(--zp-key\): header has no NOPE"),
+    (dict(weight=None), "--weight .* --variance"),
+    (dict(psf=None), "--psf is required"),
+    (dict(bad_bits=4), "--bad-bits needs --mask"),
+    (dict(image="nowhere.fits"), "nowhere.fits: no such file"),
+    (dict(image="IMG[3]"), r"no HDU 3"),
+])
+def test_missing_or_bad_options_are_named(tmp_path, change, match):
+    inputs = _files(tmp_path)
+    for k, v in change.items():
+        if k == "image" and v == "IMG[3]":
+            v = inputs.image + "[3]"
+        setattr(inputs, k, v)
+    with pytest.raises(ExposureError, match=match):
+        read_survey_exposure(inputs)
+
+
+def test_psf_without_pixscale_is_an_error_unless_given(tmp_path):
+    inputs = _files(tmp_path, psf_header=False)
+    with pytest.raises(ExposureError, match=r"psf.fits\[PSF\] .*header has no PIXSCALE"):
+        read_survey_exposure(inputs)
+    inputs.psf_pixel_scale = 0.02
+    assert read_survey_exposure(inputs)[0].psf_pixel_scale == 0.02
+
+
+def test_string_zero_point_names_the_key(tmp_path):
+    inputs = _files(tmp_path, zp="thirty")
+    with pytest.raises(ExposureError, match="MAGZP must be a finite number"):
+        read_survey_exposure(inputs)
+
+
+def test_mask_bits_default_skips_named_informational_planes(tmp_path):
+    mask = np.zeros((60, 60), np.int32)
+    mask[:, 10] = 1          # BAD
+    mask[20:30, 20:30] = 32  # DETECTED (informational)
+    hdr = {"MP_BAD": 0, "MP_DETECTED": 5}
+    e, notes = read_survey_exposure(_files(tmp_path, mask=mask, mask_header=hdr))
+    assert (e.mask != 0).sum() == 60 and (e.mask[:, 10] != 0).all()
+    assert "informational" in " ".join(notes)
+    inputs = _files(tmp_path, mask=mask, mask_header=hdr)
+    inputs.bad_bits = 0x21
+    assert (read_survey_exposure(inputs)[0].mask != 0).sum() == 60 + 100 - 0
+    bad, _ = bad_pixel_mask(mask, fits.Header(), None, "m")   # no plane names: every bit
+    assert bad.sum() == 160
+
+
+def test_mask_all_set_is_no_usable_pixels(tmp_path):
+    inputs = _files(tmp_path, mask=np.ones((60, 60), np.int32))
+    with pytest.raises(ExposureError, match=r"sci.fits\[0\]: no usable pixels"):
+        read_survey_exposure(inputs)
+
+
+def test_mask_of_another_shape_is_an_error(tmp_path):
+    inputs = _files(tmp_path, mask=np.zeros((60, 59), np.int32))
+    with pytest.raises(ExposureError, match=r"mask.fits\[0\]: MASK shape \(60, 59\) differs"):
+        read_survey_exposure(inputs)
+
+
+def test_one_bad_exposure_does_not_stop_the_others(sim, tmp_path, capsys):
+    d = tmp_path / "exps"
+    d.mkdir()
+    good = sorted((sim / "sim").glob("*.fits"))
+    for f in good:
+        (d / f.name).write_bytes(f.read_bytes())
+    data = good[0].read_bytes()
+    (d / "broken.fits").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "cat"
+    assert main(["metadetect", str(d), "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 3 exposure(s) failed" in err and "broken.fits" in err
+    parts = sorted(p.name for p in out.glob("*.parquet"))
+    assert parts == sorted(f"part-{f.stem}.parquet" for f in good)
+
+
+def test_exposure_without_weight_width_is_refused(sim, tmp_path, capsys):
+    src = sorted((sim / "sim").glob("*.fits"))[0]
+    with fits.open(src) as h:
+        del h[0].header["HIERARCH BSM SIGMA_W_ARCSEC"]
+        h.writeto(tmp_path / "nosw.fits")
+    assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c")]) == 1
+    assert "no weight width" in capsys.readouterr().err
+    assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c"),
+                 "--sigma-w", "auto"]) == 0
+    cat = pd.read_parquet(tmp_path / "c")
+    assert 0.15 < cat.sigma_w_arcsec.iloc[0] < 0.25
+
+
+def test_varying_psf_round_trip_through_the_psfex_file(tmp_path):
+    cfg = tmp_path / "v.yaml"
+    cfg.write_text(yaml.safe_dump({**TINY, "variants": ["shear_sign"], "psf_e1": 0.0,
+                                   "psf_variation": {"e1": {"x": 0.12}},
+                                   "psf_model_degree": 1}))
+    assert main(["simulate", str(cfg), "-o", str(tmp_path / "sim"), "--no-progress",
+                 "--survey-products"]) == 0
+    eid = "f000000_gp_r0_pp"
+    assert (tmp_path / "sim" / "survey" / f"{eid}.psf").exists()
+    assert main(["metadetect", str(tmp_path / "sim" / f"{eid}.fits"), "-o",
+                 str(tmp_path / "a")]) == 0
+    args = _survey_args(tmp_path, eid)
+    args[args.index("--psf") + 1] = f"{tmp_path}/sim/survey/{eid}.psf"
+    assert main(["metadetect", *args, "--exposure-id", eid, "--field-id", "f000000",
+                 "-o", str(tmp_path / "b")]) == 0
+    key = ["mcal_type", "x", "y"]
+    a = read_catalogue(tmp_path / "a").sort_values(key).reset_index(drop=True)
+    b = read_catalogue(tmp_path / "b").sort_values(key).reset_index(drop=True)
+    assert len(a) == len(b) > 0 and a.psf_chi1.nunique() > 1    # the PSF varies by cell
+    np.testing.assert_array_equal(a["flags"], b["flags"])
+    for col in ("chi_corr1", "chi_corr2", "psf_chi1", "p1"):
+        np.testing.assert_allclose(b[col], a[col], rtol=1e-9, atol=1e-12, err_msg=col)
