@@ -2,7 +2,6 @@
 survey-style files, explicit zero point / PSF scale / weight width, mask bits, bad exposures."""
 
 import numpy as np
-import pandas as pd
 import pytest
 import yaml
 from astropy.io import fits
@@ -12,8 +11,8 @@ from bsm_ml.cli import main
 from bsm_ml.exposure import ExposureError
 from bsm_ml.survey import SurveyInputs, bad_pixel_mask, read_survey_exposure
 
-TINY = {"setup": "euclid", "image_size": 96, "n_fields": 1, "layout": "random",
-        "density_factor": 0.5, "variants": ["shear_sign"], "seed": 3, "wcs_rotation_deg": 30.0}
+TINY = {"setup": "euclid", "image_size": 64, "n_fields": 1, "layout": "random",
+        "density_factor": 0.8, "variants": ["shear_sign"], "seed": 3, "wcs_rotation_deg": 30.0}
 
 
 @pytest.fixture(scope="module")
@@ -33,15 +32,20 @@ def _survey_args(d, eid):
             "--zp-key", "ZP", "--sigma-w", "0.2"]
 
 
-def test_survey_files_give_the_project_layout_catalogue(sim):
+@pytest.fixture(scope="module")
+def both(sim):
+    """The catalogues of the project layout and of the survey files of the same exposures."""
     assert main(["metadetect", str(sim / "sim"), "-o", str(sim / "cat_layout")]) == 0
     layout = read_catalogue(sim / "cat_layout")
-    eids = sorted(layout.exposure_id.unique())
-    assert len(eids) == 2 and len(layout) > 10
-    for eid in eids:
-        assert main(["metadetect", *_survey_args(sim, eid), "--exposure-id", eid, "--field-id", "f000000",
-                     "-o", str(sim / "cat_survey")]) == 0
-    survey = read_catalogue(sim / "cat_survey")
+    for eid in sorted(layout.exposure_id.unique()):
+        assert main(["metadetect", *_survey_args(sim, eid), "--exposure-id", eid,
+                     "--field-id", "f000000", "-o", str(sim / "cat_survey")]) == 0
+    return layout, read_catalogue(sim / "cat_survey")
+
+
+def test_survey_files_give_the_project_layout_catalogue(both):
+    layout, survey = both
+    assert layout.exposure_id.nunique() == 2 and len(layout) > 10
     key = ["exposure_id", "mcal_type", "x", "y"]
     a = layout.sort_values(key).reset_index(drop=True)
     b = survey.sort_values(key).reset_index(drop=True)
@@ -55,8 +59,8 @@ def test_survey_files_give_the_project_layout_catalogue(sim):
     assert b.true_g1.isna().all() and np.isfinite(b.ra).all()
 
 
-def test_sky_columns_rotate_with_the_wcs(sim):
-    cat = read_catalogue(sim / "cat_layout")
+def test_sky_columns_rotate_with_the_wcs(both):
+    cat = both[0]
     ok = cat[(cat["flags"] == 0) & (cat.mcal_type == "noshear")]
     # North up, east left, turned by t = 30 degrees: J = R(-t) diag(-1, 1) in (u, v), i.e. a
     # mirror (chi -> conj chi) and a rotation by -t (spin 2: chi -> chi exp(-2it)).
@@ -92,7 +96,25 @@ def test_reads_and_states_every_rule(tmp_path):
     assert e.zero_point == 30.0 and e.pixel_scale == 0.1 and e.psf_pixel_scale == 0.02
     assert abs(e.psf_image.sum() - 1) < 1e-12 and e.exposure_id == "sci"
     text = " ".join(notes)
-    assert "rescaled to unit sum" in text and "from header PIXSCALE" in text
+    assert "ConstantPSF at 0.02 arcsec" in text and "from header PIXSCALE" in text
+
+
+def test_psf_as_psfex_file_or_table(tmp_path):
+    from bsm_ml.psfmodel import PSFExModel, PSFTable, write_psf_table, write_psfex
+    inputs = _files(tmp_path)
+    constant = read_survey_exposure(inputs)[0].psf_image
+    # A degree-0 PSFEx model of the same PSF, 5x oversampled (PSF_SAMP 0.2 image pixels).
+    write_psfex(tmp_path / "m.psf", constant[None], poly_zero=(30.5, 30.5),
+                poly_scale=(60.0, 60.0), psf_samp=0.2, degree=0)
+    inputs.psf = str(tmp_path / "m.psf")
+    e, notes = read_survey_exposure(inputs)
+    assert isinstance(e.psf_model, PSFExModel) and "PSFExModel" in " ".join(notes)
+    np.testing.assert_allclose(e.psf_pixel_scale, 0.02)
+    np.testing.assert_allclose(e.psf_image, constant, atol=1e-6)   # stored as float32
+    write_psf_table(tmp_path / "t.fits", [constant, constant], [(10.0, 10.0), (50.0, 50.0)],
+                    0.02)
+    inputs.psf = str(tmp_path / "t.fits")
+    assert isinstance(read_survey_exposure(inputs)[0].psf_model, PSFTable)
 
 
 @pytest.mark.parametrize("change, match", [
@@ -100,6 +122,7 @@ def test_reads_and_states_every_rule(tmp_path):
     (dict(zp_key="NOPE"), r"sci.fits\[0\] \(--zp-key\): header has no NOPE"),
     (dict(weight=None), "--weight .* --variance"),
     (dict(psf=None), "--psf is required"),
+    (dict(psf="nowhere.psf"), "nowhere.psf: no such PSF file"),
     (dict(bad_bits=4), "--bad-bits needs --mask"),
     (dict(image="nowhere.fits"), "nowhere.fits: no such file"),
     (dict(image="IMG[3]"), r"no HDU 3"),
@@ -110,13 +133,13 @@ def test_missing_or_bad_options_are_named(tmp_path, change, match):
         if k == "image" and v == "IMG[3]":
             v = inputs.image + "[3]"
         setattr(inputs, k, v)
-    with pytest.raises(ExposureError, match=match):
+    with pytest.raises(ValueError, match=match):
         read_survey_exposure(inputs)
 
 
 def test_psf_without_pixscale_is_an_error_unless_given(tmp_path):
     inputs = _files(tmp_path, psf_header=False)
-    with pytest.raises(ExposureError, match=r"psf.fits\[PSF\] .*header has no PIXSCALE"):
+    with pytest.raises(ValueError, match=r"psf.fits.*PIXSCALE"):
         read_survey_exposure(inputs)
     inputs.psf_pixel_scale = 0.02
     assert read_survey_exposure(inputs)[0].psf_pixel_scale == 0.02
@@ -178,9 +201,10 @@ def test_exposure_without_weight_width_is_refused(sim, tmp_path, capsys):
         h.writeto(tmp_path / "nosw.fits")
     assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c")]) == 1
     assert "no weight width" in capsys.readouterr().err
-    assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c"),
+    assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c2"),
                  "--sigma-w", "auto"]) == 0
-    cat = pd.read_parquet(tmp_path / "c")
+    assert "--sigma-w auto" in capsys.readouterr().err       # the rule is printed
+    cat = read_catalogue(tmp_path / "c2")
     assert 0.15 < cat.sigma_w_arcsec.iloc[0] < 0.25
 
 

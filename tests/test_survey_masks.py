@@ -123,10 +123,10 @@ def test_noise_detections_of_a_large_masked_block_do_not_pass():
 
 def test_polarisations_beyond_one_are_flagged():
     rng = np.random.default_rng(8)
-    img = rng.normal(0, 1.0, (150, 150))
+    img = rng.normal(0, 1.0, (100, 100))
     exp = Exposure(image=img, psf_image=_psf_image(), psf_pixel_scale=SCALE / 5,
                    pixel_scale=SCALE, variance=1.0, meta={"exposure_id": "n"})
-    cat = run(exp, rng=np.random.default_rng(1), config={"detect": {"thresh": 0.8}, "cells": "tiles", "cell_size": 75})
+    cat = run(exp, rng=np.random.default_rng(1), config={"detect": {"thresh": 0.8}, "cells": "tiles", "cell_size": 50})
     wild = (np.hypot(cat.chi1, cat.chi2) > 1) | (np.hypot(cat.chi_corr1, cat.chi_corr2) > 1)
     assert wild.sum() > 0
     assert (cat["flags"][wild] & FLAGS["CHI_OUT_OF_RANGE"] != 0).all()
