@@ -242,7 +242,8 @@ class ExperimentRun:
     Attributes
     ----------
     reduced : label -> list of the reduced-table files of the point's fields (all finished).
-    catalogues : label -> directory of the catalogue parts, or None if they are not kept.
+    catalogues : label -> directory of the catalogue parts (which may be absent: not kept, or
+        made on another machine).
     cpu_s : CPU seconds of the fields computed in this call.
     resumed : fields taken from reduced tables that were already there.
     notes : what the analysis should say (mixed versions, extra tables left out).
@@ -265,9 +266,8 @@ class ExperimentRun:
 
     def have_catalogues(self) -> bool:
         """Whether the catalogue part of every field is on this machine."""
-        return all(d is not None and all((d / f"part-{Path(f).stem}.parquet").exists()
-                                         for f in self.reduced[label])
-                   for label, d in self.catalogues.items())
+        return all((d / f"part-{Path(f).stem}.parquet").exists()
+                   for label, d in self.catalogues.items() for f in self.reduced[label])
 
 
 def _check_resumed(path: Path, meta: dict, code: dict, digest: str) -> str | None:
@@ -316,13 +316,13 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
     resumed = 0
     for label, sim in exp.sim_configs(quick).items():
         sub = label.replace("=", "_")
-        fdir, cdir = fields_dir / sub, run_dir / sub if catalogues else None
+        fdir, cdir = fields_dir / sub, run_dir / sub
         existing = {p.stem: p for p in fdir.glob("*.parquet")} if fdir.is_dir() else {}
         if existing and not resume:
             raise ValueError(f"{fdir}: holds {len(existing)} reduced field table(s) of an "
                              "earlier run; --resume continues from them (checking their code "
                              "version and settings), or choose another --fields-dir")
-        if cdir is not None:
+        if catalogues:
             cdir.mkdir(parents=True, exist_ok=True)
         fdir.mkdir(parents=True, exist_ok=True)
         reduced[label], parts[label] = [], cdir
@@ -339,8 +339,8 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
                     mismatched.append(why)
                 resumed += 1
                 continue
-            part = cdir / f"part-{field_id}.parquet" if cdir is not None else None
-            if part is not None and part.exists():
+            part = cdir / f"part-{field_id}.parquet"
+            if part.exists():
                 # A catalogue finished before its reduced table was written (an interrupted
                 # run, or a run directory of an older version): reduce it, do not redo it.
                 cpu_file = part.with_suffix(".cpu")
@@ -348,7 +348,7 @@ def run_experiment(exp: Experiment, *, quick: bool = False, run_dir=None, fields
                 adopted.append((part, path, {**provenance, "cpu_s": cpu}))
                 continue
             units.append((field_id, seed, field_cfg.to_dict(), exp.metadetect,
-                          None if part is None else str(part.resolve()), str(path.resolve()),
+                          str(part.resolve()) if catalogues else None, str(path.resolve()),
                           exp.selection, provenance))  # remote workers: absolute paths
         extra = sorted(set(existing) - expected)
         if extra:
