@@ -63,3 +63,16 @@ def test_every_cited_figure_file_exists():
             if not (ROOT / target).exists():
                 missing.append(f"{doc.name}: {target}")
     assert not missing, missing
+
+
+def test_every_named_repository_file_exists():
+    """Paths of the repository's own files named in the README, docs/*.md, the model cards and
+    the changelog exist (tests, modules, benchmarks, training scripts)."""
+    pattern = re.compile(r"(?:tests/test_\w+\.py|benchmarks/\w+\.(?:py|md)|"
+                         r"training/[\w/]+\.(?:py|sh|yaml)|bsm_ml/[\w/]+\.py)")  # NAME: placeholder
+    missing = []
+    for doc in [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md")),
+                *sorted((ROOT / "models").glob("*.md"))]:
+        missing += [f"{doc.name}: {p}" for p in set(pattern.findall(doc.read_text()))
+                    if not (ROOT / p).exists() and "NAME" not in p]
+    assert not missing, sorted(missing)
