@@ -202,8 +202,9 @@ def test_exposure_without_weight_width_is_refused(sim, tmp_path, capsys):
     assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c")]) == 1
     assert "no weight width" in capsys.readouterr().err
     assert main(["metadetect", str(tmp_path / "nosw.fits"), "-o", str(tmp_path / "c2"),
-                 "--sigma-w", "auto"]) == 0
-    assert "--sigma-w auto" in capsys.readouterr().err       # the rule is printed
+                 "--sigma-w", "auto", "--background"]) == 0
+    err = capsys.readouterr().err
+    assert "--sigma-w auto" in err and "background subtracted" in err   # the rules are printed
     cat = read_catalogue(tmp_path / "c2")
     assert 0.15 < cat.sigma_w_arcsec.iloc[0] < 0.25
 
@@ -230,3 +231,32 @@ def test_varying_psf_round_trip_through_the_psfex_file(tmp_path):
     np.testing.assert_array_equal(a["flags"], b["flags"])
     for col in ("chi_corr1", "chi_corr2", "psf_chi1", "p1"):
         np.testing.assert_allclose(b[col], a[col], rtol=1e-9, atol=1e-12, err_msg=col)
+
+
+def test_pixel_scales_ten_times_too_large_are_refused(sim, tmp_path, capsys):
+    # Both PIXSCALEs 10x: the PSF keeps its size in pixels, but the 0.2" weight becomes 0.2
+    # pixels (chi_corr1 = -1e4 with flags 0 before this check).
+    src = sorted((sim / "sim").glob("*.fits"))[0]
+    with fits.open(src) as h:
+        h[0].header["PIXSCALE"] *= 10
+        h["PSF"].header["PIXSCALE"] *= 10
+        h.writeto(tmp_path / "x10.fits")
+    assert main(["metadetect", str(tmp_path / "x10.fits"), "-o", str(tmp_path / "c")]) == 1
+    assert "weight width sigma_w 0.2 arcsec is 0.2 image pixels" in capsys.readouterr().err
+
+
+def test_background_is_subtracted():
+    from bsm_ml.exposure import Exposure
+    from bsm_ml.survey import subtract_background
+    rng = np.random.default_rng(4)
+    y, x = np.mgrid[0:256, 0:256]
+    sky = 50.0 + 0.02 * x                       # a smooth sky with a gradient
+    psf = np.exp(-(np.mgrid[0:25, 0:25] - 12.0) ** 2 / 8.0).prod(axis=0)
+    e = Exposure(image=sky + rng.normal(0, 1.0, sky.shape), psf_image=psf / psf.sum(),
+                 psf_pixel_scale=0.1, pixel_scale=0.1, variance=1.0,
+                 meta={"exposure_id": "bkg"})
+    out, note = subtract_background(e, box_size=32)
+    assert "background subtracted" in note
+    # The estimate's error is about 1.25 sigma / 32 = 0.04 per 32^2-pixel mesh: allow 0.1.
+    back = e.image - out.image
+    assert np.sqrt(np.mean((back - sky) ** 2)) < 0.1
