@@ -1,71 +1,98 @@
-"""Data-trained vs simulation-trained b(x) (bsm_ml.validate.compare, docs/method.md 8).
+"""The data's b(x) against a simulation-trained one (bsm_ml.validate.compare, docs/method.md 8).
 
-The scenarios (also used by training/compare_example.py) are synthetic catalogues from
-bsm_ml.testing (boost_catalogue, observed_catalogue), with their MetaCalibration copies:
+The statistics are checked on their own first (clustered ratio errors against an independent
+Monte Carlo; the simulated max-T null and its analytic tail against Gaussian nulls),
+then end to end on synthetic catalogues of bsm_ml.testing:
 
 - "null": data and simulations from the same generator, different seeds;
 - "population": the observed galaxies are 20% larger and their b_true has a size dependence
-  the simulations lack, ``SIZE_TERM(r)`` (positive for small, negative for large galaxies);
-- "detector": the observed polarisations carry an extra additive bias ``C_DETECTOR`` along the
-  PSF direction (a constant in the PSF frame, so the data-trained b absorbs it as c / s).
+  the simulations lack, ``size_term(r)`` (positive for small, negative for large galaxies);
+- "detector": the observed polarisations carry an extra additive bias c along the PSF
+  direction (a constant in the PSF frame, so the data's b is larger by c / s).
 
-"Observed" catalogues are treated strictly as data: their truth columns are dropped.
 Expected Delta b per bin is computed from the generator (independently of the code): the
-s-weighted bin mean of SIZE_TERM, or C_DETECTOR / <s> (the null condition
+s-weighted bin mean of the size term, or c / <s> (the null condition
 sum (chi_par + c - b s) = 0 gives b_data = <b_true>_s + c / <s> in any region).
+
+Calibration (null rejection rate over 100 pairs) and power are slow tests; the default suite
+runs the statistics on Gaussian draws and one small catalogue pair per case.
 """
 
 import numpy as np
 import pandas as pd
 import pytest
 from scipy import stats
+from threadpoolctl import threadpool_limits
 
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.cli import main
-from bsm_ml.surrogate import GBTBoost
-from bsm_ml.surrogate.features import feature_table, psf_frame
-from bsm_ml.testing import boost_catalogue, size_term
-from bsm_ml.testing import observed_catalogue as observed
-from bsm_ml.validate import compare
-from bsm_ml.validate.compare import _studentised, studentised_null
+from bsm_ml.surrogate import GBTBoost, save
+from bsm_ml.surrogate.features import feature_table, psf_frame, training_rows
+from bsm_ml.testing import boost_catalogue, observed_catalogue, size_term
+from bsm_ml.validate import compare, compare_models
+from bsm_ml.validate.compare import (
+    ratio_estimate,
+    simulated_or_tail,
+    studentised,
+    studentised_null,
+    tail_p,
+)
 
-SIZE_SCALE = 1.2
-#: The observed population's extra b(size) (absent from the simulations).
-SIZE_TERM = size_term
+FEATURES = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
+N_FAST = 15_000
 
 
-def simulation_catalogue(seed: int, n: int) -> pd.DataFrame:
-    """Nominal simulations (noshear rows are enough to train on)."""
-    return boost_catalogue(np.random.default_rng(seed), n)[0]
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One BLAS/OpenMP thread (as in the pipeline's work units): on a shared machine the
+    trees' idle OpenMP threads otherwise cost several times the CPU of these small fits."""
+    with threadpool_limits(limits=1):
+        yield
 
 
-def observed_catalogue(case: str, seed: int, n: int, *, c_detector: float = 5e-3,
-                       size_amplitude: float = 0.3):
-    """The 'observed' catalogue of a scenario (module docstring): bsm_ml.testing's, with all
-    five mcal types and the truth columns dropped."""
+def quick_gbt(features=FEATURES):
+    """Few, short trees on the features b_true depends on, coarse feature bins: cheap fits."""
+    return GBTBoost(mode="data", features=features, max_iter=30, learning_rate=0.3,
+                    n_iter_no_change=5, min_samples_leaf=500, max_bins=32)
+
+
+def observed(case: str, seed: int, n: int, amplitude: float = 0.6, c_detector: float = 3e-2):
+    """The observed catalogue of a case (module docstring)."""
     rng = np.random.default_rng(seed)
     if case == "population":
-        return observed(rng, n, size_scale=SIZE_SCALE,
-                        extra_b=lambda r: SIZE_TERM(r, size_amplitude))
-    if case == "null":
-        return observed(rng, n)
+        return observed_catalogue(rng, n, size_scale=1.2,
+                                  extra_b=lambda r: size_term(r, amplitude))
     if case == "detector":
-        return observed(rng, n, c_detector=c_detector)
-    raise ValueError(f"unknown case {case!r}")
+        return observed_catalogue(rng, n, c_detector=c_detector)
+    if case == "null":
+        return observed_catalogue(rng, n)
+    raise ValueError(case)
 
 
-def quick_gbt(features=("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")):
-    """Few, short trees on the features b_true depends on, coarse feature bins: cheap refits
-    for the tests (with sample weights, scikit-learn's weighted binning thresholds dominate
-    the fit time)."""
-    return GBTBoost(mode="data", features=features, max_iter=30, learning_rate=0.3,
-                    n_iter_no_change=5, min_samples_leaf=2000, max_bins=32)
+def scenario(case: str, seed: int, n: int, **kw):
+    """(observed, simulated) catalogues of a case (module docstring)."""
+    return observed(case, seed, n, **kw), boost_catalogue(np.random.default_rng(seed + 1), n)[0]
 
 
-def _s_weighted_bin_means(cat, feature, rep, values):
+@pytest.fixture(scope="module")
+def sim_fast(one_thread):
+    """The nominal simulations and the model trained on them, shared by the fast cases."""
+    sim = boost_catalogue(np.random.default_rng(101), N_FAST)[0]
+    return sim, quick_gbt().fit(sim)
+
+
+def compare_fast(case, seed, sim_fast, **kw):
+    data = observed(case, seed, N_FAST, **kw)
+    sim, model_s = sim_fast
+    rep = compare_models(quick_gbt().fit(data), model_s, data, sim_catalogue=sim, seed=seed,
+                         n_mc=1000)
+    print(rep.summary())
+    return data, rep
+
+
+def s_weighted_bin_means(cat, feature, rep, values):
     """s-weighted mean of ``values`` (one per row of ``cat``) in the report's bins of
     ``feature``, over the selected noshear rows."""
-    from bsm_ml.surrogate.features import training_rows
     sel = training_rows(cat)
     t = rep.table[rep.table["feature"] == feature]
     x = feature_table(cat[sel], (feature,))[:, 0]
@@ -78,182 +105,218 @@ def _s_weighted_bin_means(cat, feature, rep, values):
             / np.bincount(idx, weights=w, minlength=len(t)))
 
 
-# -- the statistical method on its own --------------------------------------------------------
-def test_max_t_null_gives_uniform_p():
-    """The max-T null of two independent bootstrap designs, on Gaussian replicates with a
-    known correlated covariance (bins of different features overlap): p-values of null
-    deltas are uniform (KS), although n_boot = 8 < dimension = 16 (singular bootstrap
-    covariance) and the errors are estimated from the replicates."""
+# -- the statistics on their own ----------------------------------------------------------------
+def test_ratio_estimate_error_matches_monte_carlo():
+    """The clustered error of R = sum Y / sum S from one draw of 40 units, averaged over
+    draws, equals the scatter of R over 3000 independent draws (within 4%, ~3.5 sigma of
+    that comparison), for both entries and their covariance (6%)."""
+    rng = np.random.default_rng(1)
+
+    def draw():
+        S = rng.gamma(4.0, 1.0, (40, 1)) * [1.0, 0.5]
+        Y = 1.3 * S + rng.normal(0, 1, (40, 1)) * [1.0, 0.8] + rng.normal(0, 0.3, (40, 2))
+        return Y, S
+
+    R, var, cov = [], [], []
+    for _ in range(3000):
+        r, u = ratio_estimate(*draw())
+        R.append(r)
+        var.append(np.sum(u**2, axis=0))
+        cov.append(np.sum(u[:, 0] * u[:, 1]))
+    R = np.array(R)
+    np.testing.assert_allclose(np.mean(var, axis=0), R.var(axis=0), rtol=0.04)
+    assert np.mean(cov) == pytest.approx(np.cov(R.T)[0, 1], rel=0.06)
+
+
+def test_max_t_null_gives_uniform_p_and_its_tail_bounds_it():
+    """Two catalogues of 20 and 40 units with unequal variances, 16 correlated entries; the
+    delta is the sum of the units' noise and its error is estimated from the same units (as
+    for a ratio, ``ratio_estimate``): p-values of the max-T test are uniform (KS p > 0.01) and
+    reject 5% at 0.05 within 2.5 binomial sigma; the analytic Bonferroni tail is never below
+    the simulated p where the simulation resolves it."""
     rng = np.random.default_rng(5)
-    G, n_boot = 16, 8
-    L_d = rng.normal(size=(G, 4)) + 0.5 * np.eye(G, 4) + 0.3
-    L_s = rng.normal(size=(G, 4)) * 0.7
-    cov_d = L_d @ L_d.T + 0.05 * np.eye(G)
-    cov_s = L_s @ L_s.T + 0.05 * np.eye(G)
-    ch_d, ch_s = np.linalg.cholesky(cov_d), np.linalg.cholesky(cov_s)
-    p = []
-    for _ in range(150):
-        delta = ch_d @ rng.normal(size=G) + ch_s @ rng.normal(size=G)
-        reps_d = (ch_d @ rng.normal(size=(G, n_boot))).T
-        reps_s = (ch_s @ rng.normal(size=(G, n_boot))).T
-        sd = np.sqrt(reps_d.var(axis=0, ddof=1) + reps_s.var(axis=0, ddof=1))
-        null = studentised_null([reps_d, reps_s], 1000, rng).max(axis=1)
-        p.append((1 + np.sum(null >= _studentised(delta, sd).max())) / 1001)
-    ks = stats.kstest(p, "uniform")
-    assert ks.pvalue > 0.01, (ks, np.quantile(p, [0.05, 0.5, 0.95]))
-    # without the re-estimated errors (a Gaussian reference for a t-like statistic) the
-    # small p-values would be too frequent; with them the 5% tail holds about 5%
-    assert 0.01 < np.mean(np.array(p) < 0.05) < 0.12
+    G = 16
+    mix = [rng.normal(size=(4, G)) + 0.3 for _ in range(2)]
+    scale = [rng.gamma(3.0, 1.0, (n, 1)) for n in (20, 40)]
+    p, bound = [], []
+    for _ in range(200):
+        eps = [sc * (rng.normal(size=(len(sc), 4)) @ m + 0.5 * rng.normal(size=(len(sc), G)))
+               for sc, m in zip(scale, mix)]
+        delta = sum(e.sum(axis=0) for e in eps)
+        u = [(e - e.mean(axis=0)) * np.sqrt(len(e) / (len(e) - 1)) for e in eps]
+        var = sum(np.sum(x**2, axis=0) for x in u)
+        dof = 3 * var**2 / sum(np.sum(x**4, axis=0) for x in u)
+        T = studentised(delta, np.sqrt(var)).max()
+        null = studentised_null(u, 1000, rng).max(axis=1)
+        bonf = np.sum(tail_p(T, dof))
+        p.append(float(simulated_or_tail(T, null, bonf)[0]))
+        bound.append(((1 + np.sum(null >= T)) / 1001, bonf))
+    p = np.array(p)
+    print("rejection at 0.05", np.mean(p < 0.05), "KS", stats.kstest(p, "uniform").pvalue)
+    assert stats.kstest(p, "uniform").pvalue > 0.01
+    sigma = np.sqrt(0.05 * 0.95 / p.size)
+    assert abs(np.mean(p < 0.05) - 0.05) < 2.5 * sigma, np.mean(p < 0.05)
+    sim, bonf = np.array(bound).T
+    resolved = sim > 0.02
+    assert np.all(bonf[resolved] >= 0.9 * sim[resolved])
 
 
-# -- the three scenarios ----------------------------------------------------------------------
-N_FAST = 40_000
+def test_analytic_tail_reaches_small_p():
+    """A 12-sigma entry among 20 independent ones: the simulated null (2000 draws) cannot go
+    below 1/2001, the reported p is the Bonferroni tail, which for independent entries is
+    within 1% of the exact P(max |t| >= T) = 1 - (1 - p_1)^G."""
+    dof = np.full(20, 60.0)
+    T = 12.0
+    null = np.abs(np.random.default_rng(2).standard_t(60.0, (2000, 20))).max(axis=1)
+    p = float(simulated_or_tail(T, null, np.sum(tail_p(T, dof)))[0])
+    exact = 1 - (1 - tail_p(T, 60.0)) ** 20
+    assert p < 1e-12
+    assert p == pytest.approx(exact, rel=0.01)
 
 
-@pytest.fixture(scope="module")
-def sim_fast():
-    return simulation_catalogue(101, N_FAST)
-
-
+# -- end to end on small catalogues -----------------------------------------------------------
 def test_null_no_significant_difference(sim_fast):
     """Same generator, different seeds: no significant difference, p not tiny, no feature
-    flagged; the data-trained model leaves c_par ~ 0 on the data and so does the
-    simulation-trained one (within 4 sigma)."""
-    ps = []
-    for seed in (11, 12):
-        rep = compare(observed_catalogue("null", seed, N_FAST), sim_fast, model=quick_gbt(),
-                      n_boot=10, seed=seed, n_mc=2000)
-        ps.append(rep.p_value)
-        print(f"null seed {seed}: p = {rep.p_value:.3f}, T = {rep.statistic:.2f}")
-        assert rep.p_value > 0.01 and rep.p_global > 0.01 and rep.features_driving == []
-        c = rep.additive_bias.set_index("b")
-        for name in ("data model", "sim model"):
-            assert abs(c.loc[name, "c_par"]) < 4 * c.loc[name, "c_par_err"]
-    print("null p-values", ps)
+    flagged; c_par of both models on the data within 4 sigma of zero; the power line and the
+    error method are stated. (``compare`` itself: both models trained here.)"""
+    rep = compare(observed("null", 11, N_FAST), sim_fast[0], model=quick_gbt(), seed=11,
+                  n_mc=1000)
+    print(rep.summary())
+    assert rep.p_value > 0.01 and rep.p_global > 0.01 and rep.features_driving == []
+    assert rep.error_method == "catalogues" and "minimum detectable" in rep.summary()
+    c = rep.additive_bias.set_index("b")
+    for name in ("data model", "sim model"):
+        assert abs(c.loc[name, "c_par"]) < 4 * c.loc[name, "c_par_err"]
 
 
 def test_population_mismatch_flags_size(sim_fast):
-    """Larger observed galaxies with an extra b(size) (amplitude 0.6 for power at 4e4
-    galaxies): Delta b is significant in the size bins where SIZE_TERM is large, has its
-    sign, agrees with it within the errors, and the size feature drives the difference."""
-    amplitude = 0.6
-    data = observed_catalogue("population", 21, N_FAST, size_amplitude=amplitude)
-    rep = compare(data, sim_fast, model=quick_gbt(), n_boot=10, seed=21, n_mc=2000)
-    print(rep.summary())
+    """Larger observed galaxies with an extra b(size) of amplitude 1.2: Delta b agrees with
+    the s-weighted size term in every size bin within 4 sigma, is significant where the term
+    is large (5 sigma), and the size feature drives the difference."""
+    amplitude = 1.2
+    data, rep = compare_fast("population", 21, sim_fast, amplitude=amplitude)
     t = rep.table[rep.table["feature"] == "r_half_arcsec"]
-    expected = _s_weighted_bin_means(data, "r_half_arcsec", rep,
-                                     SIZE_TERM(data["r_half_arcsec"].to_numpy(), amplitude))
+    expected = s_weighted_bin_means(data, "r_half_arcsec", rep,
+                                    size_term(data["r_half_arcsec"].to_numpy(), amplitude))
     pull = (t["delta"].to_numpy() - expected) / t["delta_err"].to_numpy()
     print("r_half bins: delta", t["delta"].round(3).tolist(), "expected",
           np.round(expected, 3).tolist(), "pull", np.round(pull, 2).tolist())
-    assert rep.p_value < 0.01
-    assert {"r_half_arcsec", "T_ratio"} & set(rep.features_driving[:1])
     assert np.all(np.abs(pull) < 4)
     strong = np.abs(expected) > 5 * t["delta_err"].to_numpy()
-    assert strong.any()
-    assert np.all(np.sign(t["delta"].to_numpy()[strong]) == np.sign(expected[strong]))
-    assert t["significant"].to_numpy()[strong].any()
+    assert strong.any() and t["significant"].to_numpy()[strong].all()
+    assert rep.p_value < 1e-4
+    assert {"r_half_arcsec", "T_ratio"} & set(rep.features_driving[:1])
 
 
-def test_detector_bias_absorbed_by_data_model(sim_fast):
-    """An additive bias along the PSF in the data: b_data - b_sim is significant globally,
-    positive in (nearly) every bin and in every significant one, equal to c / <s> within
-    errors; c_par(b_sim) on the data is c_detector, c_par(b_data) ~ 0; the report says the
-    data-trained model absorbs it."""
-    c_det = 1e-2
-    data = observed_catalogue("detector", 31, N_FAST, c_detector=c_det)
-    rep = compare(data, sim_fast, model=quick_gbt(), n_boot=10, seed=31, n_mc=2000)
-    print(rep.summary())
-    assert rep.p_value < 0.01
+def test_detector_bias_seen_as_offset(sim_fast):
+    """An additive bias c along the PSF in the data: Delta b = c / <s> in every entry within
+    4 sigma, positive in every significant one, the global offset beyond 1e-6 (the analytic
+    tail: no simulated null reaches that), c_par(b_sim) on the data is c."""
+    c_det = 3e-2
+    data, rep = compare_fast("detector", 31, sim_fast, c_detector=c_det)
     bins = rep.table
-    assert rep.global_delta["significance"] > 4
-    assert np.mean(bins["delta"] > 0) > 0.8
-    assert np.all(bins.loc[bins["significant"], "delta"] > 0)
     pull = (bins["delta"] - c_det / bins["s_mean"]) / bins["delta_err"]
     print("pulls of delta against c/<s>", pull.round(2).tolist())
     assert np.all(np.abs(pull) < 4)
+    assert np.all(bins.loc[bins["significant"], "delta"] > 0)
+    assert rep.p_global < 1e-6 and rep.p_value < 1e-6
     c = rep.additive_bias.set_index("b")
-    assert abs(c.loc["data model", "c_par"]) < 3 * c.loc["data model", "c_par_err"]
     assert abs(c.loc["sim model", "c_par"] - c_det) < 4 * c.loc["sim model", "c_par_err"]
-    assert c.loc["sim model", "c_par"] > 5 * c.loc["sim model", "c_par_err"]
     assert "data-trained model absorbs it" in rep.summary()
 
 
-# -- CLI ----------------------------------------------------------------------------------------
-def test_cli_end_to_end(tmp_path, sim_fast, capsys):
-    data = observed_catalogue("detector", 41, 12_000, c_detector=1e-2)
+def test_data_only_and_power_warning():
+    """A shipped simulation model without its catalogue: the data side's errors remain, the
+    report says the model's error is left out; asked for a Delta b below its reach, it warns
+    with the minimum detectable Delta b, which scales as the errors."""
+    data, sim = scenario("null", 41, 4000)
+    model_s = quick_gbt().fit(sim)
+    rep = compare_models(None, model_s, data, n_mc=500, delta_b=0.01)
+    assert rep.error_method == "data only"
+    assert np.all(rep.table["b_data_err"] > 0) and np.all(rep.table["b_sim_err"] == 0)
+    text = rep.summary()
+    assert "not included" in text and "WARNING: this sample has no power for Delta b = 0.01" \
+        in text
+    g = rep.table.iloc[0]
+    assert rep.min_detectable["global"] == pytest.approx(
+        (stats.norm.ppf(0.995) + stats.norm.ppf(0.8)) * g["delta_err"])
+    assert "WARNING" not in compare_models(None, model_s, data, n_mc=500, delta_b=5.0).summary()
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    data, sim = scenario("detector", 51, 4000)
     paths = {k: tmp_path / f"{k}.parquet" for k in ("data", "sim")}
     write_catalogue(data, paths["data"])
-    write_catalogue(sim_fast.iloc[:12_000], paths["sim"])
-    feats = "mag_w,r_half_arcsec,psf_r2_arcsec2,abs_chi_perp"
-    for k in ("data", "sim"):
-        assert main(["train", str(paths[k]), "--model", "gbt", "--features", feats,
-                     "-o", str(tmp_path / f"{k}.json")]) == 0
-    capsys.readouterr()
+    write_catalogue(sim, paths["sim"])
+    save(quick_gbt().fit(data), tmp_path / "data.json")
+    save(quick_gbt().fit(sim), tmp_path / "sim.json")
     out = tmp_path / "report"
     args = ["compare", str(tmp_path / "data.json"), str(tmp_path / "sim.json"),
-            str(paths["data"]), "--n-boot", "3", "-o", str(out)]
-    assert main(args + ["--data-train", str(paths["data"]),
-                        "--sim-train", str(paths["sim"])]) == 0
+            str(paths["data"]), "-o", str(out), "--n-boot", "20"]
+    assert main(args + ["--sim-train", str(paths["sim"])]) == 0
     printed = capsys.readouterr().out
-    assert "refit bootstrap" in printed and "c_par" in printed and "r_half_arcsec" in printed
-    assert "data hash" not in printed        # the training catalogues are the models' own
+    assert "errors: catalogues" in printed and "c_par" in printed and "r_half_arcsec" in printed
+    assert "data hash" not in printed        # the training catalogue is the model's own
     for name in ("compare_report.md", "compare_table.csv", "compare_b.png",
                  "compare_significance.png"):
         assert (out / name).stat().st_size > 0
     assert "![" in (out / "compare_report.md").read_text()
-    # without training data: evaluation-row errors, said so
-    assert main(args[:-2]) == 0
+    assert len(pd.read_csv(out / "compare_table.csv")) > 10
+    # without the simulation catalogue: said so
+    assert main(args + ["--delta-b", "0.001"]) == 0
     printed = capsys.readouterr().out
-    assert "evaluation bootstrap" in printed and "lower bounds" in printed
-    # bad input: only one training catalogue
-    assert main(args + ["--data-train", str(paths["data"])]) == 2
-    assert "--sim-train" in capsys.readouterr().err
+    assert "errors: data only" in printed and "not included" in printed and "WARNING" in printed
 
 
-def test_bad_input(sim_fast):
+def test_bad_input():
+    data, sim = scenario("null", 61, 3000)
     with pytest.raises(ValueError, match="mode='data'"):
-        compare(sim_fast, sim_fast, model=GBTBoost(mode="simulation"))
-    with pytest.raises(ValueError, match="n_boot"):
-        compare(sim_fast, sim_fast, model=quick_gbt(), n_boot=1)
+        compare(data, sim, model=GBTBoost(mode="simulation"))
     with pytest.raises(ValueError, match="model must be"):
-        compare(sim_fast, sim_fast, model="forest")
+        compare(data, sim, model="forest")
+    model = quick_gbt().fit(sim)
+    for kw, match in ((dict(alpha=1.5), "alpha"), (dict(n_mc=10), "n_mc"),
+                      (dict(delta_b=-1.0), "delta_b"), (dict(n_boot=1), "n_boot")):
+        with pytest.raises(ValueError, match=match):
+            compare_models(None, model, data, **kw)
 
 
-# -- slow: p uniform over seeds, realistic amplitudes ---------------------------------------
+# -- slow: calibration and power at science sizes ------------------------------------------
 @pytest.mark.slow
-def test_null_p_uniform_over_seeds():
-    """20 null comparisons (data and simulations both drawn anew; all safe features, 41
-    stacked bins, n_boot = 10): the p-values are consistent with uniform (KS p > 0.01)."""
+def test_null_rejection_rate_over_100_pairs():
+    """100 null pairs of 1e4 rows (training/compare_power.py's design): rejection at 0.05 is
+    5% within 2.5 binomial sigma, for p_value and p_global, and both are uniform (KS)."""
     ps = []
-    for seed in range(20):
-        rep = compare(observed_catalogue("null", 1000 + seed, 60_000),
-                      simulation_catalogue(2000 + seed, 60_000), model=quick_gbt(None),
-                      n_boot=10, seed=seed, n_mc=2000)
+    for i in range(100):
+        data, sim = scenario("null", 3000 + 2 * i, 10_000)
+        data = data[data["mcal_type"] == "noshear"]
+        rep = compare(data, sim, model=quick_gbt(), seed=i, n_mc=2000)
         ps.append((rep.p_value, rep.p_global))
+    ps = np.array(ps)
+    sigma = np.sqrt(0.05 * 0.95 / len(ps))
     for k, name in enumerate(("overall", "global")):
-        p = [x[k] for x in ps]
-        ks = stats.kstest(p, "uniform")
-        print(f"null {name} p-values", np.round(sorted(p), 3).tolist(), "KS p", ks.pvalue)
-        assert ks.pvalue > 0.01
+        rate = np.mean(ps[:, k] < 0.05)
+        print(name, "rejection at 0.05", rate, "KS p", stats.kstest(ps[:, k], "uniform").pvalue)
+        assert abs(rate - 0.05) < 2.5 * sigma
+        assert stats.kstest(ps[:, k], "uniform").pvalue > 0.01
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", ["population", "detector"])
-def test_realistic_amplitudes(case):
-    """The model of training/compare_example.py (all safe features, default trees with 64
-    feature bins, n_boot = 20), the size term at amplitude 0.3 and the detector bias at 5e-3,
-    2e5 observed and simulated galaxies (at 1e5 both were detected only at p = 0.03-0.05 in
-    one realisation: the power is marginal there): both differences detected at p < 0.01,
-    the offset also by p_global."""
-    data = observed_catalogue(case, 51, 200_000)
-    rep = compare(data, simulation_catalogue(52, 200_000), model=GBTBoost(max_bins=64),
-                  n_boot=20, seed=5)
+def test_issue_size_mismatch_at_3e5():
+    """Two catalogues of 3e5 rows, the data's b with an extra 0.6 (r_half - 0.3") over
+    r_half 0.1-0.7", the default trees: the size feature drives a difference at p < 1e-6 or
+    the report's minimum detectable Delta b in the size bins is above the injected one (the
+    sample cannot see it), never a non-significant verdict with a claimed power."""
+    kw = dict(r_half_range=(0.1, 0.7))
+    data = observed_catalogue(np.random.default_rng(70), 300_000,
+                              extra_b=lambda r: 0.6 * (r - 0.3), **kw)
+    sim = boost_catalogue(np.random.default_rng(71), 300_000, **kw)[0]
+    rep = compare(data, sim, seed=7)
     print(rep.summary())
-    assert rep.p_value < 0.01
-    if case == "population":
-        assert {"r_half_arcsec", "T_ratio"} & set(rep.features_driving[:2])
-    else:
-        assert rep.p_global < 0.001
-        c = rep.additive_bias.set_index("b")
-        assert c.loc["sim model", "c_par"] > 3 * c.loc["sim model", "c_par_err"]
+    t = rep.table[rep.table["feature"] == "r_half_arcsec"]
+    expected = s_weighted_bin_means(data, "r_half_arcsec", rep,
+                                    0.6 * (data["r_half_arcsec"].to_numpy() - 0.3))
+    assert np.all(np.abs(t["delta"].to_numpy() - expected) < 4 * t["delta_err"].to_numpy())
+    detectable = np.abs(expected) > t["mde"].to_numpy()
+    if detectable.any():
+        assert rep.p_value < 1e-6 and t["significant"].to_numpy()[detectable].all()

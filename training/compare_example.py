@@ -1,7 +1,7 @@
 """End-to-end example of ``bsm_ml.validate.compare``: data-trained vs simulation-trained b(x)
 (docs/method.md 8, "Uses"), on synthetic catalogues.
 
-    python training/compare_example.py [--n 100000] [--n-boot 20] [--quick]
+    python training/compare_example.py [--n 100000] [--quick]
 
 Three "observed" catalogues are compared with the same nominal simulations:
 
@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from bsm_ml.report.validate import write_compare_report
 from bsm_ml.surrogate import GBTBoost
@@ -56,7 +57,6 @@ def case_catalogue(case: str, seed: int, n: int, c_detector: float):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=100_000, help="galaxies per catalogue")
-    parser.add_argument("--n-boot", type=int, default=20, help="bootstrap refits per model")
     parser.add_argument("--c-detector", type=float, default=5e-3,
                         help="additive bias along the PSF in the 'detector' case")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "compare",
@@ -64,23 +64,23 @@ def main(argv=None) -> int:
     parser.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures" / "compare",
                         help="where the docs figures and summary go")
     parser.add_argument("--quick", action="store_true",
-                        help="3e4 galaxies, n_boot = 6 (a smoke run; weak power)")
+                        help="3e4 galaxies (a smoke run; weak power)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.n, args.n_boot = 30_000, 6
+        args.n = 30_000
 
-    # the default safe features and trees; coarser feature bins make the 2 (n_boot + 1) fits
+    # the default safe features and trees; coarser feature bins make the fits
     # per case affordable (scikit-learn's weighted binning dominates a fit)
     model = GBTBoost(mode="data", max_bins=64)
     sim = boost_catalogue(np.random.default_rng(7), args.n)[0]
     args.figures.mkdir(parents=True, exist_ok=True)
-    summary = {"n": args.n, "n_boot": args.n_boot, "c_detector": args.c_detector,
+    summary = {"n": args.n, "c_detector": args.c_detector,
                "model": {k: v for k, v in model.get_params().items() if v is not None},
                "cases": {}}
     for i, case in enumerate(CASES):
         t0 = time.process_time()
         data = case_catalogue(case, 100 + i, args.n, args.c_detector)
-        rep = compare(data, sim, model=model, n_boot=args.n_boot, seed=i)
+        rep = compare(data, sim, model=model, seed=i)
         out = write_compare_report(rep, args.out / case)
         for kind in ("b", "significance"):
             shutil.copy(out.parent / f"compare_{kind}.png",
@@ -88,7 +88,8 @@ def main(argv=None) -> int:
         c = rep.additive_bias.set_index("b")
         sig = rep.table[rep.table["significant"]]
         summary["cases"][case] = {
-            "p_value": rep.p_value, "statistic": rep.statistic,
+            "p_value": rep.p_value, "p_global": rep.p_global, "statistic": rep.statistic,
+            "min_detectable": rep.min_detectable,
             "features_driving": rep.features_driving,
             "global": rep.global_delta,
             "significant_bins": [f"{r.feature}[{r.bin}] {r.significance:+.1f}sigma"
@@ -103,4 +104,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # one BLAS/OpenMP thread: on a shared machine idle OpenMP threads cost more CPU than work
+    with threadpool_limits(limits=1):
+        sys.exit(main())

@@ -82,8 +82,8 @@ def plot_truth(binned: pd.DataFrame, path, *, allocation: float = 5.2e-5,
 
 
 def plot_b(rep: CompareReport, path, title: str | None = None) -> None:
-    """b_data and b_sim (mean over the data rows of each bin, 1-sigma bands) against every
-    feature; significant bins starred."""
+    """b_data and b_sim of every bin (1-sigma bands) against every feature, the two models'
+    own s-weighted means over the data rows as thin lines; significant bins starred."""
     feats = [f for f in rep.table["feature"].unique() if f != "all"]
     ncol = min(4, len(feats))
     nrow = -(-len(feats) // ncol)
@@ -91,11 +91,14 @@ def plot_b(rep: CompareReport, path, title: str | None = None) -> None:
     for ax, f in zip(axes.flat, feats):
         t = rep.table[rep.table["feature"] == f]
         x = t["mean"].to_numpy()
-        for col, label, color in (("b_data", "data-trained", "C0"),
-                                  ("b_sim", "simulation-trained", "C1")):
+        for col, label, color in (("b_data", "data (null condition per bin)", "C0"),
+                                  ("b_sim", "simulations", "C1")):
             y, e = t[col].to_numpy(), t[col + "_err"].to_numpy()
             ax.plot(x, y, "o-", color=color, ms=3, label=label)
             ax.fill_between(x, y - e, y + e, color=color, alpha=0.25, lw=0)
+            model = t[col + "_model"].to_numpy()
+            if np.isfinite(model).any():
+                ax.plot(x, model, ":", color=color, lw=1, label=label.split(" ")[0] + " model")
         sig = t["significant"].to_numpy()
         if sig.any():
             top = np.maximum(t["b_data"], t["b_sim"]).to_numpy() + t["delta_err"].to_numpy()
@@ -150,24 +153,27 @@ def _md_table(df: pd.DataFrame) -> str:
 
 
 def compare_markdown(rep: CompareReport) -> str:
-    parts = ["# Data-trained vs simulation-trained b_sm(x)", "",
+    """The Markdown report of a comparison (summary, method, figures, tables)."""
+    parts = ["# The data's b_sm(x) against the simulation-trained one", "",
              "```", rep.summary(), "```", "",
-             "Method: both models are evaluated on the data's selected noshear rows; per "
-             "quantile bin of each feature (of the data), the mean b of each model; errors "
-             + ("from refitting each model on bootstrap resamples (by field) of its own "
-                "training catalogue" if rep.error_method == "refit" else
-                "from resampling the evaluation rows only (no training data given): the "
-                "models' estimation noise is NOT included, errors are lower bounds and the "
-                "p-value is too small")
+             "Method: in every quantile bin of each feature (of the data's selected noshear "
+             "rows), b_data solves the null condition on the data rows (sum t / sum s) and "
+             "b_sim is the simulation model's s-weighted mean over the same rows plus its "
+             "residual on its simulations in the bin; errors clustered by field "
+             + ("of both catalogues" if rep.error_method == "catalogues" else
+                "of the data catalogue only (no simulation catalogue given): the simulation "
+                "model's own error is NOT included, the p-value is too small unless the "
+                "simulations are far larger than the data")
              + "; the overall p-value is the single-step max-|t| test with a simulated null "
-             "(bsm_ml/validate/compare.py).", "",
+             "and an analytic tail (bsm_ml/validate/compare.py).", "",
              "![b of both models against each feature](compare_b.png)", "",
              "![delta / sigma per feature bin](compare_significance.png)", ""]
     if rep.additive_bias is not None:
         parts += ["## Additive bias left on the data catalogue", "",
                   _md_table(rep.additive_bias), ""]
     cols = ["feature", "bin", "lo", "hi", "n", "b_data", "b_data_err", "b_sim", "b_sim_err",
-            "delta", "delta_err", "delta_chi", "significance", "p_adj", "significant"]
+            "b_data_model", "b_sim_model", "delta", "delta_err", "delta_chi", "significance",
+            "p_adj", "significant", "mde"]
     parts += ["## Per bin", "", _md_table(rep.table[cols]), ""]
     return "\n".join(parts)
 

@@ -1,66 +1,81 @@
-"""Data-trained against simulation-trained b_sm(x): the comparison that validates simulations
-(docs/method.md 8, "Uses").
+"""The data's b_sm(x) against a simulation-trained one: the comparison that validates
+simulations (docs/method.md 8, "Uses").
 
-A model trained on the observed catalogue (no truth: the null-additive-bias condition alone)
-and one trained on simulations are both evaluated on the observed galaxies (the ``noshear``
-rows passing the science selection), so they are compared on the data's feature distribution;
-a significant difference points at unrealistic simulations or at another source of additive
-bias along the PSF direction (e.g. detector effects), which the data-trained b absorbs (b
+The question is whether the b(x) learned on simulations is right for the observed galaxies
+(the ``noshear`` rows passing the science selection), on the data's feature distribution. A
+significant difference points at unrealistic simulations or at another source of additive
+bias along the PSF direction (e.g. detector effects), which a data-trained b absorbs (b
 absorbs anything along s) and the simulation-trained b does not.
 
 Binned comparison
 -----------------
 Every feature is cut into ``n_bins`` quantile bins of the data's evaluation rows (repeated
-edges of exposure-level features merged); per bin, ``b_data`` and ``b_sim`` are the means of
-the two models' predictions over the data rows in the bin, weighted by s (the polarisation
-the PSF anisotropy induces at b = 1, features.py), and ``delta = b_data - b_sim``. The weight
-is the one of the null condition: the additive bias a model leaves in a bin is
-<t> - <b s>, so ``delta_chi = delta <s>`` is the difference of the two models' mean corrected
-polarisation along the PSF in that bin (divide by the response for shear units), and rows
-with small s, where b is least constrained and matters least, do not dominate the noise (an
-unweighted mean over rows had 1.5x larger bootstrap errors in the tests). An extra entry
-``feature="all"`` holds the means over all evaluation rows (the global offset). The stacked
-vector of deltas (all entries of all features; a galaxy is in one bin of every feature, so the
-entries are strongly correlated) is what the overall test uses.
+edges of exposure-level features merged); an extra entry ``feature="all"`` holds all rows (the
+global offset). In every entry j:
+
+- ``b_data = sum t / sum s`` over the data rows: the null condition sum (t - b s) = 0 solved
+  in the entry (t = chi_par, s the polarisation the PSF anisotropy induces at b = 1,
+  features.py), i.e. the data-trained boost at the resolution of the bins. It needs no model:
+  a data-trained model's s-weighted mean in the entry estimates the same quantity (its leaves
+  solve the same condition) but adds its fitting noise and smoothing bias.
+- ``b_sim = <b_s>_s + r_sim``: the simulation model's s-weighted mean over the data rows
+  (evaluated where the data are), plus its own residual on its simulations in the same bin,
+  r_sim = sum (t - b_s s) / sum s over the simulation rows. The correction makes b_sim the
+  simulations' null-condition boost in the entry, carried to the data's distribution inside
+  it by the model, so the model's smoothing bias (the trees' shrinkage where s is small, early
+  stopping) cancels: it is in <b_s> and, with the opposite sign, in r_sim.
+
+So ``delta = b_data - b_sim = r_data - r_sim``, the difference between the simulation model's
+mean residual per unit s on the data and on the simulations. The weight s is the one of the
+null condition: ``delta_chi = delta <s>`` is the difference in residual polarisation along
+the PSF in the entry (divide by the response for shear units). The two models' own s-weighted
+means over the data rows are reported as ``b_data_model`` and ``b_sim_model``.
 
 Errors
 ------
-``error_method="refit"``: each model is refitted ``n_boot`` times on bootstrap resamples of
-its own training catalogue (fields, ``field_id``, drawn with replacement; rows if there are
-fewer than ``MIN_FIELDS`` fields) and re-evaluated on the same data rows. A resample is given
-to the model as weights, not as repeated rows: a field drawn k times has its t and s scaled by
-k, which for the trees is exactly the k-weighted fit (target t/s unchanged, sample weight k s;
-loss.py) and for the network multiplies the group sums by k; repeated rows would instead land
-on both sides of the model's own train/validation split and defeat its early stopping. The
-two models' replicates are independent, so ``delta_err = sqrt(b_data_err^2 + b_sim_err^2)``
-and the covariance of the deltas is the sum of the two replicate covariances.
+Both terms are ratios of sums over independent catalogues; their errors are clustered by
+field (``field_id``; rows if there are fewer than ``MIN_FIELDS`` fields): each field's
+linearised influence u_f = (Y_f - R S_f) / S on an entry's ratio R = Y / S, and
+var = n / (n - 1) sum u_f^2 (``ratio_estimate``), the covariance of the entries from the same
+influences. The simulation model is held fixed: its estimation noise enters only through the
+model's change between the data's and the simulations' distributions inside a bin, which is
+left out; the null calibration (docs/compare.md) is the check that this is harmless. The
+simulation side's influences are those of its own null-condition ratio (t against s), not of
+the model's in-sample residual, which a model that can pick out single fields (through
+exposure-level features) shrinks below the real noise. Refitting the models on
+bootstrap resamples, the former method, gave 20 replicates, so errors with 19 degrees of
+freedom, heavy t tails under the maximum over ~40 entries, and a simulated p-value floored at
+1 / (n_mc + 1): a 0.24 difference in b on 3e5 galaxies came out at p = 0.002-0.008.
 
-``error_method="evaluation"`` (saved models without their training data): the evaluation rows
-themselves are resampled by field (paired for the two models). This is the catalogue's own
-sampling noise only: the models' estimation noise is not included, the errors are lower
-bounds and the p-value is too small; the report says so.
+Without the simulation catalogue (a shipped model alone) r_sim is unknown: b_sim is the
+model's mean, the model's own error is not included, and the report says so
+(``error_method="data only"``). The data side's error is always included.
 
-The overall p-value
--------------------
+The p-values
+------------
 The statistic is the largest studentised delta, ``T = max_j |delta_j| / delta_err_j`` over the
-stacked vector. A chi^2 ``delta^T C^-1 delta`` is not usable: the vector (1 + n_features x
-n_bins, about 40 entries) is longer than the number of replicates, so the bootstrap covariance
-C is singular, and a pseudo-inverse or shrinkage estimate has no known reference distribution
-(even Hotelling's T^2, which needs n_boot > dimension, is far from chi^2 there). T needs only
-the per-entry errors; its null distribution depends on the correlations between entries and on
-the noise of errors estimated from ``n_boot`` replicates (|delta_j| / delta_err_j is
-t-distributed, not Gaussian, and the maximum amplifies the heavier tails). Both are simulated
-(a parametric bootstrap of the whole procedure): draws of delta and of ``n_boot`` replicates
-from a Gaussian with the bootstrap covariance (exactly the replicates' span), the errors
-re-estimated from the simulated replicates, T recomputed; p = (1 + #{T* >= T}) / (1 + n_mc).
-This is the single-step max-T test (Westfall & Young), so the same null gives per-bin
+stacked vector (the entries overlap: a galaxy is in one bin of every feature). Its null
+distribution is simulated (``studentised_null``): every field of both catalogues gets two
+independent Gaussian weights z, z', delta* = sum z u has the entries' covariance and
+var* = sum g u^2 (g independent, of mean 1 and variance 2/3) the noise of the real error
+estimate (so errors from few or unequal fields give t-like tails), T* recomputed;
+p = (1 + #{T* >= T}) / (1 + n_mc). Where fewer than 10 of the n_mc draws reach
+T, the simulation cannot resolve p, and the analytic tail is used instead when smaller: the
+Bonferroni bound sum_j P(|t_nu_j| >= T), Student's t with the Satterthwaite degrees of
+freedom of each entry's variance, nu_j = 3 var_j^2 / sum_f u_fj^4 (both catalogues' fields); the
+union bound is tight in the far tail, so p-values of 1e-10 are reachable without 1e10 draws.
+This is the single-step max-T test (Westfall & Young), so the same null gives per-entry
 family-wise adjusted p-values ``p_adj`` and per-feature ones (the smallest over the feature's
 bins). ``features_driving`` are the features with adjusted p < ``alpha``, most significant
-first. ``p_global`` is the same simulated null for the global entry alone: the pre-specified
-test of an offset the same everywhere (a detector-like bias), which the maximum over ~40
-entries dilutes (in the 1e5-galaxy detector example the overall p ranged 0.002-0.05 over two
-realisations). The test is checked for uniform p on null comparisons in
-tests/test_validate_compare.py.
+first. ``p_global`` is the same for the global entry alone: the pre-specified test of an
+offset the same everywhere (a detector-like bias), which the maximum over ~40 entries dilutes.
+
+Power: the minimum detectable difference of an entry, at 80% power, is
+``mde = (z_{1 - alpha / (2 G)} + z_0.8) delta_err`` for the family-wise test over G entries
+(``z_{1 - alpha / 2}`` for the global entry alone); the report states the smallest, and warns
+when it exceeds the ``delta_b`` the caller wants to see. Calibration (null rejection rate at
+0.05 over 100 null pairs) and the power curve are in docs/compare.md
+(training/compare_power.py, tests/test_validate_compare.py).
 
 Additive bias
 -------------
@@ -80,6 +95,7 @@ import dataclasses
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 from sklearn.base import clone
 
 from ..calibrate.response import reduce_catalogue, shear_from_sums
@@ -98,9 +114,10 @@ from ..surrogate.features import (
 from ..surrogate.loss import quantile_bins
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
-           "studentised_null", "MIN_FIELDS"]
+           "ratio_estimate", "studentised", "studentised_null", "tail_p", "simulated_or_tail",
+           "fmt", "MIN_FIELDS"]
 
-#: Fewest distinct fields for a field bootstrap; below it rows are resampled.
+#: Fewest distinct fields for errors clustered by field; below it rows are the units.
 MIN_FIELDS = 10
 
 
@@ -172,19 +189,17 @@ class TrainingSet:
 # -- binning on the data ----------------------------------------------------------------------
 @dataclasses.dataclass
 class _Bins:
-    """Quantile bins of each feature of the evaluation rows and the weight of every row;
-    entry 0 of the stacked vector is "all"."""
+    """Quantile bins of each feature of the data's evaluation rows; entry 0 of the stacked
+    vector is "all". Rows of another catalogue are put in the same bins (``index``)."""
 
-    index: list          # per feature: bin of every evaluation row
-    n_bins: list         # per feature: number of bins
-    weight: np.ndarray   # s of every row (module docstring)
+    edges: list          # per feature: bin edges (data quantiles)
     table: pd.DataFrame  # feature, bin, lo, hi, mean, n, s_mean (one row per entry)
 
     @classmethod
     def of(cls, F: np.ndarray, names, n_bins: int, s: np.ndarray) -> "_Bins":
         rows = [{"feature": "all", "bin": 0, "lo": np.nan, "hi": np.nan, "mean": np.nan,
                  "n": len(F), "s_mean": float(np.mean(s))}]
-        index, counts = [], []
+        edges = []
         for j, name in enumerate(names):
             x = F[:, j]
             e, idx = quantile_bins(x, n_bins)
@@ -192,58 +207,116 @@ class _Bins:
             n = np.bincount(idx, minlength=nb)
             mean = np.bincount(idx, weights=x, minlength=nb) / np.maximum(n, 1)
             s_mean = np.bincount(idx, weights=s, minlength=nb) / np.maximum(n, 1)
-            index.append(idx)
-            counts.append(nb)
+            edges.append(e)
             rows += [{"feature": name, "bin": k, "lo": e[k], "hi": e[k + 1],
                       "mean": mean[k], "n": int(n[k]), "s_mean": s_mean[k]}
                      for k in range(nb)]
-        return cls(index=index, n_bins=counts, weight=np.asarray(s, float),
-                   table=pd.DataFrame(rows))
+        return cls(edges=edges, table=pd.DataFrame(rows))
 
-    def means(self, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-        """The stacked vector of s-weighted mean b (times the bootstrap weights ``w``): all
-        rows, then every bin of every feature."""
-        w = self.weight if w is None else w * self.weight
-        out = [np.atleast_1d(np.sum(w * b) / np.sum(w))]
-        for idx, nb in zip(self.index, self.n_bins):
-            with np.errstate(invalid="ignore", divide="ignore"):
-                out.append(np.bincount(idx, weights=w * b, minlength=nb)
-                           / np.bincount(idx, weights=w, minlength=nb))
-        return np.concatenate(out)
+    def index(self, F: np.ndarray) -> list:
+        """Per feature, the bin of every row of ``F`` (values beyond the data's extremes go
+        to the end bins, as in ``loss.quantile_bins``)."""
+        return [np.clip(np.searchsorted(e, F[:, j], side="right") - 1, 0, e.size - 2)
+                for j, e in enumerate(self.edges)]
+
+    def unit_sums(self, F, y, w, unit, n_units):
+        """(Y, W): per unit (field) and stacked entry, the sums of ``y`` and of ``w`` over the
+        rows of ``F`` in the entry, shape (n_units, n_entries)."""
+        Y, W = [np.bincount(unit, weights=y, minlength=n_units)[:, None]], \
+            [np.bincount(unit, weights=w, minlength=n_units)[:, None]]
+        for idx, e in zip(self.index(F), self.edges):
+            nb = e.size - 1
+            key = unit * nb + idx
+            Y.append(np.bincount(key, weights=y, minlength=n_units * nb).reshape(n_units, nb))
+            W.append(np.bincount(key, weights=w, minlength=n_units * nb).reshape(n_units, nb))
+        return np.hstack(Y), np.hstack(W)
+
+    def means(self, F, b, w):
+        """The stacked vector of ``w``-weighted means of ``b`` over the rows of ``F``."""
+        unit = np.zeros(len(F), dtype=np.int64)
+        Y, W = self.unit_sums(F, w * b, w, unit, 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return Y[0] / W[0]
+
+
+def ratio_estimate(Y: np.ndarray, S: np.ndarray):
+    """(R, u): the ratio R = sum Y / sum S of every entry (columns) over the units (rows), and
+    each unit's linearised influence on it, u = (Y - R S) / sum S, scaled so that
+    sum over units of u^2 is the clustered variance of R (with the n / (n - 1) correction).
+    Entries without weight give R = NaN and u = 0."""
+    n = len(Y)
+    Yt, St = Y.sum(axis=0), S.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = np.where(St > 0, Yt / St, np.nan)
+        u = np.where(St > 0, (Y - np.nan_to_num(R) * S) / St, 0.0)
+    return R, u * np.sqrt(n / max(n - 1, 1))
 
 
 # -- the max-T test ---------------------------------------------------------------------------
-def _studentised(delta, sd):
+def studentised(delta, sd):
+    """|delta| / sd, with 0 where both vanish or delta is undefined, inf where only sd does."""
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.abs(delta) / sd
-    return np.where(np.isfinite(t), t, np.where(np.abs(delta) > 0, np.inf, 0.0))
+    return np.where(np.isfinite(t), t, np.where(np.abs(np.nan_to_num(delta)) > 0, np.inf, 0.0))
 
 
-def studentised_null(reps, n_mc: int, rng: np.random.Generator,
-                     batch: int = 1000) -> np.ndarray:
-    """Null draws (n_mc, G) of ``|delta_j| / sd_j``; their row maxima are draws of T (module
-    docstring).
+#: Above this many units (e.g. rows when a catalogue has too few fields) a side's variance
+#: counts as known in the null simulation (its degrees of freedom are that large).
+_WILD_MAX_UNITS = 2000
 
-    ``reps``: list of replicate arrays (n_boot, G) whose covariances add up to that of delta
-    (two independent ones for refits, one paired one for the evaluation bootstrap); sd is
-    re-estimated in every draw from simulated replicates of each, as the real procedure does.
+
+def studentised_null(influences, n_mc: int, rng: np.random.Generator,
+                     batch: int = 500) -> np.ndarray:
+    """Null draws (n_mc, G) of ``|delta_j| / sd_j`` (module docstring); their row maxima are
+    draws of T.
+
+    ``influences``: per independent catalogue, its units' influence on the entries, (n_units,
+    G) (``ratio_estimate``). A draw gives every unit a Gaussian weight z and an independent
+    weight g: delta* = sum z u (the covariance of the entries), var* = sum g u^2, g of mean 1
+    and variance 2/3 (Gamma(3/2)): for Gaussian unit noise of variance sigma_f^2 the real
+    estimate sum u^2 has variance 2 sum sigma_f^4 and sum u^4 estimates 3 sum sigma_f^4, so
+    var* has the real estimate's noise, and errors from few or unequal fields give t-like
+    tails (the Satterthwaite degrees of freedom nu = 3 (sum u^2)^2 / sum u^4, n for n equal
+    units).
     """
-    factors = []
-    for r in reps:
-        n = len(r)
-        factors.append((r - r.mean(axis=0)) / np.sqrt(n - 1))     # cov = A^T A
     out = []
     for start in range(0, n_mc, batch):
         m = min(batch, n_mc - start)
-        delta = np.zeros((m, factors[0].shape[1]))
-        var = np.zeros_like(delta)
-        for a in factors:
-            n = a.shape[0]
-            delta += rng.standard_normal((m, n)) @ a
-            sim = rng.standard_normal((m, n, n)) @ a             # n simulated replicates
-            var += sim.var(axis=1, ddof=1)
-        out.append(_studentised(delta, np.sqrt(var)))
+        G = influences[0].shape[1]
+        delta, var = np.zeros((m, G)), np.zeros((m, G))
+        for u in influences:
+            if len(u) > _WILD_MAX_UNITS:
+                vals, vecs = np.linalg.eigh(u.T @ u)
+                delta += rng.standard_normal((m, G)) @ (vecs * np.sqrt(np.clip(vals, 0, None))).T
+                var += np.sum(u * u, axis=0)
+                continue
+            delta += rng.standard_normal((m, len(u))) @ u
+            # an independent draw for the variance: for Gaussian noise the mean and the
+            # variance estimate are independent (the same z in both would make the ratio a
+            # self-normalised sum, whose tails are lighter than the t distribution's)
+            var += rng.gamma(1.5, 1 / 1.5, (m, len(u))) @ (u * u)
+        out.append(studentised(delta, np.sqrt(var)))
     return np.concatenate(out)
+
+
+def tail_p(t, dof):
+    """Two-sided tail P(|t_dof| >= t) of Student's t (the single-entry reference)."""
+    return 2.0 * stats.t.sf(t, dof)
+
+
+def simulated_or_tail(t, null, analytic):
+    """p-value of ``t`` against simulated ``null`` draws: (1 + #{null >= t}) / (1 + n), or the
+    ``analytic`` one where fewer than ``_MIN_EXCEED`` draws exceed t and it is smaller (the
+    simulation cannot resolve p below ~10 / n; its floor is 1 / (n + 1))."""
+    t = np.atleast_1d(t)
+    null = np.sort(null)
+    k = null.size - np.searchsorted(null, t, side="left")
+    p = (1.0 + k) / (1.0 + null.size)
+    return np.where(k < _MIN_EXCEED, np.minimum(p, np.asarray(analytic, float)), p)
+
+
+#: Fewest null draws beyond the observed statistic for the simulated p-value to be used.
+_MIN_EXCEED = 10
 
 
 # -- additive bias ----------------------------------------------------------------------------
@@ -283,24 +356,31 @@ def additive_bias(cat: pd.DataFrame, b_rows: dict, *, selection: Selection = Sel
 # -- the report -------------------------------------------------------------------------------
 @dataclasses.dataclass
 class CompareReport:
-    """The comparison of a data-trained and a simulation-trained b(x) (module docstring).
+    """The comparison of the data's b(x) with a simulation-trained one (module docstring).
 
     Attributes
     ----------
-    p_value : overall p-value of "the two b(x) agree on the data's feature distribution".
+    p_value : overall p-value of "the simulation-trained b(x) is right for the data" (max-T).
     p_global : p-value of the global entry alone (the pre-specified test of an offset, more
         powerful than the overall test against a difference that is the same everywhere).
     statistic : T, the largest |delta| / delta_err (the "all" row included).
-    table : DataFrame, one row per bin: feature ("all" first), bin, lo, hi, mean (of the
-        feature in the bin), n (data rows), s_mean (<s>), b_data, b_data_err, b_sim,
-        b_sim_err (s-weighted means), delta, delta_err, delta_chi, delta_chi_err (delta <s>),
-        significance (delta / delta_err), p_adj (family-wise adjusted), significant
-        (p_adj < alpha).
+    table : DataFrame, one row per entry: feature ("all" first), bin, lo, hi, mean (of the
+        feature in the bin), n (data rows), s_mean (<s>); b_data, b_data_err (the data's
+        boost in the bin: the null condition solved there); b_sim, b_sim_err (the simulation
+        model on the data rows, with its residual on the simulations); b_data_model,
+        b_sim_model (the two models' s-weighted means over the data rows, for reference);
+        delta, delta_err, dof, delta_chi, delta_chi_err (delta <s>), significance
+        (delta / delta_err), p_adj (family-wise adjusted), significant (p_adj < alpha), mde
+        (minimum detectable |delta| in the entry).
     features_driving : features with a significant bin, most significant first.
+    feature_p : per feature, its smallest p_adj.
+    min_detectable : {"global": mde of the offset test, "bins": smallest mde of a feature bin,
+        "where": that bin} (80% power; module docstring).
     additive_bias : DataFrame (``additive_bias``) or None without the five mcal types.
-    error_method : "refit" or "evaluation" (module docstring).
-    n_boot, n_mc, alpha, n_eval (data rows compared), notes (list of str).
-    model_data, model_sim : the two (point-estimate) models.
+    error_method : "catalogues" (both catalogues resampled) or "data only" (no simulation
+        catalogue: the simulation model's own error is not included).
+    n_mc, alpha, n_eval (data rows compared), n_sim (simulation rows), delta_b (the difference
+    the caller wants to see, or None), notes (list of str); model_data, model_sim.
     """
 
     p_value: float
@@ -309,14 +389,16 @@ class CompareReport:
     table: pd.DataFrame
     features_driving: list
     feature_p: dict
+    min_detectable: dict
     additive_bias: pd.DataFrame | None
     error_method: str
-    n_boot: int
     n_mc: int
     alpha: float
     n_eval: int
+    n_sim: int
+    delta_b: float | None
     notes: list
-    model_data: BoostModel = dataclasses.field(repr=False)
+    model_data: BoostModel | None = dataclasses.field(repr=False)
     model_sim: BoostModel = dataclasses.field(repr=False)
 
     @property
@@ -324,7 +406,7 @@ class CompareReport:
         """delta, delta_err, significance of the mean over all data rows."""
         row = self.table.iloc[0]
         return {k: float(row[k]) for k in ("b_data", "b_sim", "delta", "delta_err",
-                                           "significance", "s_mean")}
+                                           "significance", "s_mean", "mde")}
 
     def summary(self) -> str:
         """Plain-text verdict (also the head of the Markdown report)."""
@@ -333,7 +415,9 @@ class CompareReport:
     def __str__(self) -> str:
         return self.summary()
 
+
 def fmt(x, spec=".4f"):
+    """``format(x, spec)``, or "nan" for a non-finite x."""
     return "nan" if not np.isfinite(x) else format(x, spec)
 
 
@@ -341,12 +425,21 @@ def _summary_lines(rep: CompareReport) -> list:
     g = rep.global_delta
     bins = rep.table.iloc[1:]
     n_pos = int(np.sum(bins["delta"] > 0))
+    md = rep.min_detectable
     lines = [f"overall: p = {rep.p_value:.3g} (max |delta|/sigma = {rep.statistic:.2f} over "
-             f"{len(rep.table)} bins; {rep.n_mc} null draws), errors: {rep.error_method} "
-             f"bootstrap, n_boot = {rep.n_boot}, {rep.n_eval} data rows",
+             f"{len(rep.table)} entries; {rep.n_mc} null draws, analytic tail beyond), errors: "
+             f"{rep.error_method}, {rep.n_eval} data rows"
+             + (f", {rep.n_sim} simulation rows" if rep.n_sim else ""),
              f"global: b_data = {g['b_data']:.4f}, b_sim = {g['b_sim']:.4f}, delta = "
              f"{g['delta']:+.4f} +- {g['delta_err']:.4f} ({g['significance']:+.1f} sigma, "
-             f"p = {rep.p_global:.3g}); delta > 0 in {n_pos} of {len(bins)} feature bins"]
+             f"p = {rep.p_global:.3g}); delta > 0 in {n_pos} of {len(bins)} feature bins",
+             f"minimum detectable Delta b (80% power): {fmt(md['global'], '.3f')} as a global "
+             f"offset (alpha = {rep.alpha}), {fmt(md['bins'], '.3f')} in the best-measured "
+             f"feature bin ({md['where']}, family-wise alpha = {rep.alpha})"]
+    if rep.delta_b is not None and not min(md["global"], md["bins"]) <= rep.delta_b:
+        lines.append(f"WARNING: this sample has no power for Delta b = {rep.delta_b:g}: no "
+                     f"entry can detect less than {min(md['global'], md['bins']):.3f}; a "
+                     "non-significant result says nothing about a difference that small")
     if rep.p_value < rep.alpha:
         drive = ", ".join(f"{f} (p_adj {rep.feature_p[f]:.2g})" for f in rep.features_driving)
         lines.append(f"verdict: the two b(x) DIFFER at alpha = {rep.alpha}; features driving "
@@ -372,20 +465,23 @@ def _summary_lines(rep: CompareReport) -> list:
                          + ("; also a global offset" if offset else
                             "; the global offset is not significant"))
     else:
-        lines.append(f"verdict: no significant difference at alpha = {rep.alpha}")
+        lines.append(f"verdict: no significant difference at alpha = {rep.alpha} (differences "
+                     "below the minimum detectable Delta b above could not have been seen)")
     if rep.additive_bias is not None:
-        R = float(rep.additive_bias["R"].iloc[0])
-        lines.append(f"implied c_par(b_sim) - c_par(b_data) from the b(x) difference: "
-                     f"{g['delta'] * g['s_mean'] / R:+.2e} +- "
-                     f"{g['delta_err'] * g['s_mean'] / R:.1e} ({rep.error_method} errors)")
         c = rep.additive_bias.set_index("b")
-        pulls = {k: c.loc[k, "c_par"] / c.loc[k, "c_par_err"] for k in ("data model",
-                                                                          "sim model")}
-        if abs(pulls["sim model"]) > 3:
-            c_sim, c_data = c.loc["sim model", "c_par"], c.loc["data model", "c_par"]
-            lines.append(f"  the simulation-trained b leaves c_par = {c_sim:+.2e} "
-                         f"({pulls['sim model']:+.1f} sigma) on the data, the data-trained b "
-                         f"{c_data:+.2e} ({pulls['data model']:+.1f} sigma)")
+        if "R" in c and np.isfinite(c["R"].iloc[0]):
+            R = float(c["R"].iloc[0])
+            lines.append(f"implied c_par(b_sim) - c_par(b_data) from the b(x) difference: "
+                         f"{g['delta'] * g['s_mean'] / R:+.2e} +- "
+                         f"{g['delta_err'] * g['s_mean'] / R:.1e}")
+        if "data model" in c.index and "sim model" in c.index:
+            pulls = {k: c.loc[k, "c_par"] / c.loc[k, "c_par_err"] for k in ("data model",
+                                                                              "sim model")}
+            if abs(pulls["sim model"]) > 3:
+                c_sim, c_data = c.loc["sim model", "c_par"], c.loc["data model", "c_par"]
+                lines.append(f"  the simulation-trained b leaves c_par = {c_sim:+.2e} "
+                             f"({pulls['sim model']:+.1f} sigma) on the data, the data-trained "
+                             f"b {c_data:+.2e} ({pulls['data model']:+.1f} sigma)")
         lines.append("additive bias on the data catalogue (c_par: along the PSF anisotropy; "
                      "the difference's error holds the models fixed):")
         for _, r in rep.additive_bias.iterrows():
@@ -416,9 +512,9 @@ def _prototype(model, seed) -> BoostModel:
 
 
 def compare(data_catalogue: pd.DataFrame, sim_catalogue: pd.DataFrame, *, model="gbt",
-            n_boot: int = 20, seed: int = 0, n_bins: int = 5,
-            selection: Selection = Selection(), alpha: float = 0.01,
-            n_mc: int = 5000) -> CompareReport:
+            seed: int = 0, n_bins: int = 5, selection: Selection = Selection(),
+            alpha: float = 0.01, n_mc: int = 5000, delta_b: float | None = None,
+            n_boot: int = 200) -> CompareReport:
     """Train b(x) on data and on simulations and compare them on the data (module docstring).
 
     Parameters
@@ -430,12 +526,13 @@ def compare(data_catalogue: pd.DataFrame, sim_catalogue: pd.DataFrame, *, model=
         ``BoostModel.fit``).
     model : "gbt", "nn", or an unfitted BoostModel with mode="data" (its parameters are used
         for both fits); both models use the same, safe, features.
-    n_boot : bootstrap refits of each model (>= 2; 20 or more for a good error estimate).
-    seed : seeds the bootstrap, the refits' random states, the null simulation and (for
-        model="gbt"/"nn") the models.
+    seed : seeds the models (for model="gbt"/"nn"), the null simulation and the bootstrap of
+        the additive bias.
     n_bins : quantile bins per feature; selection : the science selection (training and
         evaluation rows); alpha : level of ``features_driving`` and of the verdict;
-        n_mc : null draws of the max-T statistic.
+        n_mc : null draws of the max-T statistic; delta_b : the difference in b the caller
+        wants to be able to see (the report warns when the sample cannot); n_boot : field
+        resamples for the errors of the additive bias.
     """
     proto = _prototype(model, seed)
     features = check_features(proto.features, "data")
@@ -444,129 +541,180 @@ def compare(data_catalogue: pd.DataFrame, sim_catalogue: pd.DataFrame, *, model=
     train_s = TrainingSet.from_catalogue(sim_catalogue, features, selection=selection,
                                          as_data=False, source="simulation catalogue")
     model_d, model_s = train_d.fit(proto), train_s.fit(proto)
-    return compare_models(model_d, model_s, data_catalogue, train=(train_d, train_s),
-                          n_boot=n_boot, seed=seed, n_bins=n_bins, selection=selection,
-                          alpha=alpha, n_mc=n_mc)
+    return compare_models(model_d, model_s, data_catalogue, sim_catalogue=sim_catalogue,
+                          seed=seed, n_bins=n_bins, selection=selection, alpha=alpha,
+                          n_mc=n_mc, delta_b=delta_b, n_boot=n_boot)
 
 
-def compare_models(model_data: BoostModel, model_sim: BoostModel, catalogue: pd.DataFrame, *,
-                   train: tuple | None = None, n_boot: int = 20, seed: int = 0, n_bins: int = 5,
-                   selection: Selection = Selection(), alpha: float = 0.01,
-                   n_mc: int = 5000) -> CompareReport:
-    """Compare two fitted models on the observed ``catalogue`` (module docstring).
+def _rows(cat: pd.DataFrame, names, selection: Selection, source: str):
+    """(rows, F, t, s, unit, n_units, by, n_bad): the selected noshear rows of ``cat`` with
+    finite features ``names`` and s > 0, their feature table, null target, s, error unit
+    (``by`` = "field", or "row" with fewer than MIN_FIELDS fields), and the number of
+    selected rows left out."""
+    sub = cat[training_rows(cat, selection)]
+    F = feature_table(sub, names)
+    t, s, _ = null_target(sub)
+    ok = np.all(np.isfinite(F), axis=1) & np.isfinite(t) & (s > 0)
+    field = sub["field_id"].astype("string")
+    field = field.mask(field.isna() | (field == ""), sub["exposure_id"].astype("string"))
+    unit, units = pd.factorize(field[ok], sort=True)
+    by = "field"
+    if len(units) < MIN_FIELDS:
+        unit, by = np.arange(int(ok.sum())), "row"
+    return sub[ok], F[ok], t[ok], s[ok], np.asarray(unit), int(ok.sum() and unit.max() + 1), \
+        by, int((~ok).sum())
 
-    ``train``: None (errors from the evaluation rows only, ``error_method="evaluation"``) or
-    (TrainingSet of the data model, TrainingSet of the simulation model): the models are
-    refitted ``n_boot`` times on bootstrap resamples of these (clones of the fitted models'
-    parameters). Other parameters as in ``compare``.
+
+def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
+                   catalogue: pd.DataFrame, *, sim_catalogue: pd.DataFrame | None = None,
+                   seed: int = 0, n_bins: int = 5, selection: Selection = Selection(),
+                   alpha: float = 0.01, n_mc: int = 5000, delta_b: float | None = None,
+                   n_boot: int = 200) -> CompareReport:
+    """Compare the observed ``catalogue``'s b(x) with a fitted simulation model (module
+    docstring).
+
+    ``model_data``: the model trained on the data (for the reference column b_data_model and
+    the additive bias it leaves; None: left out). ``sim_catalogue``: the simulation model's
+    training catalogue (its residual in every bin and that residual's error), or None (the
+    simulation model's own error is then not included: "data only"). Other parameters as in
+    ``compare``.
     """
-    if n_boot < 2:
-        raise ValueError(f"compare: n_boot must be >= 2 to estimate errors, got {n_boot}")
     if not 0 < alpha < 1:
         raise ValueError(f"compare: alpha must be in (0, 1), got {alpha}")
+    if n_mc < 100:
+        raise ValueError(f"compare: n_mc must be >= 100 null draws, got {n_mc}")
+    if delta_b is not None and not delta_b > 0:
+        raise ValueError(f"compare: delta_b must be > 0, got {delta_b}")
+    if n_boot < 2:
+        raise ValueError(f"compare: n_boot (additive-bias resamples) must be >= 2, got {n_boot}")
     rng = np.random.default_rng(seed)
     notes = []
     data = catalogue.drop(columns=[c for c in TRUTH_COLUMNS if c in catalogue.columns])
     if len(data.columns) < len(catalogue.columns):
         notes.append("the data catalogue's simulation-truth columns (chi_round1/2) were "
                      "ignored: it is treated strictly as data")
+    models = [m for m in (model_data, model_sim) if m is not None]
+    used = set().union(*(m.features_ for m in models))
+    names = tuple(f for f in FEATURES if f in used)
 
-    # Evaluation rows: the data's selected noshear rows with finite features and predictions.
-    names = tuple(f for f in FEATURES if f in set(model_data.features_) | set(model_sim.features_))
-    sub = data[training_rows(data, selection)]
-    F_bins = feature_table(sub, names)
-    F_d, F_s = feature_table(sub, model_data.features_), feature_table(sub, model_sim.features_)
-    b_d, b_s = model_data.predict(F_d), model_sim.predict(F_s)
-    _, s_eval, _ = null_target(sub)
-    ok = (np.all(np.isfinite(F_bins), axis=1) & np.isfinite(b_d) & np.isfinite(b_s)
-          & (s_eval > 0))
-    if ok.sum() < 10 * n_bins:
-        raise ValueError(f"compare: only {int(ok.sum())} usable data rows to compare on "
+    # Data side: the null condition solved in every entry, b_data = sum t / sum s.
+    sub, F, t, s, unit, n_units, by, n_bad = _rows(data, names, selection, "data catalogue")
+    if len(F) < 10 * n_bins:
+        raise ValueError(f"compare: only {len(F)} usable data rows to compare on "
                          "(selected noshear rows with finite features and s > 0)")
-    if (~ok).any():
-        notes.append(f"{int((~ok).sum())} selected data rows without finite features or "
-                     "with s <= 0 (no information on b) left out")
-    F_bins, F_d, F_s, b_d, b_s = F_bins[ok], F_d[ok], F_s[ok], b_d[ok], b_s[ok]
-    bins = _Bins.of(F_bins, names, n_bins, s_eval[ok])
-    point_d, point_s = bins.means(b_d), bins.means(b_s)
+    if n_bad:
+        notes.append(f"{n_bad} selected data rows without finite features or with s <= 0 "
+                     "(no information on b) left out")
+    if by == "row":
+        notes.append(f"data catalogue: fewer than {MIN_FIELDS} fields, rows resampled")
+    bins = _Bins.of(F, names, n_bins, s)
+    b_data, u_data = ratio_estimate(*bins.unit_sums(F, t, s, unit, n_units))
+    b_s = model_sim.predict(feature_table(sub, model_sim.features_))
+    sim_on_data = bins.means(F, b_s, s)
+    data_model = (bins.means(F, model_data.predict(feature_table(sub, model_data.features_)),
+                             s) if model_data is not None else np.full(len(b_data), np.nan))
+    influences = [u_data]
 
-    if train is not None:
-        error_method = "refit"
-        for ts, m, label in zip(train, (model_data, model_sim), ("data", "simulation")):
-            if tuple(ts.features) != tuple(m.features_):
-                raise ValueError(f"compare: the {label} training set has features "
-                                 f"{list(ts.features)}, the model {list(m.features_)}")
-            if ts.hash() != m.data_hash_:
-                notes.append(f"the {label} training catalogue does not reproduce the {label} "
-                             "model's data hash (other rows or selection): the errors "
-                             "describe refits on the catalogue given")
-            if ts.by == "row":
-                notes.append(f"{ts.source}: fewer than {MIN_FIELDS} fields, rows resampled")
-        reps = []
-        for ts, m, F in zip(train, (model_data, model_sim), (F_d, F_s)):
-            r = np.empty((n_boot, len(point_d)))
-            for k in range(n_boot):
-                refit = ts.fit(m, ts.resample(rng), random_state=rng.integers(2**31))
-                r[k] = bins.means(refit.predict(F))
-            reps.append(r)
-        err_d, err_s = (np.std(r, axis=0, ddof=1) for r in reps)
-        sd = np.sqrt(err_d**2 + err_s**2)
-        null_reps = reps
+    # Simulation side: the model on the data rows plus its own residual on its simulations.
+    n_sim = 0
+    if sim_catalogue is not None:
+        error_method = "catalogues"
+        ts = TrainingSet.from_catalogue(sim_catalogue, model_sim.features_, selection=selection,
+                                        as_data=False, source="simulation catalogue")
+        if ts.hash() != getattr(model_sim, "data_hash_", None):
+            notes.append("the simulation catalogue does not reproduce the simulation model's "
+                         "data hash (other rows or selection): its residuals are those of the "
+                         "catalogue given")
+        s_sub, s_F, s_t, s_s, s_unit, s_units, s_by, _ = _rows(sim_catalogue, names, selection,
+                                                               "simulation catalogue")
+        if s_by == "row":
+            notes.append(f"simulation catalogue: fewer than {MIN_FIELDS} fields, rows "
+                         "resampled")
+        n_sim = len(s_F)
+        b_hat, u_sim = ratio_estimate(*bins.unit_sums(s_F, s_t, s_s, s_unit, s_units))
+        b_s_sim = model_sim.predict(feature_table(s_sub, model_sim.features_))
+        sim_resid = b_hat - bins.means(s_F, b_s_sim, s_s)
+        empty = ~np.isfinite(sim_resid)
+        if empty.any():
+            notes.append(f"{int(empty.sum())} entries have no simulation rows (the data reach "
+                         "beyond the simulations there): their difference is undefined")
+        b_sim = sim_on_data + sim_resid
+        influences.append(u_sim)
     else:
-        error_method = "evaluation"
-        notes.append("errors from resampling the evaluation rows only (no training data): "
-                     "the models' estimation noise is not included; errors are lower bounds "
-                     "and the p-value is too small")
-        field = sub["field_id"].astype("string")[ok]
-        unit, units = pd.factorize(field, sort=True)
-        if len(units) < MIN_FIELDS:
-            unit = np.arange(len(unit))
-            notes.append(f"data catalogue: fewer than {MIN_FIELDS} fields, rows resampled")
-        n_units = int(unit.max()) + 1
-        rd, rs = np.empty((n_boot, len(point_d))), np.empty((n_boot, len(point_d)))
-        for k in range(n_boot):
-            w = rng.multinomial(n_units, np.full(n_units, 1.0 / n_units))[unit].astype(float)
-            rd[k], rs[k] = bins.means(b_d, w), bins.means(b_s, w)
-        err_d, err_s = np.std(rd, axis=0, ddof=1), np.std(rs, axis=0, ddof=1)
-        sd = np.std(rd - rs, axis=0, ddof=1)
-        null_reps = [rd - rs]
+        error_method = "data only"
+        b_sim = sim_on_data
+        u_sim = np.zeros((1, len(b_data)))
+        notes.append("no simulation catalogue: the simulation model's own estimation error is "
+                     "not included (errors are lower bounds, the p-value too small unless the "
+                     "simulations are far larger than the data), and its bias in a bin is not "
+                     "corrected by its residual on the simulations")
 
-    delta = point_d - point_s
-    t = _studentised(delta, sd)
-    null_t = studentised_null(null_reps, n_mc, rng)
+    delta = b_data - b_sim
+    var_d, var_s = np.sum(u_data**2, axis=0), np.sum(u_sim**2, axis=0)
+    sd = np.sqrt(var_d + var_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # Satterthwaite (studentised_null): var(sum u^2) = 2 sum sigma^4 ~ 2/3 sum u^4
+        dof = 3 * (var_d + var_s) ** 2 / (np.sum(u_data**4, axis=0) + np.sum(u_sim**4, axis=0))
+    dof = np.where(np.isfinite(dof), np.maximum(dof, 1.0), 1.0)
+    t_obs = studentised(delta, sd)
+    defined = np.isfinite(delta) & (sd > 0)
+    t_obs = np.where(defined, t_obs, 0.0)
+    null_t = studentised_null(influences, n_mc, rng)
+    null_t[:, ~defined] = 0.0
     null = null_t.max(axis=1)
-    statistic = float(t.max())
-    p_value = float((1 + np.sum(null >= statistic)) / (1 + n_mc))
-    p_global = float((1 + np.sum(null_t[:, 0] >= t[0])) / (1 + n_mc))
-    p_adj = (1 + np.sum(null[None, :] >= t[:, None], axis=1)) / (1 + n_mc)
+    statistic = float(t_obs.max())
+
+    def bonferroni(x):
+        return np.sum(tail_p(np.asarray(x, float)[:, None], dof[None, defined]), axis=1)
+
+    p_value = float(simulated_or_tail(statistic, null, bonferroni([statistic]))[0])
+    p_global = float(simulated_or_tail(t_obs[0], null_t[:, 0], tail_p(t_obs[0], dof[0]))[0])
+    p_adj = simulated_or_tail(t_obs, null, bonferroni(t_obs))
+    p_adj = np.where(defined, p_adj, np.nan)
+
+    G = int(defined.sum())
+    power = stats.norm.ppf(0.8)
+    mde = (stats.norm.ppf(1 - alpha / (2 * max(G, 1))) + power) * sd
+    mde_global = float((stats.norm.ppf(1 - alpha / 2) + power) * sd[0])
 
     table = bins.table.copy()
-    table["b_data"], table["b_data_err"] = point_d, err_d
-    table["b_sim"], table["b_sim_err"] = point_s, err_s
-    table["delta"], table["delta_err"] = delta, sd
+    table["b_data"], table["b_data_err"] = b_data, np.sqrt(var_d)
+    table["b_sim"], table["b_sim_err"] = b_sim, np.sqrt(var_s)
+    table["b_data_model"], table["b_sim_model"] = data_model, sim_on_data
+    table["delta"], table["delta_err"], table["dof"] = delta, sd, dof
     table["delta_chi"] = delta * table["s_mean"]
     table["delta_chi_err"] = sd * table["s_mean"]
     with np.errstate(invalid="ignore", divide="ignore"):
         table["significance"] = delta / sd
     table["p_adj"] = p_adj
     table["significant"] = p_adj < alpha
-    feature_p = {f: float(table.loc[table["feature"] == f, "p_adj"].min()) for f in names}
+    table["mde"] = mde
+    feats = table.iloc[1:]
+    best = feats["mde"].idxmin() if feats["mde"].notna().any() else None
+    min_detectable = {"global": mde_global,
+                      "bins": float(feats["mde"].min()) if best is not None else np.nan,
+                      "where": (f"{feats.loc[best, 'feature']} bin {feats.loc[best, 'bin']}"
+                                if best is not None else "none")}
+    feature_p = {f: float(np.nanmin(table.loc[table["feature"] == f, "p_adj"]))
+                 for f in names}
     order = sorted(names, key=lambda f: (feature_p[f], -float(
-        t[(table["feature"] == f).to_numpy()].max())))
+        t_obs[(table["feature"] == f).to_numpy()].max())))
     driving = [f for f in order if feature_p[f] < alpha]
 
     types = set(data["mcal_type"].unique())
     if set(MCAL_TYPES) <= types:
-        bias = additive_bias(data, {"data model": model_data.predict(data),
-                                    "sim model": model_sim.predict(data)},
-                             selection=selection, n_boot=max(n_boot, 100),
+        b_rows = {"sim model": model_sim.predict(data)}
+        if model_data is not None:
+            b_rows = {"data model": model_data.predict(data), **b_rows}
+        bias = additive_bias(data, b_rows, selection=selection, n_boot=n_boot,
                              seed=int(rng.integers(2**31)))
     else:
         bias = None
         notes.append(f"additive bias not computed: the data catalogue lacks mcal type(s) "
                      f"{sorted(set(MCAL_TYPES) - types)}")
     return CompareReport(p_value=p_value, p_global=p_global, statistic=statistic, table=table,
-                         features_driving=driving, feature_p=feature_p, additive_bias=bias,
-                         error_method=error_method, n_boot=n_boot, n_mc=n_mc, alpha=alpha,
-                         n_eval=int(ok.sum()), notes=notes, model_data=model_data,
+                         features_driving=driving, feature_p=feature_p,
+                         min_detectable=min_detectable, additive_bias=bias,
+                         error_method=error_method, n_mc=n_mc, alpha=alpha, n_eval=len(F),
+                         n_sim=n_sim, delta_b=delta_b, notes=notes, model_data=model_data,
                          model_sim=model_sim)

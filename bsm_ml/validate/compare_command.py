@@ -1,17 +1,19 @@
-"""The ``bsm-ml compare`` verb: a data-trained against a simulation-trained b_sm(x) model on
-the observed catalogue (docs/method.md 8; bsm_ml/validate/compare.py).
+"""The ``bsm-ml compare`` verb: the observed catalogue's b_sm(x) against a simulation-trained
+model (docs/method.md 8; bsm_ml/validate/compare.py).
 
-    bsm-ml compare MODEL_DATA MODEL_SIM CAT [-o REPORT_DIR]
-                   [--data-train CAT_DATA --sim-train CAT_SIM] [--n-boot N] [--n-bins K]
+    bsm-ml compare MODEL_DATA MODEL_SIM CAT [-o REPORT_DIR] [--sim-train CAT_SIM]
+                   [--delta-b D] [--n-bins K] [--alpha A] [--n-boot N]
 
-Both saved models are evaluated on CAT's selected noshear rows; prints Delta b(x) per
-quantile bin of every feature with its significance, the overall p-value, the features
-driving a difference, the additive bias each model leaves on CAT (CAT needs the five mcal
-types for it) and the implied difference in c; ``-o`` writes the Markdown report with its
-figures. Errors: with the training catalogues (``--data-train`` and ``--sim-train``) each
-model is refitted on bootstrap resamples of its own; without them only the evaluation rows
-are resampled (the catalogue's own sampling noise: the report says the errors are lower
-bounds).
+In every quantile bin of every feature of CAT's selected noshear rows, the data's boost (the
+null condition solved on CAT) against MODEL_SIM's (its mean over the same rows, plus its
+residual on CAT_SIM in the bin); prints Delta b per bin with its significance, the overall
+p-value, the features driving a difference, the minimum detectable Delta b, the additive bias
+each model leaves on CAT (CAT needs the five mcal types for it) and the implied difference in
+c; ``-o`` writes the Markdown report with its figures. MODEL_DATA (trained on CAT's data)
+gives the reference column b_data_model and its additive bias. Errors are clustered by field
+of CAT and, with ``--sim-train``, of CAT_SIM; without it the simulation model's own error is
+left out and the report says so. ``--delta-b``: the difference you need to see; the report
+warns when CAT cannot.
 """
 
 from __future__ import annotations
@@ -20,23 +22,23 @@ from ..calibrate.selection import add_selection_arguments, selection_from_args
 
 
 def add_arguments(parser):
-    parser.add_argument("model_data", help="model trained on observed data (bsm-ml train)")
+    parser.add_argument("model_data", help="model trained on the observed data (bsm-ml train)")
     parser.add_argument("model_sim", help="model trained on simulations (bsm-ml train)")
     parser.add_argument("catalogue", help="observed catalogue (Parquet) to compare on")
     parser.add_argument("-o", "--output", metavar="REPORT_DIR",
                         help="write compare_report.md, compare_table.csv and the figures here")
-    parser.add_argument("--data-train", metavar="CAT_DATA",
-                        help="the data model's training catalogue (refit bootstrap errors)")
     parser.add_argument("--sim-train", metavar="CAT_SIM",
-                        help="the simulation model's training catalogue (refit bootstrap "
-                             "errors)")
-    parser.add_argument("--n-boot", type=int, default=20,
-                        help="bootstrap replicates (refits of each model; default 20)")
+                        help="the simulation model's training catalogue (its residual per bin "
+                             "and its errors)")
+    parser.add_argument("--delta-b", type=float, default=None, metavar="D",
+                        help="the difference in b you need to detect: warn if CAT cannot")
     parser.add_argument("--n-bins", type=int, default=5,
                         help="quantile bins per feature (default 5)")
     parser.add_argument("--alpha", type=float, default=0.01,
                         help="family-wise level of the verdict and features_driving "
                              "(default 0.01)")
+    parser.add_argument("--n-boot", type=int, default=200,
+                        help="field resamples for the additive-bias errors (default 200)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     add_selection_arguments(parser)
 
@@ -45,29 +47,18 @@ def run(args) -> int:
     from ..catalog import read_catalogue
     from ..report.validate import write_compare_report
     from ..surrogate import load
-    from .compare import TrainingSet, compare_models
+    from .compare import compare_models
 
-    if (args.data_train is None) != (args.sim_train is None):
-        raise ValueError("compare: give both --data-train and --sim-train (refit errors) or "
-                         "neither (evaluation-row errors)")
     selection = selection_from_args(args)
     model_d, model_s = load(args.model_data), load(args.model_sim)
     cat = read_catalogue(args.catalogue)
-    train = None
-    if args.data_train is not None:
-        # the data side ignores truth columns; the simulation side uses them as `train` did
-        train = (TrainingSet.from_catalogue(read_catalogue(args.data_train), model_d.features_,
-                                            selection=selection, as_data=True,
-                                            source=args.data_train),
-                 TrainingSet.from_catalogue(read_catalogue(args.sim_train), model_s.features_,
-                                            selection=selection, as_data=False,
-                                            source=args.sim_train))
-    report = compare_models(model_d, model_s, cat, train=train, n_boot=args.n_boot,
-                            seed=args.seed, n_bins=args.n_bins, selection=selection,
-                            alpha=args.alpha)
+    sim = read_catalogue(args.sim_train) if args.sim_train is not None else None
+    report = compare_models(model_d, model_s, cat, sim_catalogue=sim, seed=args.seed,
+                            n_bins=args.n_bins, selection=selection, alpha=args.alpha,
+                            delta_b=args.delta_b, n_boot=args.n_boot)
     print(report.summary())
     cols = ["feature", "bin", "mean", "n", "b_data", "b_data_err", "b_sim", "b_sim_err",
-            "delta", "delta_err", "significance", "p_adj"]
+            "delta", "delta_err", "significance", "p_adj", "mde"]
     print(report.table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     if args.output:
         print(f"report -> {write_compare_report(report, args.output)}")

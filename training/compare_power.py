@@ -1,0 +1,187 @@
+"""Calibration and power of ``bsm_ml.validate.compare`` on synthetic catalogues with a known
+b(x) (``bsm_ml.testing``; docs/compare.md, "Calibration and power").
+
+    python training/compare_power.py --part null [--pairs 100] [--n 10000]
+    python training/compare_power.py --part power [--power-pairs 20] [--n 10000]
+    python training/compare_power.py --part headline     # the 3e5-row case
+
+Plan and criteria (fixed before the runs):
+
+- null: ``--pairs`` independent (data, simulation) pairs from the same generator (data seed
+  10000 + i, simulation seed 20000 + i), ``--n`` rows each. The rejection rate of p_value and
+  of p_global at 0.05 must be 5% within 2 binomial sigma (sqrt(0.05 0.95 / pairs)), and the
+  p-values uniform (KS p > 0.01).
+- power: the data's b has an extra size term A (r_half - 0.3") (the issue's mismatch is
+  A = 0.6) for A in ``AMPLITUDES``, 20 pairs each; the rejection rate at alpha = 0.01 against
+  A, beside the oracle: the power of the best test that knows the shape of the difference
+  (a matched filter on the data rows, z = A sqrt(sum (f s)^2) / sigma_t with f = r - 0.3",
+  its variance doubled for two equally large catalogues), at the same alpha.
+- headline: two catalogues of 3e5 rows, the size term 0.6 (r_half - 0.3") with r_half uniform
+  in 0.1-0.7" (the issue's setting); and the same with A = 0 (null).
+
+Models: trees on the features b_true depends on (mag_w, r_half_arcsec, psf_r2_arcsec2,
+abs_chi_perp), 30 iterations, so that a pair costs about a CPU-second (the comparison's
+statistics do not depend on the model class).
+Writes null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+from threadpoolctl import threadpool_limits
+
+from bsm_ml.surrogate import GBTBoost
+from bsm_ml.surrogate.features import null_target, training_rows
+from bsm_ml.testing import boost_catalogue, observed_catalogue
+from bsm_ml.validate import compare
+
+ROOT = Path(__file__).resolve().parents[1]
+AMPLITUDES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+FEATURES = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
+
+
+def quick_gbt():
+    return GBTBoost(mode="data", features=FEATURES, max_iter=30, learning_rate=0.3,
+                    n_iter_no_change=5, min_samples_leaf=500, max_bins=32)
+
+
+def size_term(amplitude):
+    return (lambda r: amplitude * (np.asarray(r) - 0.3)) if amplitude else None
+
+
+def pair(i, n, amplitude, model, **kw):
+    data = observed_catalogue(np.random.default_rng(10_000 + i), n,
+                              extra_b=size_term(amplitude), **kw)
+    sim = boost_catalogue(np.random.default_rng(20_000 + i), n, **kw)[0]
+    # the test uses the noshear rows; without the sheared ones the additive bias is skipped
+    data = data[data["mcal_type"] == "noshear"]
+    return compare(data, sim, model=model, seed=i, alpha=0.01)
+
+
+def oracle_z(n, amplitude, **kw):
+    """z of the matched filter for the size term (module docstring), on one large draw."""
+    cat, b = boost_catalogue(np.random.default_rng(1), n, **kw)
+    rows = training_rows(cat)
+    t, s, _ = null_target(cat[rows])
+    fs = (cat["r_half_arcsec"].to_numpy()[rows] - 0.3) * s
+    sigma = np.std(t - b[rows] * s)
+    return amplitude * np.sqrt(np.sum(fs**2)) / sigma / np.sqrt(2.0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pairs", type=int, default=100, help="null pairs")
+    ap.add_argument("--power-pairs", type=int, default=20, help="pairs per amplitude")
+    ap.add_argument("--n", type=int, default=10_000, help="rows per catalogue")
+    ap.add_argument("--part", choices=("null", "power", "headline"), required=True,
+                    help="which study (module docstring); each writes its own files")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "compare_power")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary = {"command": "python training/compare_power.py " + " ".join(argv or [])}
+
+    if args.part == "headline":
+        out = {}
+        for amplitude in (0.6, 0.0):
+            t0 = time.process_time()
+            rep = pair(0, 300_000, amplitude, quick_gbt(), r_half_range=(0.1, 0.7))
+            r = rep.table[rep.table["feature"] == "r_half_arcsec"]
+            out[str(amplitude)] = {
+                "p_value": rep.p_value, "p_global": rep.p_global, "T": rep.statistic,
+                "features_driving": rep.features_driving,
+                "r_half_bins": r[["mean", "delta", "delta_err", "significance"]].round(4)
+                .to_dict(orient="list"),
+                "min_detectable": rep.min_detectable, "cpu_s": time.process_time() - t0,
+                "oracle_z": oracle_z(300_000, amplitude, r_half_range=(0.1, 0.7))}
+            print(amplitude, json.dumps(out[str(amplitude)], indent=1), flush=True)
+            print(rep.summary(), flush=True)
+        (args.out / "headline.json").write_text(json.dumps({**summary, **out}, indent=1))
+        return 0
+
+    if args.part == "null":
+        return null_study(args, summary)
+    return power_study(args, summary)
+
+
+def null_study(args, summary) -> int:
+    t0 = time.process_time()
+    rows = []
+    for i in range(args.pairs):
+        rep = pair(i, args.n, 0.0, quick_gbt())
+        rows.append({"pair": i, "p_value": rep.p_value, "p_global": rep.p_global,
+                     "T": rep.statistic})
+    null = pd.DataFrame(rows)
+    null.to_csv(args.out / "null.csv", index=False)
+    cpu_null = time.process_time() - t0
+    sigma = np.sqrt(0.05 * 0.95 / args.pairs)
+    summary["null"] = {
+        "pairs": args.pairs, "n": args.n, "cpu_s": round(cpu_null, 1),
+        "binomial_sigma_at_0.05": sigma,
+        **{f"rejection_{k}_0.05": float(np.mean(null[k] < 0.05)) for k in ("p_value", "p_global")},
+        **{f"rejection_{k}_0.01": float(np.mean(null[k] < 0.01)) for k in ("p_value", "p_global")},
+        **{f"ks_{k}": float(stats.kstest(null[k], "uniform").pvalue) for k in ("p_value",
+                                                                               "p_global")}}
+    print(json.dumps(summary["null"], indent=1), flush=True)
+    (args.out / "null.json").write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+def power_study(args, summary) -> int:
+    t0 = time.process_time()
+    rows = []
+    for amplitude in AMPLITUDES:
+        for i in range(args.power_pairs):
+            rep = pair(1000 + i, args.n, amplitude, quick_gbt())
+            rows.append({"amplitude": amplitude, "pair": i, "p_value": rep.p_value,
+                         "p_global": rep.p_global, "T": rep.statistic})
+        print(amplitude, flush=True)
+    power = pd.DataFrame(rows)
+    power.to_csv(args.out / "power.csv", index=False)
+    table = power.groupby("amplitude").agg(
+        power=("p_value", lambda p: float(np.mean(p < 0.01))),
+        power_global=("p_global", lambda p: float(np.mean(p < 0.01))),
+        median_p=("p_value", "median")).reset_index()
+    z = np.array([oracle_z(args.n, a) for a in table["amplitude"]])
+    zc = stats.norm.ppf(1 - 0.01 / 2)
+    table["oracle_z"] = z
+    table["oracle_power"] = stats.norm.sf(zc - z) + stats.norm.cdf(-zc - z)
+    summary["power"] = {"pairs_per_amplitude": args.power_pairs, "n": args.n,
+                        "cpu_s": round(time.process_time() - t0, 1),
+                        "table": table.round(4).to_dict(orient="records")}
+    print(table.to_string(index=False), flush=True)
+    (args.out / "power.json").write_text(json.dumps(summary, indent=1))
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    k = power.groupby("amplitude")["p_value"].apply(lambda p: np.sum(p < 0.01)).to_numpy()
+    m = args.power_pairs
+    lo, hi = stats.beta.ppf(0.16, k, m - k + 1), stats.beta.ppf(0.84, k + 1, m - k)
+    frac = k / m
+    ax.errorbar(table["amplitude"], frac, [frac - np.nan_to_num(lo), np.nan_to_num(hi, nan=1) - frac],
+                fmt="o-", capsize=3, label="compare, overall p < 0.01")
+    ax.plot(table["amplitude"], table["power_global"], "s--", ms=4, label="p_global < 0.01")
+    ax.plot(table["amplitude"], table["oracle_power"], "k:", label="oracle (shape known)")
+    ax.axhline(0.01, color="0.6", lw=0.8)
+    ax.set_xlabel("A: extra b = A (r_half - 0.3\")")
+    ax.set_ylabel("rejection rate at alpha = 0.01")
+    ax.set_title(f"{args.n} rows per catalogue, {m} pairs per point", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "power.png", dpi=110)
+    return 0
+
+
+if __name__ == "__main__":
+    # one BLAS/OpenMP thread, as in the pipeline's work units: on a shared machine the
+    # trees' idle OpenMP threads otherwise cost several times the CPU of the work
+    with threadpool_limits(limits=1):
+        raise SystemExit(main())
