@@ -22,7 +22,6 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy import stats
-from threadpoolctl import threadpool_limits
 
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.cli import main
@@ -40,14 +39,6 @@ from bsm_ml.validate.compare import (
 
 FEATURES = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
 N_FAST = 15_000
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One BLAS/OpenMP thread (as in the pipeline's work units): on a shared machine the
-    trees' idle OpenMP threads otherwise cost several times the CPU of these small fits."""
-    with threadpool_limits(limits=1):
-        yield
 
 
 def quick_gbt(features=FEATURES):
@@ -75,7 +66,7 @@ def scenario(case: str, seed: int, n: int, **kw):
 
 
 @pytest.fixture(scope="module")
-def sim_fast(one_thread):
+def sim_fast():
     """The nominal simulations and the model trained on them, shared by the fast cases."""
     sim = boost_catalogue(np.random.default_rng(101), N_FAST)[0]
     return sim, quick_gbt().fit(sim)
