@@ -15,7 +15,6 @@ run can be committed field by field and continued on another machine.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -83,14 +82,19 @@ def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) 
             writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta)})
 
 
-def read_reduced_metadata(path) -> dict:
-    """The JSON metadata of a reduced table; CatalogueError if ``path`` is not one."""
+def _open(path):
     import pyarrow.parquet as pq
 
     try:
-        raw = (pq.ParquetFile(path).metadata.metadata or {}).get(METADATA_KEY.encode())
+        return pq.ParquetFile(path)
     except Exception as err:   # pyarrow raises several types for a file that is not Parquet
         raise CatalogueError(f"{path}: not a readable Parquet file ({err})") from err
+
+
+def read_reduced_metadata(path, parquet_file=None) -> dict:
+    """The JSON metadata of a reduced table; CatalogueError if ``path`` is not one."""
+    pf = parquet_file if parquet_file is not None else _open(path)
+    raw = (pf.metadata.metadata or {}).get(METADATA_KEY.encode())
     if raw is None:
         raise CatalogueError(f"{path}: not a reduced table (no {METADATA_KEY!r} metadata)")
     meta = json.loads(raw)
@@ -126,42 +130,37 @@ def is_reduced(path) -> bool:
 
 
 def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
-    import pyarrow.parquet as pq
-
-    meta = read_reduced_metadata(path)
-    t = pq.read_table(path)
-    n_q = len(QUANTITIES)
+    pf = _open(path)
+    meta = read_reduced_metadata(path, pf)
+    t = pf.read()
+    n_q, n_bins = len(QUANTITIES), int(meta["n_bins"])
     values = np.asarray(t.column("sums").combine_chunks().flatten(), dtype=float)
-    df = t.drop_columns(["sums"]).to_pandas()
-    if values.size != n_q * len(df):
+    if values.size != n_q * t.num_rows:
         raise CatalogueError(f"{path}: column 'sums' must hold {n_q} values per row")
-    sums = CatalogueSums(
-        data=np.zeros((0, 0, len(MCAL_TYPES), int(meta["n_bins"]), n_q)),
-        fields=np.array([], dtype=object),
-        classes=pd.DataFrame(np.zeros((0, 3), int), columns=list(_CLASS_COLUMNS)),
-        step=float(meta["step"]), n_exposures=int(meta["n_exposures"]),
-        selection=Selection.from_dict(meta["selection"]), boost=meta["boost"])
-    if len(df) == 0:     # a field that keeps no row: no sums, as in the whole reduction
-        return sums, meta
-    fields, field_code = np.unique(df["field_id"].to_numpy(dtype=str), return_inverse=True)
-    labels = df[list(_CLASS_COLUMNS)].to_numpy(int)
+    column = {name: t.column(name).to_numpy() for name in ("field_id", "mcal_type", "bin")
+              + _CLASS_COLUMNS}
+    fields, field_code = np.unique(column["field_id"].astype(str), return_inverse=True)
+    labels = np.stack([column[c].astype(int) for c in _CLASS_COLUMNS], axis=1).reshape(-1, 3)
     classes, class_code = np.unique(labels, axis=0, return_inverse=True)
     type_index = {t: i for i, t in enumerate(MCAL_TYPES)}
-    unknown = set(df["mcal_type"]) - set(type_index)
+    unknown = set(column["mcal_type"]) - set(type_index)
     if unknown:
         raise CatalogueError(f"{path}: unknown mcal_type(s) {sorted(unknown)}")
-    n_bins = int(meta["n_bins"])
     shape = (len(fields), len(classes), len(MCAL_TYPES), n_bins)
-    cell = np.ravel_multi_index((field_code, class_code.ravel(),
-                                 df["mcal_type"].map(type_index).to_numpy(),
-                                 df["bin"].to_numpy(int)), shape)
+    type_code = np.array([type_index[m] for m in column["mcal_type"]], dtype=int)
+    cell = np.ravel_multi_index((field_code.ravel(), class_code.ravel(), type_code,
+                                 column["bin"].astype(int)), shape)
     if len(np.unique(cell)) != len(cell) or len(cell) != np.prod(shape):
         raise CatalogueError(f"{path}: needs exactly one row per (field, class, mcal_type, bin)")
     data = np.empty((int(np.prod(shape)), n_q))
     data[cell] = values.reshape(-1, n_q)
-    return dataclasses.replace(sums, data=data.reshape(shape + (n_q,)),
-                               fields=fields.astype(object),
-                               classes=pd.DataFrame(classes, columns=list(_CLASS_COLUMNS))), meta
+    # An empty table is a field that keeps no row: no sums, as in the whole reduction.
+    sums = CatalogueSums(
+        data=data.reshape(shape + (n_q,)), fields=fields.astype(object),
+        classes=pd.DataFrame(classes.astype(int), columns=list(_CLASS_COLUMNS)),
+        step=float(meta["step"]), n_exposures=int(meta["n_exposures"]),
+        selection=Selection.from_dict(meta["selection"]), boost=meta["boost"])
+    return sums, meta
 
 
 def stack_sums(parts: list, source: str = "reduced tables") -> CatalogueSums:
@@ -183,14 +182,14 @@ def stack_sums(parts: list, source: str = "reduced tables") -> CatalogueSums:
     if len(np.unique(fields)) != len(fields):
         dup = sorted({f for f in fields if (fields == f).sum() > 1})
         raise CatalogueError(f"{source}: field(s) {dup[:5]} appear in more than one table")
-    classes = np.unique(np.concatenate([p.classes[list(_CLASS_COLUMNS)].to_numpy(int)
-                                        for p in parts]), axis=0)
+    labels = [p.classes[list(_CLASS_COLUMNS)].to_numpy(int).reshape(-1, 3) for p in parts]
+    classes = np.unique(np.concatenate(labels), axis=0)
+    index = {tuple(r): i for i, r in enumerate(classes.tolist())}
     shape = first.data.shape[2:]
     data = np.zeros((len(fields), len(classes)) + shape)
     start = 0
-    for p in parts:
-        rows = p.classes[list(_CLASS_COLUMNS)].to_numpy(int)
-        where = [int(np.flatnonzero((classes == r).all(axis=1))[0]) for r in rows]
+    for p, rows in zip(parts, labels):
+        where = [index[tuple(r)] for r in rows.tolist()]
         data[start:start + p.n_fields][:, where] = p.data
         start += p.n_fields
     return CatalogueSums(
