@@ -344,9 +344,10 @@ def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
 _STAMPS_PER_BATCH = 1024
 
 
-#: Cells MetaCalibrated together (one sparse resampling product per type and PSF for all of
-#: them; about 60 MB of intermediate arrays for 67-pixel cells).
-_CELLS_PER_BATCH = 64
+#: Cells MetaCalibrated together (one sparse resampling product and one inverse FFT per type
+#: and PSF for all of them; about 8 MB of arrays for 67-pixel cells). Batches of 64 cells were
+#: slower on a loaded machine (their 60 MB of arrays leave the cache; benchmarks/peers.md).
+_CELLS_PER_BATCH = 8
 
 
 def _metacal_cells(cutouts: list, operators: list, unit_noises: list,
