@@ -412,15 +412,23 @@ def _detect_cell(cell_exp: Exposure, mc, owns, ext, cfg: MetadetectConfig, size:
     return out
 
 
-def _measured_rows(part: dict, shapes: dict, exposure_shape, size: int,
+def _measured_rows(parts: list[dict], shapes: dict, exposure_shape, size: int,
                    s_pix: float) -> dict:
-    """Catalogue columns (arrays; positions in exposure pixels) of one part of
-    :func:`_detect_cell`, given the KSB measurement of its stamps.
+    """Catalogue columns (arrays; positions in exposure pixels) of the parts of
+    :func:`_detect_cell`, given the KSB measurement of their stamps (rows in part order).
+
+    The columns of all parts are computed together: per part, a dozen small array operations
+    cost more than the measurement.
 
     The Kron photometry of a galaxy larger than the cell is truncated at the cell edge; the
     science cut uses the fixed-weight flux and S/N, which the cell does not truncate.
     """
-    det, origins, (y0, _, x0, _) = part["det"], part["origins"], part["ext"]
+    counts = [len(p["centres"]) for p in parts]
+    det = {c: np.concatenate([p["det"][c] for p in parts]) for c in parts[0]["det"]}
+    origins = np.concatenate([p["origins"] for p in parts])
+    ext = np.repeat(np.array([p["ext"] for p in parts], dtype=np.int64).reshape(-1, 4), counts,
+                    axis=0)
+    y0, x0 = ext[:, 0], ext[:, 2]
     rec = {c: v for c, v in det.items() if c not in ("x", "y", "flags")}
     rec.update({c: v for c, v in shapes.items() if c not in ("x", "y", "flags")})
     x_cell, y_cell = shapes["x"] + origins[:, 0], shapes["y"] + origins[:, 1]
@@ -434,17 +442,27 @@ def _measured_rows(part: dict, shapes: dict, exposure_shape, size: int,
     off_edge = ((x_exp < 0) | (y_exp < 0) | (x_exp + size > w_exp) | (y_exp + size > h_exp))
     det_flags[off_edge] |= FLAGS["IMAGE_EDGE"]
     rec["flags"] = det_flags | shapes["flags"]
-    rec["snr_w"] = fixed_weight_snr({**shapes, "x": x_cell, "y": y_cell},
-                                    part["noise_variance"], s_pix)
-    rec["mcal_type"] = np.full(len(det["x"]), part["mcal_type"], dtype=object)
-    for key, value in part["psf"].items():
-        rec[key] = np.full(len(det["x"]), value)
+    cell_shapes = {**shapes, "x": x_cell, "y": y_cell}
+    if all(np.ndim(p["noise_variance"]) == 0 for p in parts):
+        rec["snr_w"] = fixed_weight_snr(
+            cell_shapes, np.repeat([float(p["noise_variance"]) for p in parts], counts), s_pix)
+    else:  # variance maps: each sampled in its own cell
+        bounds = np.cumsum([0] + counts)
+        rec["snr_w"] = np.concatenate([
+            fixed_weight_snr({k: v[i0:i1] for k, v in cell_shapes.items()},
+                             p["noise_variance"], s_pix)
+            for p, i0, i1 in zip(parts, bounds[:-1], bounds[1:])])
+    rec["mcal_type"] = np.repeat(np.array([p["mcal_type"] for p in parts], dtype=object),
+                                 counts)
+    for key in parts[0]["psf"]:
+        rec[key] = np.repeat(np.array([p["psf"][key] for p in parts], dtype=np.float64), counts)
     return rec
 
 
 def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: float,
-                   sigma_w: float) -> list[dict]:
-    """KSB-measure the stamps of all parts in one vectorised call (docs/method.md 3); rows per part.
+                   sigma_w: float) -> dict:
+    """KSB-measure the stamps of all parts in one vectorised call (docs/method.md 3); their
+    catalogue columns.
 
     Each stamp is measured on its own (the centroid iteration freezes converged stamps), so
     the result does not depend on which stamps share the call.
@@ -453,10 +471,7 @@ def _measure_parts(parts: list[dict], exposure_shape, size: int, pixel_scale: fl
                                   pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w,
                                   centres=np.concatenate([p["centres"] for p in parts]),
                                   masks=np.concatenate([p["stamp_masks"] for p in parts]))
-    bounds = np.cumsum([0] + [len(p["centres"]) for p in parts])
-    return [_measured_rows(p, {k: v[i0:i1] for k, v in shapes.items()}, exposure_shape, size,
-                           sigma_w / pixel_scale)
-            for p, i0, i1 in zip(parts, bounds[:-1], bounds[1:])]
+    return _measured_rows(parts, shapes, exposure_shape, size, sigma_w / pixel_scale)
 
 
 def measurement_variance(noise_variance: dict) -> dict:
@@ -484,14 +499,16 @@ def fixed_weight_snr(shapes, noise_variance, s_pix: float) -> np.ndarray:
     S[W I] = flux_w (1 - T/(2 s^2)) (the inverse of the flux_w definition). Unlike sep's Kron
     S/N it changes continuously with the image, so galaxies do not jump across an S/N cut
     between sheared copies (docs/method.md 11). ``noise_variance`` is the per-pixel variance of the
-    image (scalar, or a map sampled at the rounded centroid). ``shapes``: the columns of
-    ``measure_stamps`` (a DataFrame or a dict of arrays).
+    image (scalar, one value per row, or a map sampled at the rounded centroid). ``shapes``: the
+    columns of ``measure_stamps`` (a DataFrame or a dict of arrays).
     """
     flux_w, T_pix2, x, y = (np.asarray(shapes[c], dtype=float) for c in ("flux_w", "T_pix2",
                                                                           "x", "y"))
     sum_wi = flux_w * (1.0 - T_pix2 / (2 * s_pix**2))
     if np.ndim(noise_variance) == 0:
         var = float(noise_variance)
+    elif np.ndim(noise_variance) == 1:  # one value per row
+        var = np.asarray(noise_variance, dtype=float)
     else:
         h, w = np.shape(noise_variance)
         iy = np.clip(np.round(y).astype(int), 0, h - 1)
@@ -704,7 +721,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
             # Measure in batches, so the stamps of a large exposure need not all be in memory.
             last = b0 + j == len(layout) - 1
             if pending and (last or n_pending >= _STAMPS_PER_BATCH):
-                parts.extend(_measure_parts(pending, exposure.shape, size,
+                parts.append(_measure_parts(pending, exposure.shape, size,
                                             exposure.pixel_scale, sigma_w))
                 pending, n_pending = [], 0
     if not parts:
