@@ -8,9 +8,10 @@ separate FITS files or HDUs. :func:`read_survey_exposure` turns them into an
 path from survey files to catalogues is tested end to end).
 
 No silent defaults: the zero point comes from ``zero_point`` or a named header key, the PSF
-pixel scale from ``psf_pixel_scale`` or the PSF header's PIXSCALE, the image pixel scale from
-the WCS (its local scale at the image centre) or the header's PIXSCALE; anything missing is an
-error naming the file, HDU and key. Every rule applied (mask bits used, PSF renormalised, pixel
+pixel scale from the PSF file (PSFEx's PSF_SAMP, or the PIXSCALE header of a PSF image or table)
+or ``psf_pixel_scale`` (which must agree with the file's if both are given), the image pixel
+scale from ``pixel_scale``, the header's PIXSCALE or the WCS (its local scale at the image
+centre); anything missing is an error naming the file, HDU and key. Every rule applied (mask bits used, PSF renormalised, pixel
 scale from the WCS) is returned as a note for the command to print.
 
 File specifications are ``FILE`` or ``FILE[HDU]`` with HDU an index (0 = primary) or an
@@ -197,6 +198,10 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
                             "PSF table file")
     model = read_psf_model(inputs.psf, image_pixel_scale=pixel_scale,
                            psf_pixel_scale=inputs.psf_pixel_scale)
+    if inputs.psf_pixel_scale is not None and \
+            abs(model.pixel_scale / inputs.psf_pixel_scale - 1) > 1e-6:
+        raise ExposureError(f"{inputs.psf}: the file gives {model.pixel_scale:g} arcsec per PSF "
+                            f"pixel, --psf-pixel-scale {inputs.psf_pixel_scale:g}")
     ny, nx = image.shape
     psf_image = np.array(model.image_at((nx - 1) / 2.0, (ny - 1) / 2.0))
     notes.append(f"{inputs.psf}: {type(model).__name__} at {model.pixel_scale:g} arcsec per "

@@ -143,6 +143,10 @@ def test_psf_without_pixscale_is_an_error_unless_given(tmp_path):
         read_survey_exposure(inputs)
     inputs.psf_pixel_scale = 0.02
     assert read_survey_exposure(inputs)[0].psf_pixel_scale == 0.02
+    inputs = _files(tmp_path)                        # header 0.02, option 0.04: refused
+    inputs.psf_pixel_scale = 0.04
+    with pytest.raises(ExposureError, match="gives 0.02 arcsec per PSF pixel, --psf-pixel"):
+        read_survey_exposure(inputs)
 
 
 def test_string_zero_point_names_the_key(tmp_path):
