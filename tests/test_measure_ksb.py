@@ -202,3 +202,49 @@ def test_measure_psf_rejects_bad_images():
         measure_psf(good[None], **kw)
     with pytest.raises(ValueError, match="psf_pixel_scale"):
         measure_psf(good, psf_pixel_scale=0.0, image_pixel_scale=1.0, sigma_w_arcsec=S)
+
+
+def _weighted_chi1(cov, s):
+    """chi_1 of a Gaussian of covariance ``cov`` under the round Gaussian weight of width s:
+    the weighted second moments are those of the Gaussian of covariance (cov^-1 + I/s^2)^-1."""
+    m = np.linalg.inv(np.linalg.inv(cov) + np.eye(2) / s**2)
+    return (m[0, 0] - m[1, 1]) / (m[0, 0] + m[1, 1])
+
+
+def test_local_psf_nulls_the_leakage_of_a_psf_gradient():
+    """Isolated noise-free Gaussian galaxies (sigma 2.5 px) in a ring of four orientations
+    (|e| = 0.3) at five field positions under a Gaussian PSF (sigma 1.5 px) whose e1 runs
+    linearly from -0.06 to +0.06 (docs/method.md 12).
+
+    KSB with the PSF at each galaxy leaves, per position, the ring-mean <chi_corr,1> of the
+    O(e^3) residual of the exact-to-first-order correction (9e-5 at e = 0.06, 1.1e-5 at 0.03);
+    with the centre's PSF (round, p = 0) it leaves the full anisotropy term
+    P^sm_11 (p_1(x) - p_1(centre)), with the round-Gaussian P^sm_11 = s^2 / (2 v (v + s^2)),
+    v = a + b, and p_1 = chi*_1 / P^sm*_11 from the analytic weighted polarisation of the
+    elliptical PSF (1.3% below the measurement at e = 0.06: the round-galaxy P^sm ignores the
+    ring's |e| = 0.3, a second-order effect).
+    """
+    a, b = 2.5**2, 1.5**2
+    psm11 = S**2 / (2 * (a + b) * (a + b + S**2))
+    psm_star = S**2 / (2 * b * (b + S**2))
+    e_field = np.linspace(-0.06, 0.06, 5)                 # PSF e1 at the five positions
+    p_centre = measure_psf_px(galsim.Gaussian(sigma=1.5))["p1"]
+    assert abs(p_centre) < 1e-12
+    for e_psf in e_field:
+        psf = galsim.Gaussian(sigma=1.5).shear(g1=e_psf)
+        local = measure_psf_px(psf)
+        rows = [measure_stamps(draw(galsim.Convolve(
+            galsim.Gaussian(sigma=2.5).shear(e=0.3, beta=angle * galsim.degrees), psf))[None],
+            pixel_scale=1.0, sigma_w_arcsec=S).iloc[0] for angle in (0, 45, 90, 135)]
+        chi1 = np.array([r.chi1 for r in rows])
+        psm = np.array([r.psm11 for r in rows])
+        with_local = np.mean(chi1 - psm * local["p1"])
+        with_centre = np.mean(chi1 - psm * p_centre)
+        # Sheared by g = e_psf: axis ratio q = (1 - g) / (1 + g), area kept (det = b^2).
+        q = (1 - e_psf) / (1 + e_psf)
+        cov = b * np.diag([1 / q, q])
+        expected = psm11 * _weighted_chi1(cov, S) / psm_star
+        assert abs(with_local) < 1.5e-4
+        assert with_centre == pytest.approx(expected, rel=0.03, abs=1e-5)
+        if e_psf != 0:
+            assert abs(with_centre) > 30 * abs(with_local)
