@@ -9,9 +9,10 @@ peak (``ru_maxrss``, which includes the two synthetic catalogues) is that model'
 scikit-learn's C allocations are not traced: see the ru_maxrss growth for those). Prediction
 rate is measured on a catalogue of the same size (features included) and on a prebuilt feature
 array (the model alone). Accuracy: the relative correction error ``rel``
-(``bsm_ml.testing.recovery``) and the largest binned chi^2 on an independent catalogue. A
-side-by-side ratio checks the NN thread setting: one training step with 1 and with 2 torch
-threads in the same run.
+(``bsm_ml.testing.recovery``) and the largest binned chi^2 on an independent catalogue.
+Side-by-side ratios in the same run: the numpy tree evaluator against scikit-learn's compiled
+one (``HistGradientBoostingRegressor.predict``, same settings and number of trees, same
+array), and one NN training step with 1 and with 2 torch threads.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def _phase(kind, rows):
     model = GBTBoost() if kind == "gbt" else NNBoost()
     tracemalloc.start()
     t0 = time.perf_counter()
-    model.fit(train)
+    model.fit_catalogue(train)
     t_fit = time.perf_counter() - t0
     traced_peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
@@ -53,12 +54,48 @@ def _phase(kind, rows):
     t_arr = time.perf_counter() - t0
     rel, bins = recovery(model.predict, test, b_test)
     worst = max(bins.items(), key=lambda kv: kv[1]["chi2"])
-    return {"model": kind, "rows": rows, "fit_s": t_fit,
+    side = _sklearn_side_by_side(model, train, test) if kind == "gbt" else {}
+    return {**side, "model": kind, "rows": rows, "fit_s": t_fit,
             "iterations": getattr(model, "n_iter_", getattr(model, "n_epochs_", None)),
             "predict_catalogue_rows_per_s": rows / t_cat, "predict_array_rows_per_s": rows / t_arr,
             "tracemalloc_peak_fit_MB": traced_peak / 2 ** 20,
             "maxrss_before_fit_MB": rss0 / 1024, "maxrss_after_fit_MB": rss_fit / 1024,
             "rel_test": rel, "worst_bin_chi2_test": [worst[0], worst[1]["chi2"], worst[1]["ndof"]]}
+
+
+def _sklearn_side_by_side(model, train, test):
+    """Prediction rate of the numpy trees against scikit-learn's compiled evaluator on the same
+    array, for a HistGradientBoostingRegressor with the same settings and number of trees
+    (fitted through the public API: not the same trees, the same work), and of the 500-tree
+    shipped Euclid-like model."""
+    from pathlib import Path
+
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    from bsm_ml.surrogate import feature_table, load, training_sample
+    X, y, w, _ = training_sample(train, features=model.features_)
+    est = HistGradientBoostingRegressor(
+        learning_rate=model.learning_rate, max_iter=max(model.n_iter_, 1),
+        max_leaf_nodes=model.max_leaf_nodes, min_samples_leaf=model.min_samples_leaf_,
+        early_stopping=False, random_state=0).fit(X.to_numpy(), y, sample_weight=w)
+    F = feature_table(test, model.features_)
+    F = F[(F == F).all(axis=1)]
+    out = {"sklearn_trees": int(est.n_iter_), "numpy_trees": int(model.n_iter_),
+           "side_by_side_rows": len(F)}
+    for name, fn in (("numpy", lambda: model.ensemble_.predict(F)),
+                     ("sklearn", lambda: est.predict(F))):
+        t0 = time.perf_counter()
+        fn()
+        out[f"predict_array_rows_per_s_{name}"] = len(F) / (time.perf_counter() - t0)
+    out["numpy_over_sklearn_rate"] = (out["predict_array_rows_per_s_numpy"]
+                                      / out["predict_array_rows_per_s_sklearn"])
+    shipped = load(Path(__file__).resolve().parent.parent / "models" / "euclid_gbt.json")
+    Fs = feature_table(test, shipped.features_)
+    Fs = Fs[(Fs == Fs).all(axis=1)]
+    t0 = time.perf_counter()
+    shipped.ensemble_.predict(Fs)
+    out["predict_rows_per_s_shipped_500_trees"] = len(Fs) / (time.perf_counter() - t0)
+    return out
 
 
 def _thread_ratio():

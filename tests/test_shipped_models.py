@@ -1,5 +1,7 @@
-"""The models in models/ load (schema checked) and predict finite boosts of a sane size."""
+"""The models in models/ load (schema, structure and content hash checked), predict finite
+boosts of a sane size, and warn outside their training set-up."""
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,17 @@ def test_shipped_model_predicts(path):
     assert model.mode == "simulation" and model.metrics_["simulation_truth"]
     cat = synthetic_catalogue(np.random.default_rng(1), n_fields=2, n_per_field=100)
     good = cat["flags"].to_numpy() == 0
-    b = model.predict(cat)[good]
+    # the synthetic catalogue has the Euclid-like weight and pixels (0.2", 0.1"): the ground
+    # models (0.6", 0.2") must say that they extrapolate, the Euclid-like ones must not
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        b = model.predict(cat)[good]
+    said = " ".join(str(w.message) for w in caught)
+    if path.name.startswith("ground"):
+        assert "100.0% of 8000 rows have sigma_w_arcsec ['0.2']" in said
+        assert "pixel_scale" in said
+    else:
+        assert said == ""
     assert np.isfinite(b).all()
     # The trees and the network start from the training scalar b_sm (~1.04-1.15) and move by
     # tenths, also on these synthetic galaxies (outside the training population).

@@ -34,7 +34,7 @@ DEPENDS = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
 def check_recovery(model, n, rel_max, heldout_var_factor=1.0):
     train, b_train = boost_catalogue(np.random.default_rng(100), n)
     test, b_test = boost_catalogue(np.random.default_rng(200), n)
-    model.fit(train)
+    model.fit_catalogue(train)
     scalar = model.metrics_["b_sm_scalar"]
     out = {}
     for name, (cat, bt) in {"train": (train, b_train), "test": (test, b_test)}.items():
@@ -74,54 +74,60 @@ def small():
 
 
 def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
-    """scikit-learn's init with weights s is sum t / sum s of the training split; with lr = 1
-    and l2 = 0 every leaf of the first tree nulls sum (t - b s) exactly (to the float32 precision
-    of scikit-learn's gradient sums: 1e-6 of the leaf's noise sqrt(sum t^2), where any other
-    weighting leaves O(1) of it)."""
+    """The starting value with weights s is sum t / sum s of the training split; with lr = 1
+    and l2 = 0 every leaf of a tree nulls sum (t - b s) exactly (to rounding: 1e-9 of the
+    leaf's noise sqrt(sum t^2), where any other weighting leaves O(1) of it)."""
+    from bsm_ml.surrogate.gbt import _bin_edges, _Grower
     cat, _ = small
     sub = cat[training_rows(cat)]
     t, s, _ = null_target(sub)
-    m = GBTBoost(learning_rate=1.0, max_iter=1, min_samples_leaf=2000).fit(cat)
+    m = GBTBoost(learning_rate=1.0, max_iter=1, min_samples_leaf=2000).fit_catalogue(cat)
     tr, _ = m._split(len(t))
     assert m.metrics_["validation_split"] == "rows"
     assert m.baseline_ == pytest.approx(np.sum(t[tr]) / np.sum(s[tr]), rel=1e-12)
     F = feature_table(sub, m.features_)
-    b = m.predict(F)
-    leaves = np.unique(b[tr], return_inverse=True)[1]
-    assert leaves.max() >= 3          # the tree did split
-    r = t[tr] - b[tr] * s[tr]
-    per_leaf = np.bincount(leaves, weights=r)
-    scale = np.sqrt(np.bincount(leaves, weights=t[tr] ** 2))
-    assert np.all(np.abs(per_leaf) < 1e-6 * scale)
+    rng = np.random.default_rng(0)
+    edges = [_bin_edges(F[:, j], 255, rng) for j in range(F.shape[1])]
+    codes = [np.searchsorted(e, F[:, j]).astype(np.uint8) for j, e in enumerate(edges)]
+    y, w = t / s, s
+    pred = np.full(len(t), m.baseline_)
+    tree, leaves = _Grower(codes, edges, 2000, 8, 0.0).grow(tr, w * (pred - y), w, 1.0)
+    assert len(leaves) == 8
+    for rows, v in leaves:
+        r = t[rows] - (pred[rows] + v) * s[rows]
+        assert abs(r.sum()) < 1e-9 * np.sqrt(np.sum(t[rows] ** 2))
+        assert len(rows) >= 2000
+    # the tree's arrays route every row to the leaf the learner put it in
+    from bsm_ml.surrogate.trees import TreeEnsemble
+    b_tree = TreeEnsemble(0.0, [tree], F.shape[1]).predict(F[tr])
+    for rows, v in leaves:
+        assert np.all(b_tree[np.searchsorted(tr, rows)] == v)
 
 
-def test_gbt_predict_equals_sklearn_and_independent_evaluator(small):
-    """Our prediction (scikit-learn's compiled trees summed in its order) equals
-    HistGradientBoostingRegressor.predict bit for bit, and a plain-Python walk of the stored
-    node arrays agrees to rounding."""
+def test_gbt_predict_equals_an_independent_walk(small):
+    """The numpy evaluator (lookup tables of the comparisons) equals a plain-Python walk of
+    the stored node arrays, in the same summation order, bit for bit."""
     cat, _ = small
-    m = GBTBoost(min_samples_leaf=1000).fit(cat)
+    m = GBTBoost(min_samples_leaf=1000).fit_catalogue(cat)
     F = feature_table(cat[training_rows(cat)], m.features_)
     b = m.predict(F)
-    np.testing.assert_array_equal(b, m.estimator_.predict(F))
     walk = np.full(len(F), m.baseline_)
-    for tree in m.trees_:
-        nd = tree.nodes
-        node = np.zeros(len(F), dtype=int)
-        while not np.all(nd["is_leaf"][node]):
-            x = F[np.arange(len(F)), nd["feature_idx"][node]]
-            go_left = np.where(np.isnan(x), nd["missing_go_to_left"][node] == 1,
-                               x <= nd["num_threshold"][node])
-            nxt = np.where(go_left, nd["left"][node], nd["right"][node])
-            node = np.where(nd["is_leaf"][node] == 1, node, nxt)
-        walk += nd["value"][node]
-    np.testing.assert_allclose(b, walk, rtol=0, atol=1e-12)
+    for tree in m.ensemble_.trees:
+        leaf = np.empty(len(F))
+        for i, x in enumerate(F):
+            node = 0
+            while tree.feature[node] >= 0:
+                node = (tree.left[node] if x[tree.feature[node]] <= tree.threshold[node]
+                        else tree.right[node])
+            leaf[i] = tree.value[node]
+        walk += leaf
+    np.testing.assert_array_equal(b, walk)
     assert m.n_iter_ > 1
 
 
 def test_predict_every_mcal_type_and_nan_rows(small):
     cat, _ = small
-    m = GBTBoost(min_samples_leaf=1000, max_iter=20).fit(cat)
+    m = GBTBoost(min_samples_leaf=1000, max_iter=20).fit_catalogue(cat)
     cat = cat.copy()
     cat.loc[cat.index[:50], "mcal_type"] = "1m"
     cat.loc[cat.index[50], "psf_T_pix2"] = np.nan
@@ -133,35 +139,33 @@ def test_predict_every_mcal_type_and_nan_rows(small):
 def test_data_mode_guard_and_truthless_chi_par_warning(small):
     cat, _ = small
     with pytest.raises(ValueError, match=r"\['chi_par'\].*mode='data'"):
-        GBTBoost(features=["mag_w", "chi_par"]).fit(cat)
+        GBTBoost(features=["mag_w", "chi_par"]).fit_catalogue(cat)
     with pytest.warns(UserWarning, match="erase shape noise and shear"):
-        GBTBoost(mode="simulation", max_iter=2).fit(cat)
+        GBTBoost(mode="simulation", max_iter=50).fit_catalogue(cat)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        GBTBoost(mode="simulation", max_iter=2).fit(boost_catalogue(
-            np.random.default_rng(1), 5000, truth_noise=0.01)[0])
+        GBTBoost(mode="simulation", max_iter=50, min_samples_leaf=100).fit_catalogue(
+            boost_catalogue(np.random.default_rng(1), 5000, truth_noise=0.01)[0])
 
 
-def test_array_fit_drops_nonpositive_s_and_needs_rows():
+def test_array_fit_drops_nonpositive_s():
     rng = np.random.default_rng(8)
     n = 20_000
     F = rng.normal(size=(n, len(SAFE_FEATURES)))
     s = rng.uniform(-0.01, 0.05, n)
     t = 1.2 * s + rng.normal(0, 0.26, n)
-    m = GBTBoost(max_iter=5).fit(F, t, s)
+    m = GBTBoost(features=SAFE_FEATURES, max_iter=5).fit(F, t / s, sample_weight=s)
     assert m.metrics_["n_dropped"] == np.sum(s <= 0)
     assert m.metrics_["n_train"] == np.sum(s > 0)
-    with pytest.raises(ValueError, match="usable training rows"):
-        GBTBoost().fit(F[:500], t[:500], s[:500])
     with pytest.raises(ValueError, match="shape"):
-        GBTBoost().fit(F[:, :3], t, s)
+        GBTBoost(features=SAFE_FEATURES).fit(F[:, :3], t / s, sample_weight=s)
 
 
 def test_simulation_mode_with_truth_learns_the_chi_par_dependence():
     """With round-PSF truth the target has no shape noise: b_true(x) is recovered far better
     than from data alone, with chi_par among the features."""
     cat, b = boost_catalogue(np.random.default_rng(9), 50_000, truth_noise=0.01)
-    m = GBTBoost(mode="simulation", max_iter=150, min_samples_leaf=200).fit(cat)
+    m = GBTBoost(mode="simulation", max_iter=150, min_samples_leaf=200).fit_catalogue(cat)
     assert "chi_par" in m.features_
     rel, _ = recovery(m.predict, cat, b)
     print("simulation mode with truth: rel", rel)
@@ -172,9 +176,9 @@ def test_simulation_mode_with_truth_learns_the_chi_par_dependence():
                                        (NNBoost, {"max_epochs": 4})])
 def test_training_is_deterministic(small, Model, kw):
     cat, _ = small
-    b1 = Model(random_state=5, **kw).fit(cat).predict(cat)
-    b2 = Model(random_state=5, **kw).fit(cat).predict(cat)
-    b3 = Model(random_state=6, **kw).fit(cat).predict(cat)
+    b1 = Model(random_state=5, **kw).fit_catalogue(cat).predict(cat)
+    b2 = Model(random_state=5, **kw).fit_catalogue(cat).predict(cat)
+    b3 = Model(random_state=6, **kw).fit_catalogue(cat).predict(cat)
     np.testing.assert_array_equal(b1, b2)
     assert not np.array_equal(b1, b3)
 
@@ -189,7 +193,7 @@ def test_nn_starts_at_the_scalar_and_leaves_no_files(small, tmp_path, monkeypatc
     net.baseline.fill_(1.23)
     assert torch.all(net(torch.randn(50, 3)) == torch.tensor(1.23))
     monkeypatch.chdir(tmp_path)
-    NNBoost(max_epochs=1).fit(small[0])
+    NNBoost(max_epochs=1).fit_catalogue(small[0])
     assert list(tmp_path.iterdir()) == []
 
 
@@ -213,7 +217,33 @@ def test_validation_split_takes_whole_groups():
 
 def test_validation_by_field_on_a_catalogue(small):
     cat, _ = small
-    m = GBTBoost(max_iter=5, validation_by="field_id").fit(cat)
+    m = GBTBoost(max_iter=5, validation_by="field_id").fit_catalogue(cat)
     assert m.metrics_["validation_split"] == "groups"
     with pytest.raises(ValueError, match="no_such_column"):
-        GBTBoost(max_iter=5, validation_by="no_such_column").fit(cat)
+        GBTBoost(max_iter=5, validation_by="no_such_column").fit_catalogue(cat)
+
+
+def test_training_domain_is_recorded_and_checked(small):
+    """A model records each feature's training range and the set-up; predict warns, with the
+    fraction of rows, on a catalogue outside them (larger galaxies, another weight width)."""
+    cat, _ = small
+    m = GBTBoost(max_iter=5, min_samples_leaf=1000).fit_catalogue(cat)
+    F = feature_table(cat[training_rows(cat)], m.features_)
+    for j, f in enumerate(m.features_):
+        assert m.domain_["features"][f] == [F[:, j].min(), F[:, j].max()]
+    assert m.domain_["setup"]["sigma_w_arcsec"] == [0.2]
+    assert m.domain_["selection"]["mag_max"] == 24.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m.predict(cat)                      # its own catalogue: inside by construction
+    big, _ = boost_catalogue(np.random.default_rng(301), 20_000, size_scale=3.0)
+    big_rows = big[training_rows(big)]
+    r_max = m.domain_["features"]["r_half_arcsec"][1]
+    frac = np.mean(big_rows["r_half_arcsec"] > r_max)
+    assert 0.1 < frac < 1
+    with pytest.warns(UserWarning, match=r"of \d+ rows outside the training range") as rec:
+        m.predict(big)
+    assert f"'r_half_arcsec': '{frac:.1%}'" in str(rec[0].message)
+    other = cat.assign(sigma_w_arcsec=0.3)
+    with pytest.warns(UserWarning, match=r"100.0% of \d+ rows have sigma_w_arcsec \['0.3'\]"):
+        m.predict(other)

@@ -14,14 +14,22 @@ import numpy as np
 import pytest
 
 from bsm_ml.surrogate import GBTBoost
-from bsm_ml.surrogate.features import SAFE_FEATURES, null_target, psf_frame, training_rows
+from bsm_ml.surrogate.base import ModelOutputError
+from bsm_ml.surrogate.features import (
+    SAFE_FEATURES,
+    feature_table,
+    null_target,
+    psf_frame,
+    training_rows,
+)
 from bsm_ml.testing import boost_catalogue
 
 
 def shear_signal(model, cat):
     sub = cat[training_rows(cat)]
     t, s, _ = null_target(sub)
-    r = t - model.predict(sub) * s
+    # the trees' raw b: the chi_par model's b (tens) is refused by predict (next test)
+    r = t - model.ensemble_.predict(feature_table(sub, model.features_)) * s
     g_par, _, _ = psf_frame(sub["true_g1"], sub["true_g2"], 0, 0, sub["p1"], sub["p2"])
     slope = np.sum(r * g_par) / np.sum(g_par ** 2)
     err = np.std(r - slope * g_par) / np.sqrt(np.sum(g_par ** 2))
@@ -32,10 +40,10 @@ def shear_signal(model, cat):
 
 def test_chi_par_feature_erases_shear_safe_model_keeps_it():
     cat, _ = boost_catalogue(np.random.default_rng(500), 150_000, shear_sigma=0.05)
-    safe = GBTBoost(mode="data").fit(cat)
+    safe = GBTBoost(mode="data").fit_catalogue(cat)
     with pytest.warns(UserWarning, match="erase"):
         leaky = GBTBoost(mode="simulation", features=SAFE_FEATURES + ("chi_par",),
-                         max_iter=60).fit(cat)
+                         max_iter=60).fit_catalogue(cat)
     s_safe = shear_signal(safe, cat)
     s_leak = shear_signal(leaky, cat)
     print("safe: slope %.3f +- %.3f, <r>(g_par>0.05) %.4f +- %.4f (<g_par> %.4f), rms r %.3f"
@@ -48,3 +56,6 @@ def test_chi_par_feature_erases_shear_safe_model_keeps_it():
     slope, err, mean_hi, err_hi, g_hi, rms = s_leak
     assert slope < 0.2 and abs(mean_hi) < 0.2 * g_hi   # the shear is (nearly) gone
     assert rms < 0.5 * s_safe[-1]                       # and so is the shape noise
+    # such a b is far outside the sane range: predict refuses it
+    with pytest.raises(ModelOutputError, match="sane range"):
+        leaky.predict(cat)

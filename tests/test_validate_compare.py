@@ -69,13 +69,13 @@ def scenario(case: str, seed: int, n: int, **kw):
 def sim_fast():
     """The nominal simulations and the model trained on them, shared by the fast cases."""
     sim = boost_catalogue(np.random.default_rng(101), N_FAST)[0]
-    return sim, quick_gbt().fit(sim)
+    return sim, quick_gbt().fit_catalogue(sim)
 
 
 def compare_fast(case, seed, sim_fast, **kw):
     data = observed(case, seed, N_FAST, **kw)
     sim, model_s = sim_fast
-    rep = compare_models(quick_gbt().fit(data), model_s, data, sim_catalogue=sim, seed=seed,
+    rep = compare_models(quick_gbt().fit_catalogue(data), model_s, data, sim_catalogue=sim, seed=seed,
                          n_mc=1000)
     print(rep.summary())
     return data, rep
@@ -221,7 +221,7 @@ def test_data_only_and_power_warning():
     report says the model's error is left out; asked for a Delta b below its reach, it warns
     with the minimum detectable Delta b, which scales as the errors."""
     data, sim = scenario("null", 41, 4000)
-    model_s = quick_gbt().fit(sim)
+    model_s = quick_gbt().fit_catalogue(sim)
     rep = compare_models(None, model_s, data, n_mc=500, delta_b=0.01)
     assert rep.error_method == "data only"
     assert np.all(rep.table["b_data_err"] > 0) and np.all(rep.table["b_sim_err"] == 0)
@@ -239,8 +239,8 @@ def test_cli_end_to_end(tmp_path, capsys):
     paths = {k: tmp_path / f"{k}.parquet" for k in ("data", "sim")}
     write_catalogue(data, paths["data"])
     write_catalogue(sim, paths["sim"])
-    save(quick_gbt().fit(data), tmp_path / "data.json")
-    save(quick_gbt().fit(sim), tmp_path / "sim.json")
+    save(quick_gbt().fit_catalogue(data), tmp_path / "data.json")
+    save(quick_gbt().fit_catalogue(sim), tmp_path / "sim.json")
     out = tmp_path / "report"
     args = ["compare", str(tmp_path / "data.json"), str(tmp_path / "sim.json"),
             str(paths["data"]), "-o", str(out), "--n-boot", "20"]
@@ -265,7 +265,7 @@ def test_bad_input():
         compare(data, sim, model=GBTBoost(mode="simulation"))
     with pytest.raises(ValueError, match="model must be"):
         compare(data, sim, model="forest")
-    model = quick_gbt().fit(sim)
+    model = quick_gbt().fit_catalogue(sim)
     for kw, match in ((dict(alpha=1.5), "alpha"), (dict(n_mc=10), "n_mc"),
                       (dict(delta_b=-1.0), "delta_b"), (dict(n_boot=1), "n_boot")):
         with pytest.raises(ValueError, match=match):

@@ -283,8 +283,9 @@ def run_command(args) -> int:
             config = yaml.safe_load(args.config.read_text()) or {}
         except yaml.YAMLError as err:
             raise ValueError(f"{args.config}: not valid YAML ({err})".replace("\n", " ")) from err
-    if args.boost_model is not None and not args.boost_model.exists():
-        raise FileNotFoundError(f"{args.boost_model}: no such model file")
+    if args.boost_model is not None:
+        from bsm_ml.surrogate import load
+        load(args.boost_model)  # an untrusted file: checked once before any worker starts
     out = args.output
     survey_given = [f"--{k.replace('_', '-')}" for k in _SURVEY_OPTIONS
                     if getattr(args, k) is not None]

@@ -2,21 +2,25 @@
 network models, and safe storage. Judging a boost on catalogues (held-out evaluation, the
 data-vs-simulation comparison) is the next stage, ``bsm_ml.validate``.
 
-    from bsm_ml.surrogate import GBTBoost, NNBoost, save, load
-    model = GBTBoost(mode="data").fit(catalogue)     # noshear rows + science selection
+    from bsm_ml.surrogate import GBTBoost, NNBoost, save, load, training_sample
+    model = GBTBoost(mode="data").fit_catalogue(catalogue)   # noshear rows + selection
+    X, y, w, groups = training_sample(catalogue)     # or the scikit-learn form:
+    model = GBTBoost().fit(X, y, sample_weight=w)    # y = t / s, weight s
     b = model.predict(catalogue)                      # b per row, any mcal_type
     save(model, "b_gbt.json"); model = load("b_gbt.json")
 
 NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
 """
 
+from .base import training_sample
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
 from .store import ModelFormatError, load, save
 from .truth import psf_sign_truth
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
-           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError", "psf_sign_truth"]
+           "GBTBoost", "NNBoost", "save", "load", "ModelFormatError", "psf_sign_truth",
+           "training_sample"]
 
 
 def __getattr__(name):

@@ -109,12 +109,20 @@ def _add_predict_arguments(parser):
 def format_metrics(metrics) -> str:
     """The training metrics as a small text table."""
     lines = [f"rows used {metrics['n_train']} (dropped {metrics['n_dropped']}: s <= 0 or "
-             "non-finite)",
-             f"scalar b_sm = {metrics['b_sm_scalar']:.4f}; model b: mean {metrics['b_mean']:.4f}"
-             f", rms {metrics['b_std']:.4f}",
-             "residual additive bias in quantile bins (training rows):",
-             f"  {'feature':16s} {'bins':>4s} {'chi2 scalar':>12s} {'chi2 model':>11s} "
-             f"{'max|c| scalar':>14s} {'max|c| model':>13s}"]
+             "non-finite)" + (f" of {metrics['n_selected']} the selection kept"
+                              if "n_selected" in metrics else "")]
+    stop = metrics.get("early_stopping")
+    if stop:
+        lines.append(f"early stopping: best at {stop['stopped_at']} of {stop['budget']} "
+                     f"{stop['unit']} (held-out split: {metrics['n_validation']} rows, by "
+                     f"{metrics['validation_split']})"
+                     + ("; nothing beat the scalar b_sm: the model IS the scalar"
+                        if metrics.get("scalar_fallback") else ""))
+    lines += [f"scalar b_sm = {metrics['b_sm_scalar']:.4f}; model b: mean "
+              f"{metrics['b_mean']:.4f}, rms {metrics['b_std']:.4f}",
+              "residual additive bias in quantile bins (training rows):",
+              f"  {'feature':16s} {'bins':>4s} {'chi2 scalar':>12s} {'chi2 model':>11s} "
+              f"{'max|c| scalar':>14s} {'max|c| model':>13s}"]
     for name, m in metrics["bins"].items():
         lines.append(f"  {name:16s} {m['ndof']:4d} {m['chi2_scalar']:12.1f} "
                      f"{m['chi2_model']:11.1f} {m['max_abs_c_scalar']:14.2e} "
@@ -143,7 +151,8 @@ def run_train(args) -> int:
         from .nn import NNBoost as Model
     t0 = time.process_time()
     model = Model(mode=args.mode, features=features, random_state=args.seed,
-                  **parse_params(args.param, Model)).fit(cat, selection=selection_from_args(args))
+                  **parse_params(args.param, Model)).fit_catalogue(
+                      cat, selection=selection_from_args(args))
     cpu_s = time.process_time() - t0
     save(model, args.output)
     print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "

@@ -146,14 +146,16 @@ def _module(net, cfg, val_groups):
     return Module()
 
 
-def _keep_best(patience):
+def _keep_best(patience, loss0, state0):
     import lightning.pytorch as pl
 
     class KeepBest(pl.Callback):
         """Early stopping that keeps the best epoch's weights in memory."""
 
-        def __init__(self):
-            self.best, self.state, self.wait, self.best_epoch = np.inf, None, 0, -1
+        def __init__(self, loss0, state0):
+            # the initial state (the scalar b_sm) is the one to beat: the model never ends
+            # worse than the scalar on the held-out split
+            self.best, self.state, self.wait, self.best_epoch = loss0, state0, 0, -1
 
         def on_validation_epoch_end(self, trainer, module):
             loss = float(trainer.callback_metrics["val_loss"])
@@ -164,7 +166,7 @@ def _keep_best(patience):
                 self.wait += 1
                 if self.wait >= patience:
                     trainer.should_stop = True
-    return KeepBest()
+    return KeepBest(loss0, state0)
 
 
 @contextlib.contextmanager
@@ -212,8 +214,9 @@ class NNBoost(BoostModel):
     n_threads : torch CPU threads while training. The default 1 is fastest for this small
         network: on a shared 2-core machine 2 threads made a step 5x slower (benchmarks/).
 
-    Learned attributes: ``net_`` (torch module, float32), ``baseline_``, ``best_epoch_``,
-    ``features_``, ``metrics_``, ``data_hash_``, ``feature_schema_``.
+    Learned attributes: ``net_`` (torch module, float32), ``baseline_``, ``best_epoch_`` (-1:
+    no epoch beat the initial scalar, which is kept), ``features_``, ``metrics_``,
+    ``data_hash_``, ``feature_schema_``, ``domain_``.
     """
 
     kind = "nn"
@@ -239,10 +242,11 @@ class NNBoost(BoostModel):
         self.accelerator = accelerator
         self.n_threads = n_threads
 
-    def _fit_features(self, F, t, s, split):
+    def _fit_features(self, F, y, w, split):
         import lightning.pytorch as pl
 
         tr, va = split
+        t, s = y * w, w
         with _quiet_deterministic(self.n_threads):
             pl.seed_everything(self.random_state, verbose=False)
             net = BoostNet(F.shape[1], tuple(self.hidden))
@@ -255,13 +259,20 @@ class NNBoost(BoostModel):
             z_va = net.standardise(x_va)
             val_groups = torch.stack([_quantile_groups(z_va[:, [j]], self.n_val_bins)
                                       + j * self.n_val_bins for j in range(F.shape[1])], dim=1)
-            module = _module(net, self, (val_groups, F.shape[1] * self.n_val_bins))
-            best = _keep_best(self.patience)
+            n_val_groups = F.shape[1] * self.n_val_bins
+            module = _module(net, self, (val_groups, n_val_groups))
+            with torch.no_grad():
+                t_va, s_va = as_t(t[va]), as_t(s[va])
+                r0 = t_va - net(x_va) * s_va
+                k = val_groups.shape[1]
+                loss0 = float(group_null_loss_torch(r0.repeat(k), val_groups.T.reshape(-1),
+                                                    (t_va * t_va).repeat(k), n_val_groups)
+                              / n_val_groups)
+            best = _keep_best(self.patience, loss0, copy.deepcopy(net.state_dict()))
             train = torch.utils.data.DataLoader(
                 _Batches(x_tr, as_t(t[tr]), as_t(s[tr]), self.batch_size, self.random_state),
                 batch_size=None)
-            val = torch.utils.data.DataLoader([(x_va, as_t(t[va]), as_t(s[va]))],
-                                              batch_size=None)
+            val = torch.utils.data.DataLoader([(x_va, t_va, s_va)], batch_size=None)
             with tempfile.TemporaryDirectory() as tmp:
                 trainer = pl.Trainer(
                     max_epochs=self.max_epochs, accelerator=self.accelerator, devices=1,
@@ -274,6 +285,8 @@ class NNBoost(BoostModel):
         self.baseline_ = float(net.baseline)
         self.best_epoch_ = best.best_epoch
         self.n_epochs_ = trainer.current_epoch
+        return {"budget": int(self.max_epochs), "stopped_at": best.best_epoch + 1,
+                "unit": "epochs"}
 
     def _predict_features(self, F):
         with torch.no_grad():

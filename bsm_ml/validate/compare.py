@@ -167,19 +167,20 @@ class TrainingSet:
     def hash(self) -> str:
         """``base.data_hash`` of the arrays: equals a model's ``data_hash_`` if it was fitted
         on exactly these rows."""
-        return data_hash(self.F, self.t, self.s)
+        return data_hash(self.F, self.t / self.s, self.s)
 
     def fit(self, proto: BoostModel, weights=None, random_state=None) -> BoostModel:
         """A clone of ``proto`` fitted on these rows; ``weights``: bootstrap count per unit
         (module docstring: t and s scaled by the count, rows of weight 0 left out)."""
-        model = clone(proto)
+        model = clone(proto).set_params(features=self.features)
         if random_state is not None:
             model.set_params(random_state=int(random_state))
+        y = self.t / self.s
         if weights is None:
-            return model.fit(self.F, self.t, self.s)
+            return model.fit(self.F, y, sample_weight=self.s)
         k = np.asarray(weights, float)[self.unit]
         keep = k > 0
-        return model.fit(self.F[keep], k[keep] * self.t[keep], k[keep] * self.s[keep])
+        return model.fit(self.F[keep], y[keep], sample_weight=k[keep] * self.s[keep])
 
     def resample(self, rng: np.random.Generator) -> np.ndarray:
         """Bootstrap counts per unit (multinomial, units drawn with replacement)."""
