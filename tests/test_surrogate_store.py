@@ -248,15 +248,11 @@ def test_predict_cli_refuses_tampered_file(gbt_file, tmp_path, cat, capsys):
 
 def test_metadetect_refuses_tampered_boost_model(tmp_path, capsys):
     """The same tampered file through ``metadetect --boost-model``: exit 0 with different values
-    before; now a one-line error before any exposure is processed, and no catalogue."""
-    import yaml
-
+    before; now a one-line error before any exposure is read (the exposure here is a stand-in
+    file: it must not even be opened), and no catalogue."""
     from bsm_ml.surrogate.store import FORMAT
-    cfg = tmp_path / "sim.yaml"
-    cfg.write_text(yaml.safe_dump({"setup": "euclid", "image_size": 64, "n_fields": 1,
-                                   "layout": "random", "density_factor": 0.3,
-                                   "variants": [], "seed": 3}))
-    assert main(["simulate", str(cfg), "-o", str(tmp_path / "exp"), "--no-progress"]) == 0
+    (tmp_path / "exp").mkdir()
+    (tmp_path / "exp" / "field.fits").write_bytes(b"never read")
     model = tmp_path / "euclid_gbt.json"
     model.write_bytes((Path(__file__).parent.parent / "models" / "euclid_gbt.json").read_bytes())
     assert json.loads(model.read_text())["format"] == FORMAT
@@ -266,4 +262,4 @@ def test_metadetect_refuses_tampered_boost_model(tmp_path, capsys):
                  str(model)]) == 2
     err = capsys.readouterr().err
     assert "tree 3: tree child index 1000000" in err and "Traceback" not in err
-    assert not out.exists() or not list(out.glob("part-*"))
+    assert not out.exists()

@@ -75,10 +75,14 @@ def training_sample(catalogue: pd.DataFrame, selection: Selection = Selection(),
 
         import sklearn
         sklearn.set_config(enable_metadata_routing=True)
-        model = GBTBoost().set_fit_request(sample_weight=True).set_score_request(
-            sample_weight=True)
+        model = GBTBoost().set_fit_request(sample_weight=True, groups=True) \
+            .set_score_request(sample_weight=True)
         cross_val_score(model, X, y, cv=GroupKFold(),
                         params={"sample_weight": w, "groups": g})
+
+    (groups go to the splitter and to fit, whose early-stopping split then keeps fields whole;
+    without routing, ``cross_val_score(model, X, y, groups=g, cv=GroupKFold(),
+    params={"sample_weight": w})`` also works, but scores with unit weights.)
     """
     sub = catalogue[training_rows(catalogue, selection)]
     t, s, _ = null_target(sub)
@@ -184,12 +188,14 @@ class BoostModel(RegressorMixin, BaseEstimator):
             if groups.shape != (len(F),):
                 raise ValueError(f"fit: groups must have one label per row ({len(F)}), got "
                                  f"shape {groups.shape}")
+        if len(w) and not np.any(w > 0):
+            raise ValueError("fit: every sample weight is zero or negative: no information on b")
         good = np.all(np.isfinite(F), axis=1) & np.isfinite(w) & (w > 0)
         n_dropped = int(np.sum(~good))
         F, y, w = F[good], y[good], w[good]
         groups = None if groups is None else groups[good]
         if len(F) < 2:
-            raise ValueError(f"fit: {len(F)} usable sample(s) (finite features, weight > 0; "
+            raise ValueError(f"fit: n_samples = {len(F)} usable (finite features, weight > 0; "
                              f"{n_dropped} dropped): need at least 2")
         self.features_ = names if names is not None else tuple(f"x{j}" for j in
                                                                range(F.shape[1]))
@@ -235,10 +241,11 @@ class BoostModel(RegressorMixin, BaseEstimator):
     def _warn_stopping(self, stop):
         scalar = self.metrics_["b_sm_scalar"]
         if stop["stopped_at"] <= 0:
-            warnings.warn(f"{type(self).__name__}: nothing beat the scalar b_sm = {scalar:.4f} "
-                          f"on the held-out split ({self.metrics_['n_validation']} rows of "
-                          f"{self.metrics_['n_train']}): the model is that scalar",
-                          UserWarning, stacklevel=3)
+            why = stop.get("reason") or (f"nothing beat it on the held-out split "
+                                         f"({self.metrics_['n_validation']} rows of "
+                                         f"{self.metrics_['n_train']})")
+            warnings.warn(f"{type(self).__name__}: the model is the scalar b_sm = "
+                          f"{scalar:.4f}: {why}", UserWarning, stacklevel=3)
         elif stop["stopped_at"] < EARLY_STOP_WARN_FRACTION * stop["budget"]:
             warnings.warn(f"{type(self).__name__}: early stopping at {stop['stopped_at']} of "
                           f"{stop['budget']} {stop['unit']} (< "

@@ -23,8 +23,8 @@ instead (0 trees: the scalar).
 
 Shape noise is ~0.26 per galaxy against s ~ 0.01-0.1, so b is resolved to ~0.26 / (s sqrt(N))
 in a region of N galaxies: leaves need hundreds to thousands of galaxies, so
-``min_samples_leaf="auto"`` scales with the training rows (``auto_min_samples_leaf``, chosen by
-cross-validation by fields, models/README.md).
+``min_samples_leaf="auto"`` sets the leaf size from the noise of the training target
+(``auto_min_samples_leaf``, resolution chosen by cross-validation by fields, models/README.md).
 """
 
 from __future__ import annotations
@@ -36,16 +36,30 @@ import numpy as np
 from .base import BoostModel
 from .trees import Tree, TreeEnsemble
 
-__all__ = ["GBTBoost", "auto_min_samples_leaf"]
+__all__ = ["GBTBoost", "auto_min_samples_leaf", "AUTO_DELTA_B"]
 
 _BIN_SUBSAMPLE = 200_000
 _MIN_HESSIAN = 1e-3      # as scikit-learn's min_hessian_to_split: no child of ~zero total weight
 _TOL = 1e-7              # as scikit-learn's tol: the smallest held-out loss decrease that counts
 
 
-def auto_min_samples_leaf(n_rows: int) -> int:
-    """The default leaf size for ``n_rows`` training rows (models/README.md, "Defaults")."""
-    return int(np.clip(round(0.02 * n_rows), 20, 2000))
+#: Resolution of b a leaf must reach on its own (``auto_min_samples_leaf``); chosen by
+#: cross-validation by fields (models/README.md, "Defaults").
+AUTO_DELTA_B = 0.1
+
+
+def auto_min_samples_leaf(t, s, delta_b: float = AUTO_DELTA_B) -> int:
+    """The default leaf size: the number of rows whose leaf value b = sum t / sum s has a
+    noise of ``delta_b``, ``N = (rms(t - b0 s) / (mean(s) delta_b))^2`` with b0 the scalar
+    (at least 20). It scales with the noise of the target, not with the catalogue: shape noise
+    0.26 and s ~ 0.03 give ~7500 rows at delta_b = 0.1 (data; ~2400 on the synthetic catalogue
+    of bsm_ml.testing, where s is larger); per-galaxy simulation truth, with far less noise,
+    gives leaves of tens to hundreds of rows. A catalogue smaller than two such leaves cannot be split: the
+    model is the scalar b_sm."""
+    t, s = np.asarray(t, float), np.asarray(s, float)
+    r = t - (np.sum(t) / np.sum(s)) * s
+    n = (np.sqrt(np.mean(r * r)) / (np.mean(s) * delta_b)) ** 2
+    return int(max(np.ceil(n), 20))
 
 
 def _bin_edges(x, max_bins, rng):
@@ -153,7 +167,7 @@ class GBTBoost(BoostModel):
     max_iter : boosting iterations at most (the budget early stopping works within).
     max_leaf_nodes : leaves per tree.
     min_samples_leaf : fewest training rows in a leaf; "auto" = ``auto_min_samples_leaf`` of
-        the number of training rows.
+        the training split (leaves resolving b to ``AUTO_DELTA_B``).
     l2_regularization : added to the hessian sum of every leaf and split.
     max_bins : quantile bins per feature (<= 256).
     validation_fraction : held-out fraction for early stopping (seeded split).
@@ -200,7 +214,7 @@ class GBTBoost(BoostModel):
     def _fit_features(self, F, y, w, split):
         self._check_params()
         tr, va = split
-        msl = (auto_min_samples_leaf(len(tr)) if self.min_samples_leaf == "auto"
+        msl = (auto_min_samples_leaf(y[tr] * w[tr], w[tr]) if self.min_samples_leaf == "auto"
                else int(self.min_samples_leaf))
         rng = np.random.default_rng(self.random_state)
         edges = [_bin_edges(F[tr, j], int(self.max_bins), rng) for j in range(F.shape[1])]
@@ -235,12 +249,18 @@ class GBTBoost(BoostModel):
         # Never worse than the scalar on the held-out split: if the last ensemble is, keep the
         # best prefix instead (0 trees: the scalar b_sm).
         best = len(trees) if losses[-1] < losses[0] else int(np.argmin(losses))
+        if best == 0:          # the scalar b_sm: of all the rows, none being needed to validate
+            baseline = float(np.sum(w * y) / np.sum(w))
         self.min_samples_leaf_ = msl
         self.baseline_ = baseline
         self.ensemble_ = TreeEnsemble(baseline, trees[:best], F.shape[1])
         self.n_iter_ = best
         self.validation_loss_ = losses
-        return {"budget": int(self.max_iter), "stopped_at": best, "unit": "iterations"}
+        stop = {"budget": int(self.max_iter), "stopped_at": best, "unit": "iterations"}
+        if best == 0 and 2 * msl > len(tr):
+            stop["reason"] = (f"a leaf needs {msl} rows (min_samples_leaf) and the training "
+                              f"split has {len(tr)}: the catalogue is too small to split")
+        return stop
 
     def _predict_features(self, F):
         return self.ensemble_.predict(F)

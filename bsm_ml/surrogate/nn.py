@@ -281,6 +281,8 @@ class NNBoost(BoostModel):
                     num_sanity_val_steps=0, callbacks=[best], default_root_dir=tmp)
                 trainer.fit(module, train, val)
         net.load_state_dict(best.state)
+        if best.best_epoch < 0:       # no epoch beat the start: the scalar b_sm of all rows
+            net.baseline.fill_(null_scalar(t, s))
         self.net_ = net.cpu().eval()
         self.baseline_ = float(net.baseline)
         self.best_epoch_ = best.best_epoch

@@ -3,7 +3,8 @@
     python -m training.diagnostics.cv_validation_split CAT [--model nn] [--folds 5]
         [--param NAME=VALUE ...] [--splits rows,fields] [--json OUT]
 
-K-fold cross-validation by whole fields: each fold's fields are held out, a model is trained
+K-fold cross-validation by whole fields (scikit-learn's GroupKFold over field_id, shuffled
+with --seed): each fold's fields are held out, a model is trained
 (simulation mode, ``--truth psf-sign`` rows) on the others once with each early-stopping split
 (``validation_by``: rows, or whole fields), and its per-galaxy truth residual
 (``bsm_ml.validate.evaluate.truth_residuals``) is binned on the held-out fold. The chi^2 of the
@@ -23,6 +24,7 @@ import sys
 
 import numpy as np
 import pandas as pd
+from sklearn.model_selection import GroupKFold
 
 from bsm_ml.calibrate import shear_response
 from bsm_ml.catalog import read_catalogue
@@ -57,16 +59,14 @@ def main(argv=None):
     bins = parse_bins(args.bins)
 
     cat = read_catalogue(args.catalogue)
-    fields = np.sort(cat["field_id"].unique())
-    fold_of = dict(zip(np.random.default_rng(args.seed).permutation(fields),
-                       np.arange(len(fields)) % args.folds))
-    fold = cat["field_id"].map(fold_of).to_numpy()
     rows = []
-    for k in range(args.folds):
-        train, test = cat[fold != k], cat[fold == k]
+    folds = GroupKFold(n_splits=args.folds, shuffle=True, random_state=args.seed).split(
+        cat, groups=cat["field_id"].to_numpy())
+    for k, (tr, te) in enumerate(folds):
+        train, test = cat.iloc[tr], cat.iloc[te]
         response = shear_response(test, b=1.0, n_boot=0, rng=np.random.default_rng(0)).R
         models = {split: Model(mode="simulation", validation_by=by, random_state=args.seed,
-                               **params).fit(psf_sign_truth(train))
+                               **params).fit_catalogue(psf_sign_truth(train))
                   for split, by in splits.items()}
         # The training folds' scalar b_sm, for scale.
         boosts = {"scalar": float(next(iter(models.values())).metrics_["b_sm_scalar"]), **models}
