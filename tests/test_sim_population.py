@@ -98,3 +98,34 @@ def test_bad_population_parameters():
         Population(faint_mag_limit=33)
     with pytest.raises(ValueError, match="faint_mag_limit"):
         Population(faint_mag_limit=19)
+
+
+def test_star_counts_follow_the_power_law_and_density():
+    from bsm_ml.sim.population import StarPopulation
+
+    stars = StarPopulation(density_arcmin2=30.0, bright_mag_limit=18.0, faint_mag_limit=25.0,
+                           slope=0.15)
+    area = 200.0
+    tab = stars.draw(area, np.random.default_rng(2), zero_point=30.0)
+    n_exp = 30.0 * area
+    assert abs(len(tab) - n_exp) < 4 * np.sqrt(n_exp)
+    np.testing.assert_allclose(tab.flux, 10 ** (-0.4 * (tab.mag - 30.0)), rtol=1e-12)
+    # dN/dm proportional to 10**(0.15 m), normalised over 18..25: counts per magnitude bin
+    # within 4 Poisson sigma of the integral.
+    edges = np.arange(18.0, 25.01, 1.0)
+    k = 0.15 * np.log(10)
+    norm = len(tab) / (np.exp(k * 25.0) - np.exp(k * 18.0))
+    expect = norm * (np.exp(k * edges[1:]) - np.exp(k * edges[:-1]))
+    hist = np.histogram(tab.mag, edges)[0]
+    assert np.all(np.abs(hist - expect) < 4 * np.sqrt(expect))
+    assert hist[-1] > 2 * hist[0]          # 10**(0.15 * 6) = 7.9 times more at the faint end
+
+
+def test_no_stars_take_no_random_draws():
+    from bsm_ml.sim.population import StarPopulation
+
+    rng = np.random.default_rng(5)
+    assert len(StarPopulation().draw(100.0, rng)) == 0
+    assert rng.random() == np.random.default_rng(5).random()
+    with pytest.raises(ValueError, match="density_arcmin2"):
+        StarPopulation(density_arcmin2=-1.0)

@@ -209,3 +209,48 @@ def test_psf_variation_config_errors_name_the_key():
         SimConfig.from_dict({"psf_variation": {"e1": {"z": 0.1}}})
     with pytest.raises(ValueError, match=r"psf_variation: e1.x must be a finite number"):
         SimConfig.from_dict({"psf_variation": {"e1": {"x": "a"}}})
+
+
+def test_stars_are_psf_images_added_to_an_unchanged_field():
+    """Stars on: every variant is the star-free field (same galaxies, noise) plus point sources
+    at the truth positions, each the variant's PSF (pixel included) with the truth flux."""
+    (plain, _), (starry, _) = _field(noise=True), _field(noise=True, star_density_arcmin2=60.0)
+    for a, b in zip(plain, starry):
+        stars = b.truth[b.truth["star"]]
+        assert len(stars) == b.meta["n_stars"] > 3
+        assert (b.truth[~b.truth["star"]].drop(columns="star").reset_index(drop=True)
+                .equals(a.truth))
+        m = b.meta
+        psf = galsim.Airy(lam=800, diam=1.2, obscuration=0.3, scale_unit=galsim.arcsec)
+        psf = psf.shear(g1=m["true_psf_e1"], g2=m["true_psf_e2"])
+        img = galsim.ImageD(b.image.shape[1], b.image.shape[0], xmin=0, ymin=0, scale=0.1)
+        for _, s in stars.iterrows():
+            psf.withFlux(s.flux).drawImage(image=img, center=galsim.PositionD(s.x, s.y),
+                                           add_to_image=True, method="auto")
+        assert np.abs(b.image - a.image - img.array).max() < 5e-3 * b.noise_sigma
+        assert not b.truth["star"].iloc[:len(a.truth)].any()
+
+
+def test_stars_take_the_psf_at_their_position():
+    """Under a PSF varying across the field, each star is the local PSF (e1 from -0.06 to
+    +0.06 in x, ground Moffat), to the drawing accuracy of the galaxies' test (stars as faint
+    as its galaxies: m > 21); with the centre's PSF instead it is 10x worse."""
+    kw = dict(noise=False, setup="ground", image_size=100, psf_e1=0.0, psf_e2=0.0,
+              variants=["psf_sign"], psf_variation={"e1": {"x": 0.12}}, grid_faint_mag_limit=21.0)
+    (plain, cfg), (starry, _) = _field(**kw), _field(star_density_arcmin2=150.0,
+                                                      star_bright_mag=21.0, **kw)
+    n = cfg.image_size
+
+    def residual(a, b, stars, local):
+        img = galsim.ImageD(n, n, xmin=0, ymin=0, scale=0.2)
+        for _, s in stars.iterrows():
+            e1 = b.meta["psf_sign"] * 0.12 * (s.x - (n - 1) / 2) / (n - 1) if local else 0.0
+            galsim.Moffat(beta=2.0, fwhm=0.7, flux=s.flux).shear(g1=e1).drawImage(
+                image=img, center=galsim.PositionD(s.x, s.y), add_to_image=True, method="auto")
+        return np.abs(b.image - a.image - img.array).max() / b.noise_sigma
+
+    for a, b in zip(plain, starry):
+        stars = b.truth[b.truth["star"]]
+        assert len(stars) > 3
+        local, centre = residual(a, b, stars, True), residual(a, b, stars, False)
+        assert local < 0.1 and local < 0.1 * centre, (local, centre)

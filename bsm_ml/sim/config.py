@@ -52,6 +52,12 @@ faint_slope                null (= 0.3742)    d log10 N / dm fainter than m = 24
 wcs_rotation_deg           0.0                TAN WCS of the images (centre ra 150, dec 2
                                               deg): position angle of +y from north
                                               through east; 0 = north up, east left
+star_density_arcmin2       0.0                stars (point sources through the PSF) per
+                                              arcmin^2 in the star magnitude range; 0: none
+                                              (and no random draw, so fields are unchanged)
+star_bright_mag            18.0               brightest stars
+star_faint_mag             25.0               faintest stars
+star_slope                 0.15               d log10 N / dm of the star counts
 =========================  =================  ================================================
 
 Seeds: field i is simulated from ``np.random.default_rng(field_seed(seed, i))``, a SeedSequence
@@ -117,6 +123,10 @@ class SimConfig:
     grid_faint_mag_limit: object = 25.5
     faint_slope: object = None
     wcs_rotation_deg: object = 0.0
+    star_density_arcmin2: object = 0.0
+    star_bright_mag: object = 18.0
+    star_faint_mag: object = 25.0
+    star_slope: object = 0.15
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -249,6 +259,10 @@ class SimConfig:
         number("grid_faint_mag_limit", self.bright_mag_limit, 32.0, low_open=True)
         number("faint_slope", optional=True)
         number("wcs_rotation_deg")
+        number("star_density_arcmin2", 0)
+        number("star_bright_mag")
+        number("star_faint_mag", self.star_bright_mag, 32.0, low_open=True)
+        number("star_slope")
 
 
 def field_seed(seed: int, index: int) -> int:

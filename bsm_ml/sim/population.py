@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 from scipy import special, stats
 
-__all__ = ["Population", "GalaxyTable"]
+__all__ = ["Population", "GalaxyTable", "StarPopulation"]
 
 #: Columns of a drawn galaxy table (intrinsic, unlensed, unrotated properties).
 GalaxyTable = pd.DataFrame
@@ -206,6 +206,49 @@ class Population:
         return pd.DataFrame({"mag": mag, "flux": 10 ** (-0.4 * (mag - zero_point)),
                              "r_half_arcsec": r_half, "sersic_n": sersic_n,
                              "e1_int": e1, "e2_int": e2})
+
+
+@dataclasses.dataclass(frozen=True)
+class StarPopulation:
+    """Stars: point sources with power-law number counts (docs/method.md 12).
+
+    Parameters
+    ----------
+    density_arcmin2 : float
+        Stars per arcmin^2 between ``bright_mag_limit`` and ``faint_mag_limit``; 0 (the
+        simulation's default) gives none.
+    bright_mag_limit, faint_mag_limit : float
+        Magnitude range.
+    slope : float
+        d log10 N / dm (counts per magnitude proportional to 10**(slope m)). Star counts at high
+        Galactic latitude rise far more slowly with magnitude than galaxy counts (0.37 here);
+        the default 0.15 gives about 1.4x more stars per magnitude at m = 24 than at m = 23.
+    """
+
+    density_arcmin2: float = 0.0
+    bright_mag_limit: float = 18.0
+    faint_mag_limit: float = 25.0
+    slope: float = 0.15
+
+    def __post_init__(self):
+        if not self.density_arcmin2 >= 0:
+            raise ValueError(f"StarPopulation: density_arcmin2 must be >= 0, got "
+                             f"{self.density_arcmin2!r}")
+        if not self.bright_mag_limit < self.faint_mag_limit:
+            raise ValueError(f"StarPopulation: bright_mag_limit ({self.bright_mag_limit}) must "
+                             f"be < faint_mag_limit ({self.faint_mag_limit})")
+
+    def draw(self, area_arcmin2: float, rng: np.random.Generator,
+             zero_point: float = 30.0) -> pd.DataFrame:
+        """A Poisson number (mean density x area) of stars: columns mag, flux (counts for
+        ``zero_point``). No draw at all from ``rng`` when the density is 0, so a simulation
+        without stars is the same whether or not this is called."""
+        if self.density_arcmin2 == 0:
+            return pd.DataFrame({"mag": np.empty(0), "flux": np.empty(0)})
+        n = int(rng.poisson(self.density_arcmin2 * area_arcmin2))
+        mag = _powerlaw_inverse_cdf(rng.random(n), self.bright_mag_limit, self.faint_mag_limit,
+                                    self.slope)
+        return pd.DataFrame({"mag": mag, "flux": 10 ** (-0.4 * (mag - zero_point))})
 
 
 def _powerlaw_integral(m0, m1, slope, d0):

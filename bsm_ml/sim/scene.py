@@ -18,6 +18,10 @@ shears the galaxies and, with ``lens_positions``, also maps their positions x ->
 GalSim's shear matrix (off by default: in +g/-g pairs lensed positions move against the shared
 noise and break the noise pairing, docs/method.md section 11).
 
+Stars (``star_density_arcmin2`` > 0; off by default): point sources drawn through each
+variant's PSF, neither lensed nor rotated (:func:`field_stars`); the truth table then lists
+them after the galaxies with ``star`` True (docs/method.md 12).
+
 Noise: sigma_pixel = pixel_scale * 10**(-0.4 (mu - ZP)) * noise_factor (docs/method.md section 2).
 
 Drawing (the speed-critical part): each galaxy is a truncated Sersic (``SERSIC_TRUNC`` half-light
@@ -39,7 +43,7 @@ import pandas as pd
 from ..exposure import Exposure
 from ..parallel import single_threaded
 from ..wcs import tan_wcs
-from .population import Population
+from .population import Population, StarPopulation
 from .psf import (
     PSFSpec,
     PSFVariation,
@@ -51,6 +55,7 @@ from .psf import (
 
 __all__ = ["Setup", "SETUPS", "VARIANTS", "GSPARAMS_TIERS", "gsparams_index", "SERSIC_TRUNC", "STAMP_TOLERANCE",
            "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
+           "field_stars", "draw_stars",
            "variant_list", "exposure_id"]
 
 
@@ -232,6 +237,49 @@ def stamp_half_widths(gals: pd.DataFrame, psf, pixel_scale: float,
     return half
 
 
+def field_stars(cfg, setup: Setup, rng: np.random.Generator) -> pd.DataFrame:
+    """Stars of one field (``star_*`` keys of the config): x, y (pixels, uniform over the
+    image), mag, flux. Empty, without any draw from ``rng``, when ``star_density_arcmin2`` is 0.
+
+    Stars are not lensed, and the rotation variant leaves a point source unchanged, so every
+    variant has the same stars; they take the PSF of the variant they are drawn in.
+    """
+    stars = StarPopulation(cfg.star_density_arcmin2, cfg.star_bright_mag, cfg.star_faint_mag,
+                           cfg.star_slope)
+    n_pix = cfg.image_size
+    table = stars.draw((n_pix * setup.pixel_scale / 60.0) ** 2, rng, setup.zero_point)
+    n = len(table)
+    table.insert(0, "y", rng.uniform(-0.5, n_pix - 0.5, n) if n else np.empty(0))
+    table.insert(0, "x", rng.uniform(-0.5, n_pix - 0.5, n) if n else np.empty(0))
+    return table
+
+
+def draw_stars(shape, stars: pd.DataFrame, half_widths, psf, pixel_scale: float,
+               noise_sigma: float) -> np.ndarray:
+    """Noiseless image of point sources: the PSF with each star's ``flux`` at (``x``, ``y``),
+    pixel response included, on stamps of half-width ``half_widths`` pixels (as
+    :func:`draw_galaxies`). ``psf``: one GSObject, or a sequence of one per star (the PSF at
+    its position). Returns a (ny, nx) float64 array."""
+    ny, nx = shape
+    image = galsim.ImageD(galsim.BoundsI(0, nx - 1, 0, ny - 1), scale=pixel_scale)
+    cols = [stars[c].to_numpy() for c in ("x", "y", "flux")]
+    tiers = gsparams_index(cols[2] / noise_sigma)
+    psfs = [psf] * len(stars) if isinstance(psf, galsim.GSObject) else list(psf)
+    if len(psfs) != len(stars):
+        raise ValueError(f"draw_stars: {len(psfs)} PSFs for {len(stars)} stars")
+    for x, y, flux, h, tier, star_psf in zip(*cols, half_widths, tiers, psfs):
+        ix, iy = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
+        bounds = galsim.BoundsI(ix - h, ix + h, iy - h, iy + h)
+        overlap = bounds & image.bounds
+        if not overlap.isDefined():
+            continue
+        stamp = galsim.ImageD(bounds, scale=pixel_scale)
+        draw_finite(star_psf.withGSParams(GSPARAMS_TIERS[tier][1]).withFlux(flux), stamp,
+                    center=galsim.PositionD(x, y), method="auto")
+        image[overlap] += stamp[overlap]
+    return image.array
+
+
 def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
                   pixel_scale: float, noise_sigma: float, shear=(0.0, 0.0)) -> np.ndarray:
     """Noiseless image of the galaxies ``gals`` convolved with ``psf``, one stamp each.
@@ -308,6 +356,8 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
                             faint_mag_limit=cfg.faint_mag_limit, faint_slope=cfg.faint_slope)
     gals = field_layout(cfg, setup, population, rng)
     noise_image = rng.standard_normal(shape) * sigma if noise else 0.0
+    # Drawn after the galaxies and the noise, so switching stars on leaves both unchanged.
+    stars = field_stars(cfg, setup, rng)
     base_psf = dataclasses.replace(setup.psf, e1=cfg.psf_e1, e2=cfg.psf_e2,
                                    size_scale=cfg.psf_size_scale)
     variation = PSFVariation.from_dict(cfg.psf_variation)
@@ -316,6 +366,11 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     half = stamp_half_widths(gals, base_psf if variation is None else
                              variation.extremes(base_psf, cfg.image_size), p, sigma,
                              setup.max_stamp_radius_arcsec, max_shear=abs(cfg.shear))
+    if len(stars):
+        star_half = stamp_half_widths(stars.assign(r_half_arcsec=0.0, e1_int=0.0, e2_int=0.0),
+                                      base_psf if variation is None else
+                                      variation.extremes(base_psf, cfg.image_size), p, sigma,
+                                      setup.max_stamp_radius_arcsec)
     centre = (np.array(shape[::-1]) - 1) / 2.0
     phi = np.deg2rad(cfg.shear_angle_deg)
     g_unit = np.array([np.cos(2 * phi), np.sin(2 * phi)])
@@ -341,7 +396,7 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
                                               cfg.psf_model_delta_r2)
         psf_model = None
         if variation is None:
-            psf = true_psf.galsim()
+            psf = star_psf = true_psf.galsim()
         else:
             # Each galaxy with the PSF at its own (drawn) position; the exposure's model is
             # the PSFEx fit of the model PSF (true one plus the model errors) across the field.
@@ -349,11 +404,15 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
             signed = variation.with_sign(psf_sign)
             psf = [signed.spec_at(true_psf, x, y, cfg.image_size).galsim()
                    for x, y in zip(drawn["x"], drawn["y"])]
+            star_psf = [signed.spec_at(true_psf, x, y, cfg.image_size).galsim()
+                        for x, y in zip(stars["x"], stars["y"])]
             psf_model = varying_psf_model(model_psf, signed, int(cfg.image_size), float(p),
                                           int(oversampling), int(psf_stamp),
                                           int(cfg.psf_model_degree))
         image = draw_galaxies(shape, drawn, half, psf, p, sigma,
                               shear=(g1, g2)) + noise_image
+        if len(stars):
+            image = image + draw_stars(shape, stars, star_half, star_psf, p, sigma)
         if model_psf not in psf_images:
             psf_images[model_psf] = effective_psf_image(model_psf.galsim(), p, oversampling,
                                                         psf_stamp)
@@ -377,6 +436,11 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
             "n_galaxies": int(len(gals)),
         }
         truth = drawn.copy()
+        if cfg.star_density_arcmin2 > 0:
+            meta["n_stars"] = int(len(stars))
+            truth = pd.concat([truth.assign(star=False),
+                               stars.assign(r_half_arcsec=0.0, sersic_n=np.nan, e1_int=0.0,
+                                            e2_int=0.0, star=True)], ignore_index=True)
         truth.insert(0, "gal_id", np.arange(len(truth), dtype=np.int64))
         if variation is not None:
             meta["psf_varying"] = True
