@@ -19,7 +19,7 @@ __all__ = [
     "empty_catalogue", "validate_catalogue", "read_catalogue", "write_catalogue",
     "catalogue_parts",
     "require_columns", "DERIVED_COLUMNS", "nearest_neighbour_arcsec", "psf_chi_abs",
-    "with_derived_columns",
+    "with_derived_columns", "t_ratio", "star_candidate", "STAR_T_RATIO_MAX",
 ]
 
 MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
@@ -230,8 +230,39 @@ def psf_chi_abs(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
     return np.hypot(cat["psf_chi1"].to_numpy(float), cat["psf_chi2"].to_numpy(float))
 
 
+def t_ratio(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
+    """T_ratio = T_pix2 / psf_T_pix2: the weighted size of the detection over that of the
+    PSF it was measured with (the reconvolution PSF of MetaCalibration), both with the same
+    fixed weight. A point source is the PSF, so its T_ratio is 1 without noise; a resolved
+    galaxy's is larger (docs/method.md 12)."""
+    require_columns(cat, ("T_pix2", "psf_T_pix2"), source)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return cat["T_pix2"].to_numpy(float, na_value=np.nan) / \
+            cat["psf_T_pix2"].to_numpy(float, na_value=np.nan)
+
+
+#: Size cut of :func:`star_candidate`: T_ratio below this is taken for a star. Noise-free
+#: stars have T_ratio = 1.00; selected stars in the Euclid-like set-up reach 1.2 (noise and
+#: blends; 99.5th percentile), selected galaxies start at 2.2 there, at 1.16 in the ground
+#: set-up (sigma_w = 0.6"). The cut keeps a margin above the stars' tail: a star whose T_ratio
+#: straddles the cut enters some sheared catalogues and not others, and its large response
+#: then dominates R (seen at 1.1 on a small sample). docs/results.md, "Stars", for its effect.
+STAR_T_RATIO_MAX = 1.3
+
+
+def star_candidate(cat: pd.DataFrame, source: str = "catalogue",
+                   t_ratio_max: float = STAR_T_RATIO_MAX) -> np.ndarray:
+    """True for rows whose T_ratio is below ``t_ratio_max`` (a point-source size); False where
+    T_ratio is undefined (those rows are flagged anyway). The cut selects on observed size,
+    and it is applied to every mcal type on its own rows, so MetaCalibration's response
+    includes it (``bsm_ml.calibrate.Selection(reject_stars=True)``)."""
+    with np.errstate(invalid="ignore"):
+        return t_ratio(cat, source) < t_ratio_max
+
+
 #: Columns computed from a catalogue on request (name -> function of the catalogue).
-DERIVED_COLUMNS = {"nn_dist_arcsec": nearest_neighbour_arcsec, "psf_chi_abs": psf_chi_abs}
+DERIVED_COLUMNS = {"nn_dist_arcsec": nearest_neighbour_arcsec, "psf_chi_abs": psf_chi_abs,
+                   "T_ratio": t_ratio, "star": star_candidate}
 
 
 def with_derived_columns(cat: pd.DataFrame, columns, source: str = "catalogue") -> pd.DataFrame:

@@ -37,6 +37,14 @@ def test_select_cuts_each_row_on_its_own_values():
     assert select(cat, Selection(mag_column="mag")).sum() == 6
     # The Kron S/N when asked for (all 50 here, so rows 4 and 5 both pass).
     assert select(cat, Selection(snr_column="snr"))[4]
+    # Star rejection on T_ratio = T_pix2 / psf_T_pix2 (off by default; it needs the columns).
+    sizes = cat.assign(T_pix2=[3.0, 1.0, 1.29, 3.0, 3.0, 1.31, 3.0, 3.0, 3.0], psf_T_pix2=1.0)
+    np.testing.assert_array_equal(select(sizes, Selection()), expected)
+    no_stars = select(sizes, Selection(reject_stars=True))
+    np.testing.assert_array_equal(no_stars, np.array(expected) & [1, 0, 0, 1, 1, 1, 1, 1, 1])
+    assert select(sizes, Selection(reject_stars=True, star_t_ratio_max=1.2))[2]
+    with pytest.raises(CatalogueError, match="psf_T_pix2"):
+        select(cat.assign(T_pix2=1.0), Selection(reject_stars=True))
 
 
 def test_ramped_cuts_weigh_rows_linearly_about_the_cut():

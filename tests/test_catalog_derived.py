@@ -37,3 +37,35 @@ def test_derived_columns_are_added_on_request_and_need_their_inputs():
     assert with_derived_columns(cat, ["mag_w"]) is cat
     with pytest.raises(CatalogueError, match="pixel_scale"):
         with_derived_columns(cat.drop(columns="pixel_scale"), ["nn_dist_arcsec"], "cat.parquet")
+
+
+def test_t_ratio_is_one_for_the_psf_itself_and_flags_point_sources():
+    """A star drawn at the image scale, measured like a detection, against the PSF measured
+    from its 5x oversampled effective-PSF image (as MetaDetection does): T_ratio = 1; a galaxy
+    (PSF x exponential) is larger; the star candidate follows the documented cut."""
+    import galsim
+
+    from bsm_ml.catalog import STAR_T_RATIO_MAX, star_candidate, t_ratio
+    from bsm_ml.measure import measure_psf, measure_stamps
+
+    scale = 0.1
+    psf = galsim.Airy(lam=800, diam=1.2, obscuration=0.3, scale_unit=galsim.arcsec)
+    psf = psf.shear(g1=0.05)
+    objects = {"star": psf, "galaxy": galsim.Convolve(psf, galsim.Exponential(
+        half_light_radius=0.2))}
+    stamps = np.stack([o.withFlux(100.0).drawImage(nx=41, ny=41, scale=scale).array
+                       for o in objects.values()])
+    shapes = measure_stamps(stamps, pixel_scale=scale, sigma_w_arcsec=0.2)
+    eff = galsim.Convolve(psf, galsim.Pixel(scale)).drawImage(
+        nx=205, ny=205, scale=scale / 5, method="no_pixel").array
+    psf_cols = measure_psf(eff / eff.sum(), psf_pixel_scale=scale / 5, image_pixel_scale=scale,
+                           sigma_w_arcsec=0.2)
+    cat = pd.DataFrame({"T_pix2": shapes["T_pix2"].to_numpy(),
+                        "psf_T_pix2": psf_cols["psf_T_pix2"]})
+    ratio = t_ratio(cat)
+    assert ratio[0] == pytest.approx(1.0, abs=2e-3)
+    assert ratio[1] > 1.5 * STAR_T_RATIO_MAX
+    assert star_candidate(cat).tolist() == [True, False]
+    nan = pd.DataFrame({"T_pix2": [np.nan], "psf_T_pix2": [1.0]})
+    assert not star_candidate(nan)[0]
+    assert "T_ratio" in with_derived_columns(cat, ["T_ratio", "star"])

@@ -26,7 +26,13 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from bsm_ml.catalog import MCAL_TYPES, CatalogueError, require_columns
+from bsm_ml.catalog import (
+    MCAL_TYPES,
+    STAR_T_RATIO_MAX,
+    CatalogueError,
+    require_columns,
+    star_candidate,
+)
 
 __all__ = ["Selection", "select", "selection_weight", "require_selected",
            "add_selection_arguments", "selection_from_args"]
@@ -58,6 +64,11 @@ class Selection:
     snr_ramp : float
         Full width, in ln(S/N), of the ramp replacing the S/N cut (0.2: S/N from 0.905 to
         1.105 times ``snr_min``); 0 keeps it sharp.
+    reject_stars : bool
+        Also reject rows with T_ratio = T_pix2 / psf_T_pix2 < ``star_t_ratio_max``, the size of
+        a point source (``bsm_ml.catalog.star_candidate``; docs/method.md 12). Off by default.
+    star_t_ratio_max : float
+        The size cut of ``reject_stars`` (default ``bsm_ml.catalog.STAR_T_RATIO_MAX``).
     """
 
     mag_min: float = 20.0
@@ -68,6 +79,8 @@ class Selection:
     snr_column: str = "snr_w"
     mag_ramp: float = 0.0
     snr_ramp: float = 0.0
+    reject_stars: bool = False
+    star_t_ratio_max: float = STAR_T_RATIO_MAX
 
     def __post_init__(self):
         if not self.mag_min < self.mag_max:
@@ -76,6 +89,9 @@ class Selection:
         for name in ("mag_ramp", "snr_ramp"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"Selection: {name} must be >= 0, got {getattr(self, name)!r}")
+        if not self.star_t_ratio_max > 0:
+            raise ValueError(f"Selection: star_t_ratio_max must be > 0, got "
+                             f"{self.star_t_ratio_max!r}")
         if int(self.flags) != self.flags or self.flags < 0:
             raise ValueError(f"Selection: flags must be a non-negative integer bit mask, "
                              f"got {self.flags!r}")
@@ -88,7 +104,8 @@ class Selection:
     @property
     def columns(self) -> tuple[str, ...]:
         """Catalogue columns the cut reads."""
-        return (self.mag_column, self.snr_column, "flags")
+        return (self.mag_column, self.snr_column, "flags") + (
+            ("T_pix2", "psf_T_pix2") if self.reject_stars else ())
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Selection":
@@ -144,6 +161,8 @@ def selection_weight(cat: pd.DataFrame, selection: Selection = Selection()) -> n
               * _ramp(selection.mag_max - mag, selection.mag_ramp)
               * _ramp(log_snr, selection.snr_ramp))
     good = np.isfinite(mag) & np.isfinite(snr) & ((flags & ~np.int64(selection.flags)) == 0)
+    if selection.reject_stars:
+        good &= ~star_candidate(cat, t_ratio_max=selection.star_t_ratio_max)
     return np.where(good, weight, 0.0)
 
 
@@ -171,13 +190,18 @@ def add_selection_arguments(parser) -> None:
     g.add_argument("--snr-ramp", type=float,
                    help="full width in ln(S/N) of a linear ramp replacing the S/N cut "
                         "(default 0: sharp)")
+    g.add_argument("--reject-stars", action="store_true", default=None,
+                   help="reject rows with T_ratio = T_pix2 / psf_T_pix2 below "
+                        "--star-t-ratio-max (point sources; default off)")
+    g.add_argument("--star-t-ratio-max", type=float,
+                   help=f"size cut of --reject-stars (default {d.star_t_ratio_max})")
 
 
 def selection_from_args(args) -> Selection:
     """The Selection given by the options of ``add_selection_arguments``."""
     sel = Selection.from_yaml(args.selection) if args.selection else Selection()
     keys = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
-            "snr_ramp")
+            "snr_ramp", "reject_stars", "star_t_ratio_max")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     return dataclasses.replace(sel, **overrides)
 
