@@ -167,3 +167,66 @@ def test_paired_changes_cancel_the_noise_the_points_share():
     with pytest.raises(ValueError, match="different fields"):
         paired_bias_replicates([ref, ref[ref.field_id != ref.field_id.iloc[0]]], b=1.0,
                                n_boot=10, rng=np.random.default_rng(0))
+
+
+def _observed(cat):
+    """``cat`` as observed data: no shear or PSF-sign truth."""
+    cat = cat.assign(true_g1=np.nan, true_g2=np.nan)
+    cat["psf_sign"] = pd.array([pd.NA] * len(cat), dtype="Int64")
+    return cat
+
+
+def test_one_field_gives_undefined_errors_with_the_reason():
+    """A bootstrap over one field resamples the sample itself: the replicates' spread (0) is no
+    error. Every error is undefined ("one field"), never 0, with a warning, in the table and
+    the dict (NaN; reasons)."""
+    cat = synthetic_catalogue(np.random.default_rng(40), 1, 300, m_true=M_TRUE)
+    with pytest.warns(UserWarning, match="error undefined for m1: one field"):
+        r = bias(cat, n_boot=50, rng=np.random.default_rng(0))
+    assert np.isfinite(r.m1) and np.isnan(r.m1_err) and np.isnan(r.c1_err)
+    assert r.reasons["m1_err"] == r.reasons["c1_err"] == "one field"
+    assert r.reasons["m2"] == "no +g/-g variants along g2"
+    table = r.table()
+    assert "+- undefined (one field)" in table and "nan" not in table.lower()
+    assert "m2       undefined (no +g/-g variants along g2)" in table
+
+
+def test_errors_undefined_in_too_many_resamples_say_so():
+    """Fields alternately sheared along g1 and g2 (as simulate --default): m = (m1 + m2) / 2
+    needs a field of each in the resample; with 3 fields (two along g1) (2/3)^3 + (1/3)^3 = 33%
+    of the resamples lack one (4 fields: 12%, also above the 10% allowed)."""
+    cat = synthetic_catalogue(np.random.default_rng(41), 3, 100, m_true=M_TRUE,
+                              shear=np.array([[0.01, 0.0], [0.0, 0.01], [0.01, 0.0]]))
+    with pytest.warns(UserWarning, match="m: undefined in"):
+        r = bias(cat, n_boot=200, rng=np.random.default_rng(0))
+    assert np.isfinite(r.m) and np.isnan(r.m_err)
+    assert r.reasons["m_err"].startswith("undefined in 3") and "of 3 fields" in r.reasons["m_err"]
+    assert "m        " + f"{r.m:.4e} +- undefined (undefined in" in r.table()
+
+
+def test_patch_ids_follow_the_position_and_patch_size():
+    from bsm_ml.calibrate.patches import patch_ids
+
+    cat = pd.DataFrame({"field_id": pd.array(["f1", "f1", "f1", None], dtype="string"),
+                        "exposure_id": ["e1", "e1", "e2", "e3"], "x": [0.0, 149.9, 150.0, np.nan],
+                        "y": [10.0, 299.0, 301.0, 5.0], "pixel_scale": 0.1})
+    assert patch_ids(cat, 15.0).tolist() == ["f1:0:0", "f1:0:1", "f1:1:2", "e3:-1:0"]
+    with pytest.raises(ValueError, match="patch size"):
+        patch_ids(cat, 0.0)
+
+
+def test_patch_bootstrap_error_of_one_field_matches_the_scatter_over_realisations():
+    """Observed data, one field each: the bootstrap over 15" patches (36 of them) gives the
+    error of c1, checked against the scatter of c1 over 30 independent realisations (tolerance
+    3 x the scatter's own relative error, 1 / sqrt(2 (k - 1)) = 0.13)."""
+    k = 30
+    c, c_err, n_units = np.empty(k), np.empty(k), set()
+    for i in range(k):
+        cat = _observed(synthetic_catalogue(np.random.default_rng(500 + i), 1, 600,
+                                            shear=(0.0, 0.0), variants=(), c_true=C_TRUE))
+        r = bias(cat, b=1.0, n_boot=200, rng=np.random.default_rng(i), patch_arcsec=15.0)
+        c[i], c_err[i] = r.c1, r.c1_err
+        n_units.add(r.n_fields)
+    assert n_units == {36} and r.resampling == "patches of 15 arcsec"
+    assert abs(c_err.mean() / c.std(ddof=1) - 1) < 3 / np.sqrt(2 * (k - 1))
+    assert "patches of 15 arcsec" in r.table()

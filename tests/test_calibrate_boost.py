@@ -108,3 +108,49 @@ def test_bins_with_edges_and_bad_input():
     assert set(boost(cat, n_boot=10, rng=rng).to_dict()) >= {
         "b_sm", "b_sm_err", "b_sm_1", "b_sm_1_err", "b_sm_2", "b_sm_2_err", "c_b0", "c_b0_err",
         "c_b1", "c_b1_err", "c_bsm", "c_bsm_err", "n"}
+
+
+def test_one_field_boost_error_is_undefined_not_zero():
+    cat = synthetic_catalogue(np.random.default_rng(50), 1, 300, b_true=1.2)
+    with pytest.warns(UserWarning, match="b_sm: one field"):
+        r = boost(cat, n_boot=50, rng=np.random.default_rng(0))
+    assert np.isfinite(r.b_sm) and np.isnan(r.b_sm_err) and r.reasons["b_sm_err"] == "one field"
+    assert "+- undefined (one field)" in r.table() and "0.0000" not in r.table()
+
+
+def test_undetermined_b_sm_and_c_zero_by_construction_are_reported():
+    """PSF anisotropy along component 1 only, and no PSF-sign variants: b_sm = X1 / Y1 nulls
+    c1 exactly, so c1(b_sm) = 0 is no measurement. With a 100x smaller anisotropy Y1 is
+    noise-dominated and b_sm (error >> 1) is undetermined."""
+    kw = dict(b_true=1.2, variants=("shear_sign", "rotation"))
+    cat = synthetic_catalogue(np.random.default_rng(51), 6, 300, psf_e=(0.03, 0.0), **kw)
+    with pytest.warns(UserWarning, match="zero by construction"):
+        r = boost(cat, n_boot=100, rng=np.random.default_rng(0))
+    assert np.isnan(r.c_bsm[0]) and r.reasons["c_bsm[0]"].startswith("zero by construction")
+    assert np.isfinite(r.c_bsm[1]) and np.isfinite(r.c_b1[0])
+    assert "c1 = undefined (zero by construction" in r.table()
+    assert "b_sm" not in r.reasons
+    weak = synthetic_catalogue(np.random.default_rng(51), 6, 300, psf_e=(3e-4, 0.0), **kw)
+    with pytest.warns(UserWarning, match="undetermined"):
+        r = boost(weak, n_boot=100, rng=np.random.default_rng(0))
+    assert r.b_sm_err > 1 and "does not constrain b_sm" in r.reasons["b_sm"]
+    assert "UNDETERMINED" in r.table()
+
+
+def test_bins_below_the_response_floor_are_marked_unreliable():
+    from bsm_ml.calibrate.boost import RESPONSE_FLOOR, bin_reliability
+
+    cat = synthetic_catalogue(np.random.default_rng(52), 8, 300, b_true=1.2)
+    t = boost_in_bins(cat, "mag_w", 3, n_boot=50, rng=np.random.default_rng(0))
+    assert t["reliable"].all() and (t["unreliable_reason"] == "").all()
+    assert (t["R11_b1"] > 1).all()               # the synthetic response is about 1.5
+    # The demo's brightest bin (R22 = -0.24 +- 0.44), a bin just below the floor, an
+    # undetermined b_sm, and a good bin.
+    demo = t.iloc[[0, 0, 0, 0]].reset_index(drop=True)
+    demo.loc[0, "R22_b1"] = -0.24
+    demo.loc[1, "R11_b1"] = 0.99 * RESPONSE_FLOOR
+    demo.loc[2, "b_sm_err"] = 3706.0
+    reliable, reason = bin_reliability(demo)
+    assert reliable.tolist() == [False, False, False, True]
+    assert "R22 = -0.24" in reason[0] and "below the floor" in reason[1]
+    assert "b_sm undetermined" in reason[2] and reason[3] == ""

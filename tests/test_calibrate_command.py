@@ -81,3 +81,37 @@ def test_bad_input_gives_a_clear_error(main, catalogue, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["boost", str(good), "--bins", "mag_w"])
     assert main(["bias", str(tmp_path / "missing.parquet")]) == 2
+
+
+def test_undefined_statistics_print_and_serialise_with_their_reason(main, tmp_path, capsys):
+    """One field: no error can be estimated; the table says "undefined (one field)" and the
+    JSON has null with the reason under "reasons". --patch-arcsec gives errors from patches."""
+    cat = synthetic_catalogue(np.random.default_rng(31), 1, 400, b_true=1.2)
+    path = tmp_path / "one.parquet"
+    write_catalogue(cat, path)
+    out = tmp_path / "bias.json"
+    with pytest.warns(UserWarning, match="one field"):
+        assert main(["bias", str(path), "--json", str(out), "--n-boot", "20"]) == 0
+    printed = capsys.readouterr().out
+    assert "+- undefined (one field)" in printed and "nan" not in printed.lower()
+    d = json.loads(out.read_text())
+    assert d["m_err"] is None and d["reasons"]["m_err"] == "one field"
+    assert d["m2"] is None and d["reasons"]["m2"] == "no +g/-g variants along g2"
+    out = tmp_path / "boost.json"
+    with pytest.warns(UserWarning, match="one field"):
+        assert main(["boost", str(path), "--json", str(out), "--n-boot", "20",
+                     "--bins", "mag_w:2"]) == 0
+    printed = capsys.readouterr().out
+    assert "b_sm = " in printed and "+- undefined (one field)" in printed
+    assert "+- 0.0000" not in printed
+    d = json.loads(out.read_text())
+    assert d["b_sm_err"] is None and d["reasons"]["b_sm_err"] == "one field"
+    bins = pd.read_csv(tmp_path / "boost_bins.csv")
+    assert {"reliable", "unreliable_reason", "R11_b1", "R22_b1"} <= set(bins.columns)
+    # Patches of 20": errors defined.
+    assert main(["bias", str(path), "--json", str(out), "--n-boot", "20",
+                 "--patch-arcsec", "20"]) == 0
+    d = json.loads(out.read_text())
+    assert d["m1_err"] > 0 and d["resampling"] == "patches of 20 arcsec"
+    assert main(["bias", str(path), "--patch-arcsec", "-1"]) == 2
+    assert "--patch-arcsec" in capsys.readouterr().err

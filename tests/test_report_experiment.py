@@ -196,3 +196,30 @@ def test_every_experiment_runs_at_quick_size(path, tmp_path, monkeypatch):
     assert len(table) > 0 and np.isfinite(numeric.to_numpy()).any()
     for col in [c for c in numeric.columns if c.endswith("_err")]:
         assert (numeric[col].dropna() >= 0).all()
+
+
+def test_binned_plot_marks_unreliable_bins_instead_of_dropping_them(tmp_path, monkeypatch):
+    """A bin with reliable = False (response below the floor: m = -23.1 in the demo) is drawn
+    as an open marker clipped to the reliable bins' range and named in the legend."""
+    import pandas as pd
+
+    from bsm_ml.report import plots
+
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)
+    n = 4
+    table = pd.DataFrame({"label": "all", "mean": np.arange(n, dtype=float),
+                          "b_sm": 1.0, "b_sm_err": 0.01, "c1_b0": 1e-3, "c1_b0_err": 1e-4,
+                          "c1_b1": 1e-4, "c1_b1_err": 1e-4, "c1_bscalar": 0.0,
+                          "c1_bscalar_err": 1e-4, "m_bsm": [-23.1, 1e-3, -2e-3, 5e-4],
+                          "m_bsm_err": [0.2, 1e-3, 1e-3, 1e-3],
+                          "reliable": [False, True, True, True]})
+    plots.plot_binned(table, "mag_w", tmp_path / "bins.png")
+    ax = figures[0].axes[2]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any("unreliable" in s for s in labels)
+    drawn = np.concatenate([line.get_xdata() for line in ax.get_lines()
+                            if len(line.get_xdata())])
+    assert 0.0 in drawn                                    # the unreliable bin is on the plot
+    lo, hi = ax.get_ylim()
+    assert lo > -1 and hi < 1                              # clipped, the others stay visible

@@ -30,12 +30,14 @@ recomputed on the resampled sums.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pandas as pd
 
+from bsm_ml.calibrate.patches import with_patch_units
 from bsm_ml.calibrate.response import (
-    bootstrap_error,
+    bootstrap_error_with_reason,
     bootstrap_weights,
     shear_from_sums,
     sums_for,
@@ -43,7 +45,8 @@ from bsm_ml.calibrate.response import (
 from bsm_ml.calibrate.selection import Selection
 
 __all__ = ["BIAS_ESTIMATES", "BiasResult", "bias", "bias_from_sums",
-           "paired_bias_replicates"]
+           "paired_bias_replicates", "estimate_reasons", "format_value", "resampling_label",
+           "warn_undefined_errors"]
 
 
 def _pooled(sums: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -101,13 +104,47 @@ def bias_from_sums(sums: np.ndarray, classes: pd.DataFrame, step: float, b=None)
 BIAS_ESTIMATES = ("m1", "m2", "m", "c1", "c2", "c_psf1", "c_psf2", "R", "R11", "R22")
 
 
+def estimate_reasons(est: dict) -> dict:
+    """Why estimates of :func:`bias_from_sums` are undefined by the catalogue's variants:
+    {name: reason} for m1, m2, m (no shear-sign pair along a component) and c_psf1, c_psf2
+    (no PSF-sign variants)."""
+    out = {}
+    for a in (1, 2):
+        if not est[f"paired{a}"]:
+            out[f"m{a}"] = f"no +g/-g variants along g{a}"
+    if not (est["paired1"] or est["paired2"]):
+        out["m"] = "no shear-sign variants (observed data, or no true shear)"
+    if not est["psf_paired"]:
+        out["c_psf1"] = out["c_psf2"] = "no PSF-sign variants"
+    return out
+
+
+def resampling_label(patch_arcsec: float | None) -> str:
+    """The bootstrap unit in words: "fields" or "patches of P arcsec"."""
+    return "fields" if patch_arcsec is None else f"patches of {patch_arcsec:g} arcsec"
+
+
+def format_value(value: float, err: float, reasons: dict, name: str, digits: int = 4) -> str:
+    """``value +- err``, or "undefined (reason)" for either, from ``reasons`` ({name: why},
+    {name_err: why})."""
+    if not np.isfinite(value):
+        return f"undefined ({reasons.get(name, 'not finite')})"
+    text = f"{value:.{digits}e}"
+    if np.isfinite(err):
+        return f"{text} +- {err:.2e}"
+    return f"{text} +- undefined ({reasons.get(name + '_err', 'not finite')})"
+
+
 @dataclasses.dataclass
 class BiasResult:
     """m and c of a catalogue with bootstrap errors over fields (see the module docstring).
 
     Attributes ``m1, m2, m, c1, c2, c_psf1, c_psf2, R, R11, R22`` and their ``*_err``; ``N``
-    selected noshear rows, ``n_fields``, ``n_exposures``, ``n_boot``, ``b`` (the boost used:
-    a float, or "stored" for the catalogue's chi_corr columns, or "per-row").
+    selected noshear rows, ``n_fields`` (resampling units: fields or patches), ``n_exposures``,
+    ``n_boot``, ``b`` (the boost used: a float, or "stored" for the catalogue's chi_corr
+    columns, or "per-row"), ``resampling`` ("fields" or "patches of P arcsec") and ``reasons``:
+    {name: why} for every estimate or error that is undefined (NaN; null in JSON), e.g.
+    {"m_err": "one field", "c_psf1": "no PSF-sign variants"}.
     """
 
     m1: float
@@ -135,29 +172,40 @@ class BiasResult:
     n_exposures: int
     n_boot: int
     b: float | str
+    resampling: str = "fields"
+    reasons: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        """Plain JSON-serialisable dict (NaN for estimators the variants do not allow)."""
+        """Plain JSON-serialisable dict (NaN for undefined estimators; ``reasons`` says why)."""
         return dataclasses.asdict(self)
 
     def table(self) -> str:
-        """The result as a small text table."""
-        lines = [f"N = {self.N} selected noshear rows, {self.n_fields} fields, "
-                 f"{self.n_exposures} exposures, b = {self.b}, {self.n_boot} bootstrap "
-                 f"resamples of fields",
-                 f"{'':8s} {'value':>12s} {'error':>10s}"]
+        """The result as a small text table; undefined values and errors with their reason."""
+        lines = [f"N = {self.N} selected noshear rows, {self.n_exposures} exposures, b = "
+                 f"{self.b}; errors: {self.n_boot} bootstrap resamples of {self.resampling} "
+                 f"({self.n_fields})",
+                 f"{'':8s} value +- error"]
         for k in BIAS_ESTIMATES:
-            v, e = getattr(self, k), getattr(self, k + "_err")
-            if np.isfinite(v):
-                lines.append(f"{k:8s} {v:12.4e} {e:10.2e}")
+            lines.append(f"{k:8s} " + format_value(getattr(self, k), getattr(self, k + "_err"),
+                                                   self.reasons, k))
         return "\n".join(lines)
 
     def __str__(self) -> str:
         return self.table()
 
 
+def warn_undefined_errors(values: dict, reasons: dict, what: str) -> None:
+    """One warning naming the estimates that are defined but whose error is not."""
+    bad = {k: reasons[k + "_err"] for k in values if not k.endswith("_err")
+           and np.all(np.isfinite(values[k])) and k + "_err" in reasons}
+    if bad:
+        listed = "; ".join(f"{k}: {r}" for k, r in bad.items())
+        warnings.warn(f"{what}: error undefined for {listed}", UserWarning, stacklevel=3)
+
+
 def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
-         rng: np.random.Generator, source: str = "catalogue") -> BiasResult:
+         rng: np.random.Generator, source: str = "catalogue",
+         patch_arcsec: float | None = None) -> BiasResult:
     """m and c of ``cat`` with bootstrap errors over fields (docs/method.md 5, 6).
 
     Parameters
@@ -171,17 +219,35 @@ def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
         ``Selection()``; for sums, None or the cut they were made with).
     n_boot : bootstrap resamples of fields.
     rng : numpy Generator for the resampling.
+    patch_arcsec : None (resample fields) or the side of square patches that are resampled
+        instead (``bsm_ml.calibrate.patches``; for one field or observed data, docs/method.md 12).
+
+    Errors that cannot be estimated (one field, too few fields for the variants) are NaN with
+    the reason in ``reasons``, and a warning names them.
     """
-    sums, b_sums = sums_for(cat, b=b, selection=selection, source=source)
+    sums, b_sums = sums_for(with_patch_units(cat, patch_arcsec, source), b=b,
+                            selection=selection, source=source)
     est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step, b=b_sums)
-    values = {}
+    unit = "field" if patch_arcsec is None else "patch"
+    values, reasons = {}, estimate_reasons(est)
     for k in BIAS_ESTIMATES:
         v = est[k][..., 0]
-        values[k], values[k + "_err"] = float(v[0]), float(bootstrap_error(v))
+        err, why = bootstrap_error_with_reason(v, sums.n_fields, unit)
+        values[k], values[k + "_err"] = float(v[0]), float(err)
+        if not np.isfinite(v[0]):
+            reasons.setdefault(k, "not finite (zero response?)")
+            reasons[k + "_err"] = reasons[k]
+        elif why:
+            reasons[k + "_err"] = why
+        else:
+            reasons.pop(k, None)
+    if n_boot >= 2:     # n_boot < 2 asks for no errors: nothing to warn about
+        warn_undefined_errors({k: values[k] for k in BIAS_ESTIMATES}, reasons, source)
     n = int(round(sums.component("n", mcal="noshear")[..., 0].sum()))
     b_label = sums.boost if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
-                      n_boot=n_boot, b=b_label)
+                      n_boot=n_boot, b=b_label, resampling=resampling_label(patch_arcsec),
+                      reasons=reasons)
 
 
 def paired_bias_replicates(cats: list, *, b, selection: Selection | None = None, n_boot: int,

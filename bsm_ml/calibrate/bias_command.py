@@ -3,7 +3,9 @@
 CAT is a catalogue Parquet file or a partitioned Parquet directory (``bsm-ml metadetect``
 output), or a reduced table or a directory of them (``bsm_ml.calibrate.reduced``, e.g. an
 experiment's ``fields/`` directory): both give identical numbers. The table goes to stdout,
-the full result optionally to a JSON file.
+the full result optionally to a JSON file. Estimates and errors that are undefined print as
+"undefined (reason)" and are null in the JSON, with the reason under ``reasons``;
+``--patch-arcsec`` resamples spatial patches instead of fields (catalogues only).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from bsm_ml.calibrate.reduced import is_reduced, read_reduced
 from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_args
 from bsm_ml.catalog import read_catalogue
 
-__all__ = ["add_arguments", "run", "add_common_arguments", "write_json", "read_input"]
+__all__ = ["add_arguments", "run", "add_common_arguments", "check_common_arguments",
+           "write_json", "read_input"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,6 +37,10 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-boot", type=int, default=500,
                    help="bootstrap resamples of fields (default 500)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    p.add_argument("--patch-arcsec", type=float, default=None, metavar="P",
+                   help="resample square patches of P arcsec instead of fields (for one field "
+                        "or observed data without matched variants; P much larger than a "
+                        "galaxy, docs/method.md 12). Default: fields")
     add_selection_arguments(p)
 
 
@@ -73,7 +80,7 @@ def read_input(args):
     sums = read_reduced(args.catalogue)
     given = args.selection or any(getattr(args, k, None) is not None for k in (
         "mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
-        "snr_ramp"))
+        "snr_ramp", "reject_stars", "star_t_ratio_max"))
     if given and selection != sums.selection:
         raise ValueError(f"{args.catalogue}: reduced with the selection "
                          f"{sums.selection.to_dict()}, not {selection.to_dict()}; give no "
@@ -81,12 +88,21 @@ def read_input(args):
     return sums, sums.selection
 
 
-def run(args) -> int:
+def check_common_arguments(args) -> None:
+    """One-line errors for bad values of the options of :func:`add_common_arguments`."""
     if args.n_boot < 2:
         raise ValueError(f"--n-boot must be >= 2, got {args.n_boot}")
+    if args.patch_arcsec is not None and not (math.isfinite(args.patch_arcsec)
+                                              and args.patch_arcsec > 0):
+        raise ValueError(f"--patch-arcsec must be a positive number, got {args.patch_arcsec}")
+
+
+def run(args) -> int:
+    check_common_arguments(args)
     data, selection = read_input(args)
     result = bias(data, b=args.boost, selection=selection, n_boot=args.n_boot,
-                  rng=np.random.default_rng(args.seed), source=str(args.catalogue))
+                  rng=np.random.default_rng(args.seed), source=str(args.catalogue),
+                  patch_arcsec=args.patch_arcsec)
     print(result.table())
     if args.json:
         write_json(args.json, {"catalogue": str(args.catalogue), "selection":

@@ -30,15 +30,23 @@ in which b_sm is re-estimated in every resample.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.bias import bias_from_sums
+from bsm_ml.calibrate.bias import (
+    bias_from_sums,
+    estimate_reasons,
+    format_value,
+    resampling_label,
+    warn_undefined_errors,
+)
+from bsm_ml.calibrate.patches import with_patch_units
 from bsm_ml.calibrate.response import (
     CHI,
     PSM_P,
-    bootstrap_error,
+    bootstrap_error_with_reason,
     component,
     reduce_catalogue,
     sums_for,
@@ -46,13 +54,30 @@ from bsm_ml.calibrate.response import (
 from bsm_ml.calibrate.selection import Selection, select
 from bsm_ml.catalog import CatalogueError, require_columns
 
-__all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins", "bin_rows"]
+__all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins", "bin_rows",
+           "bin_reliability", "zero_by_construction", "B_SM_ERR_MAX", "RESPONSE_FLOOR"]
 
 
 #: A component whose mean P^sm p is below this fraction of the larger one, or below the
 #: absolute floor (dimensionless; a round PSF gives ~1e-17 from rounding), is not informative.
 RELATIVE_ANISOTROPY_FLOOR = 1e-6
 ABSOLUTE_ANISOTROPY_FLOOR = 1e-9
+
+#: b_sm whose bootstrap error exceeds this is reported as undetermined: the sample's PSF
+#: anisotropy does not tell b = 0 (no correction) from b = 1 (KSB) apart.
+B_SM_ERR_MAX = 1.0
+
+#: c at b_sm on the sample b_sm was fitted to is zero by construction (b_sm nulls it) when
+#: every replicate is below this fraction of the uncorrected |c| (rounding: 1e-16 relative).
+ZERO_BY_CONSTRUCTION_RTOL = 1e-9
+
+#: A bin whose response R11 or R22 (at b = 1) is below this is marked unreliable: a ratio
+#: <chi> / R with R near 0 (or negative: the selection of that bin responds against the shear)
+#: is not a shear estimate. Selected galaxies have R ~ 0.3-0.6 in the set-ups of
+#: docs/method.md 6; the demo's brightest bin had R22 = -0.24 +- 0.44.
+RESPONSE_FLOOR = 0.1
+
+_ZERO = "zero by construction (b_sm is fitted to null it on this sample)"
 
 
 def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
@@ -91,7 +116,8 @@ def boost_from_sums(sums: np.ndarray, classes: pd.DataFrame) -> dict:
 
 def _estimates(sums: np.ndarray, classes: pd.DataFrame, step: float,
                b_scalar: np.ndarray | None = None) -> tuple[dict, str]:
-    """Boost, and m, c, c_psf at b = 0, 1, b_sm (and ``b_scalar`` if given), per replicate.
+    """Boost, and m, c, c_psf at b = 0, 1, b_sm (and ``b_scalar`` if given), and the response
+    R11, R22 at b = 1, per replicate.
 
     Returns ({name: array (..., n_bins)}, method of the boost).
     """
@@ -102,7 +128,8 @@ def _estimates(sums: np.ndarray, classes: pd.DataFrame, step: float,
         bs["bscalar"] = b_scalar
     for label, b in bs.items():
         est = bias_from_sums(sums, classes, step, b=b)
-        for k in ("c1", "c2", "c_psf1", "c_psf2", "m"):
+        for k in ("c1", "c2", "c_psf1", "c_psf2", "m") + (("R11", "R22") if label == "b1"
+                                                           else ()):
             out[f"{k}_{label}"] = est[k]
     return out, bst["method"]
 
@@ -142,51 +169,122 @@ class BoostResult:
     n: int
     n_fields: int
     n_boot: int
+    resampling: str = "fields"
+    reasons: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        """Plain dict; NaN (JSON null) where undefined, with the reason in ``reasons`` (keys
+        like "b_sm_err", "c_bsm[0]"; "b_sm" when b_sm is undetermined)."""
         return dataclasses.asdict(self)
 
+    def _pair(self, key: str, a: int) -> str:
+        v, e = getattr(self, key)[a], getattr(self, key + "_err")[a]
+        name = f"{key}[{a}]"
+        reasons = {name: self.reasons.get(name), name + "_err": self.reasons.get(name + "_err")}
+        return format_value(v, e, {k: r for k, r in reasons.items() if r}, name, digits=3)
+
     def table(self) -> str:
-        lines = [f"b_sm = {self.b_sm:.4f} +- {self.b_sm_err:.4f}  (b_sm,1 = {self.b_sm_1:.4f} +- "
-                 f"{self.b_sm_1_err:.4f}, b_sm,2 = {self.b_sm_2:.4f} +- {self.b_sm_2_err:.4f}; "
-                 f"{self.method}; n = {self.n}, {self.n_fields} fields)",
-                 f"{'b':>6s} {'c1':>11s} {'err':>9s} {'c2':>11s} {'err':>9s}"]
+        b_sm = format_value(self.b_sm, self.b_sm_err, self.reasons, "b_sm")
+        if "b_sm" in self.reasons and np.isfinite(self.b_sm):
+            b_sm += f"  UNDETERMINED ({self.reasons['b_sm']})"
+        lines = [f"b_sm = {b_sm}",
+                 f"b_sm,1 = {format_value(self.b_sm_1, self.b_sm_1_err, self.reasons, 'b_sm_1')}"
+                 f", b_sm,2 = {format_value(self.b_sm_2, self.b_sm_2_err, self.reasons, 'b_sm_2')}",
+                 f"({self.method}; n = {self.n}; errors: {self.n_boot} bootstrap resamples of "
+                 f"{self.resampling} ({self.n_fields}))"]
         for name, label in (("b0", "0"), ("b1", "1"), ("bsm", "b_sm")):
             for prefix in ("c", "c_psf"):
-                v, e = getattr(self, f"{prefix}_{name}"), getattr(self, f"{prefix}_{name}_err")
-                if np.isfinite(v).all():
-                    tag = label if prefix == "c" else f"{label} psf"
-                    lines.append(f"{tag:>10s} {v[0]:11.3e} {e[0]:9.2e} {v[1]:11.3e} "
-                                 f"{e[1]:9.2e}")
-        if np.isfinite(self.m_b0):
-            lines.append(f"m(b=0) = {self.m_b0:.3e} +- {self.m_b0_err:.1e}, "
-                         f"m(b_sm) = {self.m_bsm:.3e} +- {self.m_bsm_err:.1e}")
+                key = f"{prefix}_{name}"
+                if self.reasons.get(f"{key}[0]") == "no PSF-sign variants":
+                    continue
+                lines.append(f"{prefix}(b = {label}): c1 = {self._pair(key, 0)}; "
+                             f"c2 = {self._pair(key, 1)}")
+        for key, label in (("m_b0", "m(b=0)"), ("m_bsm", "m(b_sm)")):
+            if np.isfinite(getattr(self, key)):
+                lines.append(f"{label} = " + format_value(getattr(self, key),
+                                                          getattr(self, key + "_err"),
+                                                          self.reasons, key, digits=3))
         return "\n".join(lines)
 
     def __str__(self) -> str:
         return self.table()
 
 
+def zero_by_construction(replicates: np.ndarray, uncorrected: np.ndarray) -> np.ndarray:
+    """True where every replicate (axis 0) of a c at b_sm is rounding noise next to the
+    uncorrected c of the same replicates: b_sm was fitted to null it, so it measures nothing."""
+    with np.errstate(invalid="ignore"):
+        scale = np.nanmax(np.abs(uncorrected), axis=0)
+        return (np.isfinite(replicates).all(axis=0)
+                & (np.abs(replicates) <= ZERO_BY_CONSTRUCTION_RTOL * scale).all(axis=0)
+                & (scale > 0))
+
+
 def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
-          rng: np.random.Generator, source: str = "catalogue") -> BoostResult:
+          rng: np.random.Generator, source: str = "catalogue",
+          patch_arcsec: float | None = None) -> BoostResult:
     """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors.
 
     ``cat``: a catalogue DataFrame or its ``CatalogueSums`` (e.g. from reduced tables; the
     same numbers: every b here is applied to the sums). ``selection`` as in ``bias``.
+    ``patch_arcsec``: resample square patches of that side instead of fields
+    (``bsm_ml.calibrate.patches``). Undefined values and errors are NaN with their reason in
+    ``reasons``; b_sm with an error above ``B_SM_ERR_MAX`` is flagged undetermined there, and
+    a c at b_sm that is zero by construction is NaN with that reason; each with a warning.
     """
-    sums, _ = sums_for(cat, b=0.0, selection=selection, source=source)
+    sums, _ = sums_for(with_patch_units(cat, patch_arcsec, source), b=0.0,
+                       selection=selection, source=source)
     est, method = _estimates(sums.resampled(n_boot, rng), sums.classes, sums.step)
-    val = {k: (float(v[0, 0]), float(bootstrap_error(v[:, 0]))) for k, v in est.items()}
-    out = {}
+    unit = "field" if patch_arcsec is None else "patch"
+    variant_reasons = estimate_reasons(bias_from_sums(sums.data[None], sums.classes,
+                                                      sums.step, b=0.0))
+    reasons, out = {}, {}
+    for k, v in est.items():
+        v = v[:, 0]
+        err, why = bootstrap_error_with_reason(v, sums.n_fields, unit)
+        if k.startswith(("c", "m")):
+            prefix, label = k.rsplit("_", 1)
+            kind = prefix[:-1] if prefix[-1] in "12" else prefix
+            name = f"{kind}_{label}" + (f"[{int(prefix[-1]) - 1}]" if kind != "m" else "")
+            base = {"c_psf": "c_psf1", "c": "c1", "m": "m"}[kind]
+            if base in variant_reasons and not np.isfinite(v[0]):
+                reasons[name] = variant_reasons[base]
+            elif label == "bsm" and kind != "m" and zero_by_construction(
+                    v, est[f"{prefix}_b0"][:, 0]):
+                reasons[name] = _ZERO
+                v = np.full_like(v, np.nan)
+                err = np.nan
+        else:
+            name = k
+        if not np.isfinite(v[0]):
+            reasons.setdefault(name, "not finite (no PSF anisotropy?)")
+            reasons[name + "_err"] = reasons[name]
+        elif why:
+            reasons[name + "_err"] = why
+        out[k] = (float(v[0]), float(err))
+    values = {}
     for k in ("b_sm", "b_sm_1", "b_sm_2", "m_b0", "m_bsm"):
-        out[k], out[k + "_err"] = val[k]
+        values[k], values[k + "_err"] = out[k]
     for label in ("b0", "b1", "bsm"):
         for prefix in ("c", "c_psf"):
             key = f"{prefix}_{label}"
-            pair = [val[f"{prefix}{a}_{label}"] for a in "12"]
-            out[key], out[key + "_err"] = [p[0] for p in pair], [p[1] for p in pair]
-    return BoostResult(**out, method=method, n=int(round(sums.component("n", mcal="noshear").sum())),
-                       n_fields=sums.n_fields, n_boot=n_boot)
+            pair = [out[f"{prefix}{a}_{label}"] for a in "12"]
+            values[key], values[key + "_err"] = [p[0] for p in pair], [p[1] for p in pair]
+    if values["b_sm_err"] > B_SM_ERR_MAX:     # False for an undefined (NaN) error
+        reasons["b_sm"] = (f"error {values['b_sm_err']:.3g} > {B_SM_ERR_MAX:g}: the PSF "
+                           "anisotropy of this sample does not constrain b_sm")
+        warnings.warn(f"{source}: b_sm = {values['b_sm']:.4g} is undetermined "
+                      f"({reasons['b_sm']})", UserWarning, stacklevel=2)
+    zero = [k for k, r in reasons.items() if r == _ZERO and not k.endswith("_err")]
+    if zero:
+        warnings.warn(f"{source}: {', '.join(zero)} {_ZERO}: not a measurement of the residual "
+                      "(measure it on other fields)", UserWarning, stacklevel=2)
+    if n_boot >= 2:     # n_boot < 2 asks for no errors: nothing to warn about
+        warn_undefined_errors({k: values[k] for k in ("b_sm", "m_b0", "m_bsm")}, reasons,
+                              source)
+    return BoostResult(**values, method=method, n=int(round(sums.component("n", mcal="noshear").sum())),
+                       n_fields=sums.n_fields, n_boot=n_boot,
+                       resampling=resampling_label(patch_arcsec), reasons=reasons)
 
 
 def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = Selection(),
@@ -224,7 +322,8 @@ def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = S
 
 def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
                   selection: Selection = Selection(), n_boot: int = 200,
-                  rng: np.random.Generator, source: str = "catalogue") -> pd.DataFrame:
+                  rng: np.random.Generator, source: str = "catalogue",
+                  patch_arcsec: float | None = None) -> pd.DataFrame:
     """b_sm, and c at b = 0, 1, b_sm, in bins of ``column`` (docs/method.md 7).
 
     Parameters
@@ -233,19 +332,22 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     bins : int (that many quantile bins of the selected noshear rows' values; the outer bins
         are open, so sheared rows beyond the noshear range stay in) or a sequence of edges
         (rows outside [edges[0], edges[-1]) are left out).
+    patch_arcsec : None (bootstrap over fields) or the side of square patches resampled instead.
 
     Each row is binned on its own value, in every mcal_type, so the response of a bin includes
     migration across bin edges. Returns one row per bin: ``column``, ``bin``, ``lo``, ``hi``,
     ``mean`` (noshear mean of the column), ``n``, ``b_sm``, ``b_sm_1``, ``b_sm_2``,
     ``c1_b0``, ``c2_b0``, ``c1_b1``, ``c2_b1``, ``c1_bsm``, ``c2_bsm`` (the bin's own b_sm),
     ``c1_bscalar``, ``c2_bscalar`` (the scalar b_sm of all binned rows), ``c_psf*`` likewise,
-    ``m_b0``, ``m_bsm``, each with an ``_err`` column.
+    ``m_b0``, ``m_bsm``, ``R11_b1``, ``R22_b1`` (the response at b = 1), each with an ``_err``
+    column, and ``reliable`` / ``unreliable_reason`` (:func:`bin_reliability`). The c columns
+    at the bin's own b_sm are NaN where they are zero by construction (b_sm nulls them).
     """
     values, index, edges, noshear = bin_rows(cat, column, bins, selection=selection,
                                              source=source)
     n_bins = edges.size - 1
-    sums = reduce_catalogue(cat, b=0.0, selection=selection, bin_index=index, n_bins=n_bins,
-                            source=source)
+    sums = reduce_catalogue(with_patch_units(cat, patch_arcsec, source), b=0.0,
+                            selection=selection, bin_index=index, n_bins=n_bins, source=source)
     resampled = sums.resampled(n_boot, rng)
     scalar = boost_from_sums(resampled.sum(axis=-2, keepdims=True), sums.classes)["b"]
     est, _ = _estimates(resampled, sums.classes, sums.step, b_scalar=scalar)
@@ -256,6 +358,27 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     table = {"column": column, "bin": np.arange(n_bins), "lo": edges[:-1], "hi": edges[1:],
              "mean": mean, "n": sums.total("n").astype(int)}
     for k, v in est.items():
+        if k.endswith("_bsm") and not k.startswith("m"):
+            # The bin's own b_sm nulls its own c (or c_psf): zero by construction.
+            v = np.where(zero_by_construction(v, est[k[:-3] + "b0"]), np.nan, v)
         table[k] = v[0]
-        table[k + "_err"] = bootstrap_error(v)
-    return pd.DataFrame(table)
+        table[k + "_err"] = bootstrap_error_with_reason(v, sums.n_fields)[0]   # NaN where undefined
+    table = pd.DataFrame(table)
+    table["reliable"], table["unreliable_reason"] = bin_reliability(table)
+    return table
+
+
+def bin_reliability(table: pd.DataFrame) -> tuple[np.ndarray, list]:
+    """(reliable, reason) per row of a :func:`boost_in_bins` table: unreliable where R11 or R22
+    at b = 1 is below ``RESPONSE_FLOOR`` (or undefined), or b_sm is undetermined (error above
+    ``B_SM_ERR_MAX``, or undefined)."""
+    reasons = []
+    for row in table.itertuples(index=False):
+        why = []
+        if not (row.R11_b1 >= RESPONSE_FLOOR and row.R22_b1 >= RESPONSE_FLOOR):
+            why.append(f"response R11 = {row.R11_b1:.3g}, R22 = {row.R22_b1:.3g} below the "
+                       f"floor {RESPONSE_FLOOR:g}")
+        if not row.b_sm_err <= B_SM_ERR_MAX:
+            why.append(f"b_sm undetermined (error {row.b_sm_err:.3g} > {B_SM_ERR_MAX:g})")
+        reasons.append("; ".join(why))
+    return np.array([not r for r in reasons]), reasons

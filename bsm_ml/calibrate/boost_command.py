@@ -3,7 +3,11 @@
 Prints b_sm and the additive bias at b = 0, 1, b_sm; ``--json OUT`` writes the result (with
 the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, written as one CSV
 (``--bins-csv``, default OUT with suffix ``_bins.csv``). CAT may also be reduced tables (see
-``bsm-ml bias``; identical numbers, no ``--bins``).
+``bsm-ml bias``; identical numbers, no ``--bins``). Undefined values print as "undefined
+(reason)" (null in the JSON, reason under ``reasons``); an undetermined b_sm and c at b_sm
+that is zero by construction are marked, with a warning; bins with a response below
+``bsm_ml.calibrate.boost.RESPONSE_FLOOR`` or an undetermined b_sm have ``reliable`` False and
+the reason in ``unreliable_reason`` (CSV and JSON).
 """
 
 from __future__ import annotations
@@ -15,7 +19,12 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.atomic import atomic_path
-from bsm_ml.calibrate.bias_command import add_common_arguments, read_input, write_json
+from bsm_ml.calibrate.bias_command import (
+    add_common_arguments,
+    check_common_arguments,
+    read_input,
+    write_json,
+)
 from bsm_ml.calibrate.boost import boost, boost_in_bins
 from bsm_ml.catalog import require_columns
 
@@ -40,8 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    if args.n_boot < 2:
-        raise ValueError(f"--n-boot must be >= 2, got {args.n_boot}")
+    check_common_arguments(args)
     cat, selection = read_input(args)
     source = str(args.catalogue)
     if args.bins and not isinstance(cat, pd.DataFrame):
@@ -50,17 +58,21 @@ def run(args) -> int:
     if args.bins:
         require_columns(cat, [column for column, _ in args.bins], source)
     rng = np.random.default_rng(args.seed)
-    result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source)
+    result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source,
+                   patch_arcsec=args.patch_arcsec)
     print(result.table())
     tables = [boost_in_bins(cat, column, n, selection=selection, n_boot=args.n_boot, rng=rng,
-                            source=source) for column, n in args.bins]
+                            source=source, patch_arcsec=args.patch_arcsec)
+              for column, n in args.bins]
     # With PSF-sign variants b_sm moves only the PSF-induced part c_psf: show that one.
     c = "c_psf" if result.method == "psf_difference" else "c"
     for t in tables:
         print(f"\nb_sm in bins of {t['column'].iloc[0]}:")
         print(t[["bin", "lo", "hi", "n", "b_sm", "b_sm_err", f"{c}1_b1", f"{c}1_bsm",
-                 f"{c}2_b1", f"{c}2_bsm"]].to_string(index=False,
-                                                    float_format=lambda v: f"{v:.4g}"))
+                 f"{c}2_b1", f"{c}2_bsm", "R11_b1", "R22_b1", "reliable"]].to_string(
+                     index=False, float_format=lambda v: f"{v:.4g}"))
+        for row in t[~t["reliable"]].itertuples():
+            print(f"  bin {row.bin} unreliable: {row.unreliable_reason}")
     bins = pd.concat(tables, ignore_index=True) if tables else None
     csv = args.bins_csv or (args.json.with_name(args.json.stem + "_bins.csv")
                             if args.json and bins is not None else None)

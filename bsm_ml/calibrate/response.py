@@ -31,8 +31,8 @@ from bsm_ml.measure.ksb import correct
 __all__ = [
     "DEFAULT_STEP", "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "corrected_chi",
     "mcal_step", "CatalogueSums", "component", "reduce_catalogue", "sums_for",
-    "bootstrap_weights",
-    "bootstrap_error", "EnsembleShear", "shear_from_sums", "ShearResponse", "shear_response",
+    "bootstrap_weights", "bootstrap_error", "bootstrap_error_with_reason", "EnsembleShear",
+    "shear_from_sums", "ShearResponse", "shear_response",
 ]
 
 #: MetaCalibration step gamma used when the catalogue's ``mcal_step`` column is empty.
@@ -409,6 +409,39 @@ def bootstrap_error(x: np.ndarray) -> np.ndarray:
         lo, hi = np.nanpercentile(rep, [15.865, 84.135], axis=0)
     std = 0.5 * (hi - lo)
     return np.where(defined >= MIN_DEFINED_REPLICATES, std, np.nan)
+
+
+def bootstrap_error_with_reason(x: np.ndarray, n_units: int, unit: str = "field"):
+    """The bootstrap error of replicates ``x`` (axis 0; replicate 0 the estimate) and, where it
+    is undefined (NaN), why: returns (error, reason), reason an object array of str ('' where
+    the error is defined); a float and a str for replicates of a scalar.
+
+    Undefined: the estimate itself is (reason "estimate undefined"); fewer than 2 resampling
+    units ("one field": every resample is the sample, so the spread of the replicates, 0, is
+    no error); fewer than 2 resamples; or fewer than ``MIN_DEFINED_REPLICATES`` of the
+    resamples define the estimate (few fields, e.g. no field sheared along a component).
+    """
+    x = np.asarray(x, dtype=float)
+    err = np.array(bootstrap_error(x), dtype=float)
+    reason = np.full(err.shape, "", dtype=object)
+    with np.errstate(invalid="ignore"):
+        defined = np.isfinite(x[1:]).mean(axis=0) if len(x) > 1 else np.zeros(err.shape)
+    if n_units < 2:
+        err[...] = np.nan
+        reason[...] = f"one {unit}"
+    elif len(x) <= 2:
+        reason[...] = "fewer than 2 bootstrap resamples"
+    else:
+        pct = np.round(100 * (1 - defined)).astype(int)
+        for i in np.ndindex(err.shape):
+            if not np.isfinite(err[i]):
+                reason[i] = (f"undefined in {pct[i]}% of the bootstrap resamples of {n_units} "
+                             f"{unit}s (at most {100 - 100 * MIN_DEFINED_REPLICATES:.0f}% "
+                             f"allowed)")
+    reason[~np.isfinite(x[0])] = "estimate undefined"
+    if err.ndim == 0:
+        return float(err), str(reason[()])
+    return err, reason
 
 
 @dataclasses.dataclass

@@ -74,25 +74,49 @@ def plot_binned(table, column: str, path, title: str = "") -> Path:
     """b_sm, the residual PSF-induced c1 and m in bins of ``column``.
 
     The c panel shows c_psf1 (half the +eps/-eps difference) when the catalogue has PSF-sign
-    variants, else c1, for b = 1 and for the scalar b_sm. Bins whose m error exceeds 0.5 (too
-    few fields in the bin to measure a response) are left out of the m panel.
+    variants, else c1, for b = 1 and for the scalar b_sm. Bins marked unreliable (column
+    ``reliable`` of ``bsm_ml.calibrate.boost_in_bins``: response below the floor, or b_sm
+    undetermined) are drawn as open markers in the m panel, clipped to the range of the
+    reliable bins (a triangle where clipped), and named in the legend; they are never dropped.
     """
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     c_kind = "c_psf1" if table.get("c_psf1_b1") is not None and \
         table["c_psf1_b1"].notna().any() else "c1"
+    reliable_all = table["reliable"].astype(bool) if "reliable" in table else \
+        table["m_bsm_err"] < 0.5          # tables written before the reliability column
     for label, t in table.groupby("label", sort=False):
         suffix = "" if label == "all" else f" ({label})"
         _errorbar(axes[0], t["mean"], t, "b_sm", label=f"b_sm{suffix}")
         for col, name in ((f"{c_kind}_b0", "b = 0"), (f"{c_kind}_b1", "b = 1"),
                           (f"{c_kind}_bscalar", "scalar b_sm")):
             _errorbar(axes[1], t["mean"], t, col, label=name + suffix)
-        ok = t["m_bsm_err"] < 0.5
-        _errorbar(axes[2], t["mean"][ok], t[ok], "m_bsm", label=f"m (b_sm){suffix}")
+        ok = reliable_all.loc[t.index]
+        line = axes[2].errorbar(t["mean"][ok], t["m_bsm"][ok], yerr=t["m_bsm_err"][ok],
+                                marker="o", capsize=3, label=f"m (b_sm){suffix}")
+        if (~ok).any():
+            _mark_unreliable(axes[2], t["mean"][~ok], t["m_bsm"][~ok],
+                             t["m_bsm"][ok], line[0].get_color(), suffix)
     axes[0].axhline(1.0, color="0.5", ls=":")
     axes[1].axhspan(-C_REQUIREMENT, C_REQUIREMENT, color="0.9")
     axes[2].axhspan(-M_REQUIREMENT, M_REQUIREMENT, color="0.9")
     ylabel_c = "c$_{psf,1}$" if c_kind == "c_psf1" else "c$_1$"
     return _finish(fig, axes, column, ("b$_{sm}$", ylabel_c, "m"), title, path)
+
+
+def _mark_unreliable(ax, x, y, y_reliable, colour, suffix: str) -> None:
+    """Open markers for unreliable bins, clipped to the reliable bins' range (triangles)."""
+    finite = y_reliable[y_reliable.notna()]
+    lo, hi = (finite.min(), finite.max()) if len(finite) else (-1.0, 1.0)
+    pad = 0.2 * (hi - lo) + 1e-3
+    lo, hi = lo - pad, hi + pad
+    x, y = x[y.notna()], y[y.notna()]
+    clipped = y.clip(lo, hi)
+    for marker, sel in (("o", clipped == y), ("^", y > hi), ("v", y < lo)):
+        if sel.any():
+            ax.plot(x[sel], clipped[sel], marker, mfc="none", color=colour)
+    ax.plot([], [], "o", mfc="none", color=colour,
+            label=f"unreliable bin{suffix} (see CSV; clipped: triangle)")
+    ax.set_ylim(lo - pad, hi + pad)
 
 
 def _finish(fig, axes, xlabel: str, ylabels, title: str, path) -> Path:
