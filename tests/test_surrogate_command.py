@@ -35,6 +35,7 @@ def test_train_then_predict(tmp_path, cat_path, capsys, kind):
     np.testing.assert_allclose(out["chi_corr2"], cat["chi2"] - b * cat["psm22"] * cat["p2"])
     assert set(out["mcal_type"]) == {"noshear", "1p", "1m", "2p", "2m"}
     assert np.isfinite(out["b_sm_pred"]).all()
+    assert "simulation-mode" not in capsys.readouterr().err      # data mode: no chi_par
 
 
 def test_bad_input(tmp_path, cat_path, capsys):
@@ -68,6 +69,11 @@ def test_train_with_psf_sign_truth_on_several_catalogues(tmp_path, capsys):
     # Truth removes the shape noise: the scalar b_sm is 1.2 to about the variant noise.
     assert model.metrics_["b_sm_scalar"] == pytest.approx(1.2, abs=0.01)
     capsys.readouterr()
+    # predict with it on a catalogue says that b depends on the galaxy's own chi_par.
+    assert main(["predict", str(model_path), str(paths[1]), "-o",
+                 str(tmp_path / "pred.parquet")]) == 0
+    err = capsys.readouterr().err
+    assert "simulation-mode model" in err and "chi_par" in err
     assert main(["train", str(paths[0]), "--model", "gbt", "--truth", "psf-sign",
                  "-o", str(model_path)]) != 0
     assert "--mode simulation" in capsys.readouterr().err

@@ -181,8 +181,16 @@ def run_predict(args) -> int:
 
     from ..catalog import read_catalogue, write_catalogue
     from . import load
+    from .features import CHI_PAR_FEATURES
     model = load(args.model)
     cat = read_catalogue(args.catalogue)
+    chi_par = [f for f in model.features_ if f in CHI_PAR_FEATURES]
+    if chi_par:
+        print(f"warning: {args.model} is a simulation-mode model with the feature(s) "
+              f"{', '.join(chi_par)}: its b depends on each galaxy's own polarisation along the "
+              "PSF and was learned from simulation truth; on a catalogue it is only as right as "
+              "the simulations are, and on observed data there is no truth to check it "
+              "(docs/method.md 8)", file=sys.stderr)
     out = apply_model(model, cat)
     write_catalogue(out, args.output)
     n_nan = int(np.sum(~np.isfinite(out["b_sm_pred"])))
