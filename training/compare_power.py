@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -85,7 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "compare_power")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    summary = {"command": "python training/compare_power.py " + " ".join(argv or [])}
+    words = sys.argv[1:] if argv is None else argv
+    summary = {"command": "python training/compare_power.py " + " ".join(words)}
 
     if args.part == "headline":
         out = {}
