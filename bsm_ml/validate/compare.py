@@ -121,22 +121,18 @@ __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additiv
 MIN_FIELDS = 10
 
 
-# -- training data and its bootstrap ----------------------------------------------------------
+# -- training data ----------------------------------------------------------------------------
 @dataclasses.dataclass
 class TrainingSet:
-    """The arrays a model trains on, with the bootstrap unit of every row.
+    """The arrays a model trains on.
 
     F : (n, n_features) features in ``features`` order; t, s : the null target and the
-    PSF-induced polarisation (features.null_target); unit : int code of each row's field (or
-    row, see ``by``); n_units; by : "field" or "row"; source : a name for messages.
+    PSF-induced polarisation (features.null_target); source : a name for messages.
     """
 
     F: np.ndarray
     t: np.ndarray
     s: np.ndarray
-    unit: np.ndarray
-    n_units: int
-    by: str
     features: tuple
     source: str
 
@@ -155,36 +151,17 @@ class TrainingSet:
         if not good.any():
             raise ValueError(f"{source}: no usable training rows (selected noshear rows with "
                              "finite features and s > 0)")
-        field = sub["field_id"].astype("string")
-        field = field.mask(field.isna() | (field == ""), sub["exposure_id"].astype("string"))
-        unit, names = pd.factorize(field[good], sort=True)
-        by = "field"
-        if len(names) < MIN_FIELDS:
-            unit, by = np.arange(int(good.sum())), "row"
-        return cls(F=F[good], t=t[good], s=s[good], unit=np.asarray(unit),
-                   n_units=int(unit.max()) + 1, by=by, features=tuple(features), source=source)
+        return cls(F=F[good], t=t[good], s=s[good], features=tuple(features), source=source)
 
     def hash(self) -> str:
         """``base.data_hash`` of the arrays: equals a model's ``data_hash_`` if it was fitted
         on exactly these rows."""
         return data_hash(self.F, self.t / self.s, self.s)
 
-    def fit(self, proto: BoostModel, weights=None, random_state=None) -> BoostModel:
-        """A clone of ``proto`` fitted on these rows; ``weights``: bootstrap count per unit
-        (module docstring: t and s scaled by the count, rows of weight 0 left out)."""
+    def fit(self, proto: BoostModel) -> BoostModel:
+        """A clone of ``proto`` fitted on these rows (target t / s, sample weight s)."""
         model = clone(proto).set_params(features=self.features)
-        if random_state is not None:
-            model.set_params(random_state=int(random_state))
-        y = self.t / self.s
-        if weights is None:
-            return model.fit(self.F, y, sample_weight=self.s)
-        k = np.asarray(weights, float)[self.unit]
-        keep = k > 0
-        return model.fit(self.F[keep], y[keep], sample_weight=k[keep] * self.s[keep])
-
-    def resample(self, rng: np.random.Generator) -> np.ndarray:
-        """Bootstrap counts per unit (multinomial, units drawn with replacement)."""
-        return rng.multinomial(self.n_units, np.full(self.n_units, 1.0 / self.n_units))
+        return model.fit(self.F, self.t / self.s, sample_weight=self.s)
 
 
 # -- binning on the data ----------------------------------------------------------------------
