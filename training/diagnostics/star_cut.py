@@ -1,0 +1,101 @@
+"""The star cut on m and c: the same simulated fields without stars, with stars, and with
+stars rejected by the size cut (``Selection(reject_stars=True)``; docs/method.md 12).
+
+Stars are drawn after the galaxies and the noise (``bsm_ml.sim.scene.field_stars``), so the
+fields with and without stars share every galaxy and noise pixel, and the four estimates
+
+    (a) no stars, (b) no stars + cut, (c) stars, (d) stars + cut
+
+are resampled with the same field counts: their differences get paired errors
+(``bsm_ml.calibrate.paired_bias_replicates``). Detections are matched to the truth only to
+count the stars in the selected sample (diagnostics; the estimators never match).
+
+    python training/diagnostics/star_cut.py --setup euclid --n-fields 12 --image-size 500
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from bsm_ml.calibrate import Selection, paired_bias_replicates, select
+from bsm_ml.catalog import STAR_T_RATIO_MAX, star_candidate
+from bsm_ml.metadetect.run import exposure_rng
+from bsm_ml.metadetect.run import run as metadetect
+from bsm_ml.sim import SimConfig, simulate_field
+
+
+def _is_star(cat: pd.DataFrame, truth: pd.DataFrame, radius_pix: float = 1.5) -> np.ndarray:
+    if "star" not in truth or not len(cat):
+        return np.zeros(len(cat), bool)
+    d, j = cKDTree(truth[["x", "y"]].to_numpy()).query(cat[["x", "y"]].to_numpy())
+    return truth["star"].to_numpy(bool)[j] & (d < radius_pix)
+
+
+def catalogues(config: dict, star_density: float):
+    """(catalogue without stars, catalogue with stars) of the same fields."""
+    out = []
+    for density in (0.0, star_density):
+        cfg = SimConfig.from_dict({**config, "star_density_arcmin2": density})
+        parts = []
+        for fid, seed, fcfg in cfg.field_configs():
+            for e in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
+                cat = metadetect(e, rng=exposure_rng(e, seed))
+                parts.append(cat.assign(is_star=_is_star(cat, e.truth)))
+        out.append(pd.concat(parts, ignore_index=True))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--setup", default="euclid")
+    p.add_argument("--n-fields", type=int, default=12)
+    p.add_argument("--image-size", type=int, default=500)
+    p.add_argument("--star-density", type=float, default=20.0, help="stars per arcmin^2")
+    p.add_argument("--seed", type=int, default=31)
+    p.add_argument("--n-boot", type=int, default=500)
+    p.add_argument("--star-t-ratio-max", type=float, default=STAR_T_RATIO_MAX,
+                   help=f"the size cut (default {STAR_T_RATIO_MAX})")
+    args = p.parse_args(argv)
+    t0 = time.process_time()
+    config = {"setup": args.setup, "image_size": args.image_size, "n_fields": args.n_fields,
+              "seed": args.seed, "variants": ["shear_sign", "rotation"]}
+    plain, starry = catalogues(config, args.star_density)
+    cut = args.star_t_ratio_max
+    cats = {"(a) no stars": plain,
+            "(b) no stars, cut": plain[~star_candidate(plain, t_ratio_max=cut)],
+            "(c) stars": starry, "(d) stars, cut": starry[~star_candidate(starry, t_ratio_max=cut)]}
+    sel = Selection()
+    reps = paired_bias_replicates(list(cats.values()), b=None, selection=sel,
+                                  n_boot=args.n_boot, rng=np.random.default_rng(args.seed))
+
+    def err(x):
+        return 0.5 * np.subtract(*np.nanpercentile(x[1:], [84.135, 15.865]))
+
+    print(f"{args.setup}, {args.n_fields} fields of {args.image_size}^2 pixels x 4 variants, "
+          f"stars {args.star_density}/arcmin^2; cut T_ratio < {cut}; selection "
+          f"{sel.to_dict()}")
+    print(f"{'':20s} {'N':>6s} {'stars':>6s} {'m':>10s} {'err':>8s} {'m-m(a)':>10s} "
+          f"{'err':>8s} {'c1':>10s} {'err':>8s} {'c1-c1(a)':>10s} {'err':>8s}")
+    ref = reps[0]
+    for (name, cat), r in zip(cats.items(), reps):
+        ns = cat[(cat.mcal_type == "noshear") & select(cat, sel)]
+        print(f"{name:20s} {len(ns):6d} {int(ns.is_star.sum()):6d} {r['m'][0]:10.3e} "
+              f"{err(r['m']):8.1e} {r['m'][0] - ref['m'][0]:10.3e} {err(r['m'] - ref['m']):8.1e} "
+              f"{r['c1'][0]:10.3e} {err(r['c1']):8.1e} {r['c1'][0] - ref['c1'][0]:10.3e} "
+              f"{err(r['c1'] - ref['c1']):8.1e}")
+    ns = starry[(starry.mcal_type == "noshear") & select(starry, sel)]
+    t = ns["T_pix2"] / ns["psf_T_pix2"]
+    for name, g in ((" stars", t[ns.is_star]), (" galaxies", t[~ns.is_star])):
+        print(f"T_ratio of selected{name}: n = {len(g)}, percentiles 1/5/50/95/99 = "
+              f"{np.round(np.percentile(g, [1, 5, 50, 95, 99]), 3).tolist()}")
+    print(f"CPU time {time.process_time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
