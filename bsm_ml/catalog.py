@@ -242,11 +242,12 @@ def t_ratio(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
 
 
 #: Size cut of :func:`star_candidate`: T_ratio below this is taken for a star. Noise-free
-#: stars have T_ratio = 1.00; selected stars in the Euclid-like set-up reach 1.2 (noise and
-#: blends; 99.5th percentile), selected galaxies start at 2.2 there, at 1.16 in the ground
-#: set-up (sigma_w = 0.6"). The cut keeps a margin above the stars' tail: a star whose T_ratio
-#: straddles the cut enters some sheared catalogues and not others, and its large response
-#: then dominates R (seen at 1.1 on a small sample). docs/results.md, "Stars", for its effect.
+#: stars have T_ratio = 1.00; in the Euclid-like set-up 95% of the selected stars lie below 1.11
+#: and 99% below 1.30 (noise, blends), the selected galaxies above 1.98 (99%). The cut keeps a
+#: margin above the stars' bulk: a star whose T_ratio straddles the cut enters some sheared
+#: catalogues and not others, and its large response then dominates R (seen with 1.1). With a
+#: ground weight (sigma_w = 0.6" for a 0.7" PSF) the galaxies reach down to 1.0 and no cut
+#: separates them. docs/results.md section 15.
 STAR_T_RATIO_MAX = 1.3
 
 
