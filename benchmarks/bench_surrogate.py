@@ -56,7 +56,7 @@ def _phase(kind, rows):
     worst = max(bins.items(), key=lambda kv: kv[1]["chi2"])
     side = _sklearn_side_by_side(model, train, test) if kind == "gbt" else {}
     return {**side, "model": kind, "rows": rows, "fit_s": t_fit,
-            "iterations": getattr(model, "n_iter_", getattr(model, "n_epochs_", None)),
+            "iterations": getattr(model, "n_trees_", getattr(model, "n_epochs_", None)),
             "predict_catalogue_rows_per_s": rows / t_cat, "predict_array_rows_per_s": rows / t_arr,
             "tracemalloc_peak_fit_MB": traced_peak / 2 ** 20,
             "maxrss_before_fit_MB": rss0 / 1024, "maxrss_after_fit_MB": rss_fit / 1024,
@@ -75,12 +75,12 @@ def _sklearn_side_by_side(model, train, test):
     from bsm_ml.surrogate import feature_table, load, training_sample
     X, y, w, _ = training_sample(train, features=model.features_)
     est = HistGradientBoostingRegressor(
-        learning_rate=model.learning_rate, max_iter=max(model.n_iter_, 1),
+        learning_rate=model.learning_rate, max_iter=max(model.n_trees_, 1),
         max_leaf_nodes=model.max_leaf_nodes, min_samples_leaf=model.min_samples_leaf_,
         early_stopping=False, random_state=0).fit(X.to_numpy(), y, sample_weight=w)
     F = feature_table(test, model.features_)
     F = F[(F == F).all(axis=1)]
-    out = {"sklearn_trees": int(est.n_iter_), "numpy_trees": int(model.n_iter_),
+    out = {"sklearn_trees": int(est.n_iter_), "numpy_trees": int(model.n_trees_),
            "side_by_side_rows": len(F)}
     for name, fn in (("numpy", lambda: model.ensemble_.predict(F)),
                      ("sklearn", lambda: est.predict(F))):

@@ -1,8 +1,8 @@
 """The b_sm models as scikit-learn estimators: check_estimator, cross-validation by fields with
 GroupKFold and metadata routing, the score as the weighted null residual, training_sample.
 
-check_estimator: every check applies and passes for the trees. Two checks cannot pass for the
-network and are listed (``NN_NOT_APPLICABLE``) with the reason. Two properties of both models
+check_estimator: the checks that cannot pass are listed with the reason (``GBT_NOT_APPLICABLE``:
+one; ``NN_NOT_APPLICABLE``: two); every other check passes. Two properties of both models
 make the rest pass and are part of the design: rows with a non-finite
 feature are dropped in fit and get NaN in predict (the ``allow_nan`` tag, so scikit-learn does
 not demand an error for NaN input), and a model fitted on unnamed columns is a generic
@@ -25,11 +25,18 @@ from bsm_ml.surrogate import GBTBoost, NNBoost, training_sample
 from bsm_ml.surrogate.features import SAFE_FEATURES, feature_table, null_target, training_rows
 from bsm_ml.testing import boost_catalogue
 
+#: check_estimator checks the trees cannot pass, and why.
+GBT_NOT_APPLICABLE = {
+    # Weight 2 is not the same as a repeated row: min_samples_leaf counts rows (a leaf needs
+    # that many galaxies, whatever their weights s) and the early-stopping split is drawn over
+    # rows, so a repeated row changes both. scikit-learn's own HistGradientBoostingRegressor
+    # fails this check for the same reasons.
+    "check_sample_weight_equivalence_on_dense_data",
+}
 #: check_estimator checks the network cannot pass, and why.
 NN_NOT_APPLICABLE = {
-    # Weight 2 is not the same as a repeated row: the early-stopping split, the batches and
-    # the random quantile groups of the loss are drawn over rows (nn.py), so a repeated row
-    # changes them; the trees, whose split is also over rows, pass on the check's data.
+    # As for the trees: the early-stopping split, the batches and the random quantile groups of
+    # the loss are drawn over rows (nn.py), so a repeated row changes them.
     "check_sample_weight_equivalence_on_dense_data",
     # The loss constrains sums of residuals over random quantile cells of ~1e3 galaxies, not
     # per-row errors (docs/method.md 8): on the check's 200 noiseless rows in the few epochs a
@@ -54,7 +61,12 @@ def _failures(estimator):
 
 @pytest.mark.slow
 def test_check_estimator_gbt():
-    assert _failures(GBTBoost()) == {}
+    # Explicit small leaves: the default leaf ("auto") resolves b to 0.1 on its own, which on
+    # the check's ~200 noiseless rows of unit variance means ~100 rows per leaf, so the model
+    # stays close to its scalar and check_regressors_train (R^2 > 0.5) could not pass; with
+    # the scalar the weight-equivalence check would pass vacuously. Leaves of 5 rows make
+    # every check meaningful.
+    assert set(_failures(GBTBoost(min_samples_leaf=5))) == GBT_NOT_APPLICABLE
 
 
 @pytest.mark.slow

@@ -85,13 +85,13 @@ def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
     keep = s > 0
     t, s, sub = t[keep], s[keep], sub[keep]
     tr, _ = m._split(len(t))
-    assert m.metrics_["validation_split"] == "rows" and m.n_iter_ > 0
+    assert m.metrics_["validation_split"] == "rows" and m.n_trees_ > 0
     assert m.baseline_ == pytest.approx(np.sum(t[tr]) / np.sum(s[tr]), rel=1e-12)
     # one tree at lr = 1 fits noise and loses on the held-out split: the model is the scalar
     # of all the rows
     with pytest.warns(UserWarning, match="the model is the scalar"):
         m1 = GBTBoost(learning_rate=1.0, max_iter=1, min_samples_leaf=2000).fit_catalogue(cat)
-    assert m1.n_iter_ == 0 and m1.metrics_["scalar_fallback"]
+    assert m1.n_trees_ == 0 and m1.n_iter_ == 1 and m1.metrics_["scalar_fallback"]
     assert m1.baseline_ == pytest.approx(np.sum(t) / np.sum(s), rel=1e-12)
     np.testing.assert_array_equal(m1.predict(cat)[training_rows(cat)][keep], m1.baseline_)
     F = feature_table(sub, m.features_)
@@ -131,7 +131,7 @@ def test_gbt_predict_equals_an_independent_walk(small):
             leaf[i] = tree.value[node]
         walk += leaf
     np.testing.assert_array_equal(b, walk)
-    assert m.n_iter_ > 1
+    assert m.n_trees_ > 1
 
 
 def test_predict_every_mcal_type_and_nan_rows(small):

@@ -8,8 +8,11 @@
 #   training/train_models.sh
 #
 # Simulation mode with the per-galaxy truth of the PSF-sign variants (--truth psf-sign).
-# min_samples_leaf = 200: about 1% of the 15,000 rows of the first training sets (the default
-# 2000 is for 1e6). The Euclid-like network: max_epochs = 2000, patience = 200, chosen over the
+# min_samples_leaf = 200: about 1% of the 15,000 rows of the first training sets, as the shipped
+# trees were made (with scikit-learn's boosting then; the trees are now fitted by bsm-ml's own
+# histogram boosting, so a re-run gives other trees). The default is now "auto", the leaf size
+# from the target's noise (models/README.md, "Defaults"); the shipped models have not been
+# retrained with it. The Euclid-like network: max_epochs = 2000, patience = 200, chosen over the
 # defaults and batch_size = 4096 by 5-fold cross-validation on the training fields
 # (docs/results.md 12f): with ~30,000 rows a batch is the whole training split, one step per
 # epoch, and the defaults stopped after ~50 steps.

@@ -177,7 +177,7 @@ class GBTBoost(BoostModel):
     random_state : int seed (split and binning subsample).
 
     Learned attributes: ``ensemble_`` (``trees.TreeEnsemble``), ``baseline_`` (the scalar
-    b_sm of the training split), ``n_iter_`` (trees kept),
+    b_sm of the training split), ``n_iter_`` (boosting iterations run, >= 1), ``n_trees_`` (trees kept: 0 = the scalar),
     ``validation_loss_`` (held-out loss after 0, 1, ... trees), ``min_samples_leaf_``,
     ``features_``, ``metrics_``, ``data_hash_``, ``domain_``.
     """
@@ -254,7 +254,8 @@ class GBTBoost(BoostModel):
         self.min_samples_leaf_ = msl
         self.baseline_ = baseline
         self.ensemble_ = TreeEnsemble(baseline, trees[:best], F.shape[1])
-        self.n_iter_ = best
+        self.n_iter_ = max(len(trees), 1)   # an iteration that found no split still ran
+        self.n_trees_ = best
         self.validation_loss_ = losses
         stop = {"budget": int(self.max_iter), "stopped_at": best, "unit": "iterations"}
         if best == 0 and 2 * msl > len(tr):

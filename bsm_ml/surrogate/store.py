@@ -106,6 +106,7 @@ def save(model, path) -> None:
     if model.kind == "gbt":
         header["trees"] = [t.to_lists() for t in model.ensemble_.trees]
         header["n_iter"] = model.n_iter_
+        header["n_trees"] = model.n_trees_
         header["content_sha256"] = content_hash(header)
         write_bytes_atomic(path, json.dumps(header, allow_nan=False).encode())
     elif model.kind == "nn":
@@ -176,8 +177,11 @@ def _rebuild_gbt(header):
     model = _build(GBTBoost, header["config"])
     n_features = len(header["features"])
     trees = header.get("trees")
-    if not isinstance(trees, list) or header.get("n_iter") != len(trees):
-        raise ValueError("trees must be a list of n_iter trees")
+    if not isinstance(trees, list) or header.get("n_trees") != len(trees):
+        raise ValueError("trees must be a list of n_trees trees")
+    if not (type(header.get("n_iter")) is int and header["n_iter"] >= max(len(trees), 1)):
+        raise ValueError(f"n_iter {header.get('n_iter')!r}: expected an integer >= the number "
+                         "of trees (and >= 1)")
     checked = []
     for k, tree in enumerate(trees):
         try:
@@ -190,7 +194,8 @@ def _rebuild_gbt(header):
         raise ValueError(f"the trees reach b in [{lo:.4g}, {hi:.4g}], outside the sane range "
                          f"|b| <= {B_ABS_MAX:g}")
     model.ensemble_ = ensemble
-    model.n_iter_ = len(checked)
+    model.n_iter_ = header["n_iter"]
+    model.n_trees_ = len(checked)
     return model
 
 

@@ -80,7 +80,7 @@ def main(argv=None):
                          "score": float(s.mean()), "score_err": float(s.std() / np.sqrt(len(s))),
                          "minus_scalar": float(d.mean()),
                          "minus_scalar_err": float(d.std(ddof=1) / np.sqrt(len(d))),
-                         "n_iter_full": int(full.n_iter_), "rel_heldout": float(rel)})
+                         "n_trees_full": int(full.n_trees_), "rel_heldout": float(rel)})
             print(json.dumps(rows[-1]), flush=True)
     print(f"CPU {time.process_time() - t0:.0f} s")
     if args.json:
