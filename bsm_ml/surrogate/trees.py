@@ -137,13 +137,13 @@ def _lookup_table(tree: Tree):
     """(features, thresholds, table) of a tree with m internal nodes: bit i of a row's code is
     ``x[features[i]] <= thresholds[i]``; ``table[code]`` is the leaf the row reaches."""
     internal = np.flatnonzero(tree.feature >= 0)
-    bit = {int(k): i for i, k in enumerate(internal)}
+    bit = np.zeros(len(tree.feature), np.int64)
+    bit[internal] = np.arange(len(internal))
     codes = np.arange(2 ** len(internal))
     node = np.zeros(len(codes), np.int64)
     for _ in range(_depth(tree)):
         inner = tree.feature[node] >= 0
-        k = np.array([bit.get(int(v), 0) for v in node])
-        go_left = (codes >> k) & 1 == 1
+        go_left = (codes >> bit[node]) & 1 == 1
         node = np.where(inner, np.where(go_left, tree.left[node], tree.right[node]), node)
     return tree.feature[internal], tree.threshold[internal], tree.value[node]
 
