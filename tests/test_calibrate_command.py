@@ -90,20 +90,20 @@ def test_undefined_statistics_print_and_serialise_with_their_reason(main, tmp_pa
     path = tmp_path / "one.parquet"
     write_catalogue(cat, path)
     out = tmp_path / "bias.json"
-    with pytest.warns(UserWarning, match="one field"):
-        assert main(["bias", str(path), "--json", str(out), "--n-boot", "20"]) == 0
-    printed = capsys.readouterr().out
-    assert "+- undefined (one field)" in printed and "nan" not in printed.lower()
+    assert main(["bias", str(path), "--json", str(out), "--n-boot", "20"]) == 0
+    printed = capsys.readouterr()
+    assert "+- undefined (one field)" in printed.out and "nan" not in printed.out.lower()
+    assert "warning: " in printed.err and "error undefined for m1: one field" in printed.err
+    assert "warnings.warn" not in printed.err and "bias(" not in printed.err
     d = json.loads(out.read_text())
     assert d["m_err"] is None and d["reasons"]["m_err"] == "one field"
     assert d["m2"] is None and d["reasons"]["m2"] == "no +g/-g variants along g2"
     out = tmp_path / "boost.json"
-    with pytest.warns(UserWarning, match="one field"):
-        assert main(["boost", str(path), "--json", str(out), "--n-boot", "20",
-                     "--bins", "mag_w:2"]) == 0
-    printed = capsys.readouterr().out
-    assert "b_sm = " in printed and "+- undefined (one field)" in printed
-    assert "+- 0.0000" not in printed
+    assert main(["boost", str(path), "--json", str(out), "--n-boot", "20",
+                 "--bins", "mag_w:2"]) == 0
+    printed = capsys.readouterr()
+    assert "b_sm = " in printed.out and "+- undefined (one field)" in printed.out
+    assert "+- 0.0000" not in printed.out and "warning: " in printed.err
     d = json.loads(out.read_text())
     assert d["b_sm_err"] is None and d["reasons"]["b_sm_err"] == "one field"
     bins = pd.read_csv(tmp_path / "boost_bins.csv")

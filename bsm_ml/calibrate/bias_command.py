@@ -11,8 +11,11 @@ the full result optionally to a JSON file. Estimates and errors that are undefin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +27,7 @@ from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_a
 from bsm_ml.catalog import read_catalogue
 
 __all__ = ["add_arguments", "run", "add_common_arguments", "check_common_arguments",
-           "write_json", "read_input"]
+           "write_json", "read_input", "warnings_to_stderr"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,6 +91,19 @@ def read_input(args):
     return sums, sums.selection
 
 
+@contextlib.contextmanager
+def warnings_to_stderr():
+    """Warnings raised inside (undefined errors, an undetermined b_sm, ...) as one
+    "warning: ..." line each on stderr, without Python's source-line decoration."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            for w in caught:
+                print(f"warning: {w.message}", file=sys.stderr)
+
+
 def check_common_arguments(args) -> None:
     """One-line errors for bad values of the options of :func:`add_common_arguments`."""
     if args.n_boot < 2:
@@ -100,9 +116,10 @@ def check_common_arguments(args) -> None:
 def run(args) -> int:
     check_common_arguments(args)
     data, selection = read_input(args)
-    result = bias(data, b=args.boost, selection=selection, n_boot=args.n_boot,
-                  rng=np.random.default_rng(args.seed), source=str(args.catalogue),
-                  patch_arcsec=args.patch_arcsec)
+    with warnings_to_stderr():
+        result = bias(data, b=args.boost, selection=selection, n_boot=args.n_boot,
+                      rng=np.random.default_rng(args.seed), source=str(args.catalogue),
+                      patch_arcsec=args.patch_arcsec)
     print(result.table())
     if args.json:
         write_json(args.json, {"catalogue": str(args.catalogue), "selection":

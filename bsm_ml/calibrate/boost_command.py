@@ -23,6 +23,7 @@ from bsm_ml.calibrate.bias_command import (
     add_common_arguments,
     check_common_arguments,
     read_input,
+    warnings_to_stderr,
     write_json,
 )
 from bsm_ml.calibrate.boost import boost, boost_in_bins
@@ -58,12 +59,13 @@ def run(args) -> int:
     if args.bins:
         require_columns(cat, [column for column, _ in args.bins], source)
     rng = np.random.default_rng(args.seed)
-    result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source,
-                   patch_arcsec=args.patch_arcsec)
-    print(result.table())
-    tables = [boost_in_bins(cat, column, n, selection=selection, n_boot=args.n_boot, rng=rng,
-                            source=source, patch_arcsec=args.patch_arcsec)
-              for column, n in args.bins]
+    with warnings_to_stderr():
+        result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source,
+                       patch_arcsec=args.patch_arcsec)
+        print(result.table())
+        tables = [boost_in_bins(cat, column, n, selection=selection, n_boot=args.n_boot, rng=rng,
+                                source=source, patch_arcsec=args.patch_arcsec)
+                  for column, n in args.bins]
     # With PSF-sign variants b_sm moves only the PSF-induced part c_psf: show that one.
     c = "c_psf" if result.method == "psf_difference" else "c"
     for t in tables:
