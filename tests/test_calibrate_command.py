@@ -94,6 +94,7 @@ def test_undefined_statistics_print_and_serialise_with_their_reason(main, tmp_pa
     printed = capsys.readouterr()
     assert "+- undefined (one field)" in printed.out and "nan" not in printed.out.lower()
     assert "warning: " in printed.err and "error undefined for m1: one field" in printed.err
+    assert "--patch-arcsec" in printed.err                 # the way to an error
     assert "warnings.warn" not in printed.err and "bias(" not in printed.err
     d = json.loads(out.read_text())
     assert d["m_err"] is None and d["reasons"]["m_err"] == "one field"

@@ -200,7 +200,9 @@ def warn_undefined_errors(values: dict, reasons: dict, what: str) -> None:
            and np.all(np.isfinite(values[k])) and k + "_err" in reasons}
     if bad:
         listed = "; ".join(f"{k}: {r}" for k, r in bad.items())
-        warnings.warn(f"{what}: error undefined for {listed}", UserWarning, stacklevel=3)
+        hint = (" (errors from spatial patches: patch_arcsec, --patch-arcsec)"
+                if "one field" in bad.values() else "")
+        warnings.warn(f"{what}: error undefined for {listed}{hint}", UserWarning, stacklevel=3)
 
 
 def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
