@@ -275,6 +275,9 @@ def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
                            "anisotropy of this sample does not constrain b_sm")
         warnings.warn(f"{source}: b_sm = {values['b_sm']:.4g} is undetermined "
                       f"({reasons['b_sm']})", UserWarning, stacklevel=2)
+    # Only the estimates the result holds (not the R and m at b = 1 used for the bins).
+    reasons = {k: r for k, r in reasons.items()
+               if k.removesuffix("_err").split("[")[0] in values}
     zero = [k for k, r in reasons.items() if r == _ZERO and not k.endswith("_err")]
     if zero:
         warnings.warn(f"{source}: {', '.join(zero)} {_ZERO}: not a measurement of the residual "
