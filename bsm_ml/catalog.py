@@ -247,7 +247,7 @@ def t_ratio(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
 #: margin above the stars' bulk: a star whose T_ratio straddles the cut enters some sheared
 #: catalogues and not others, and its large response then dominates R (seen with 1.1). With a
 #: ground weight (sigma_w = 0.6" for a 0.7" PSF) the galaxies reach down to 1.0 and no cut
-#: separates them. docs/results.md section 15.
+#: separates them. docs/results.md section 14.
 STAR_T_RATIO_MAX = 1.3
 
 
