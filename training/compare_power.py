@@ -17,7 +17,8 @@ Plan and criteria (fixed before the runs):
   (a matched filter on the data rows, z = A sqrt(sum (f s)^2) / sigma_t with f = r - 0.3",
   its variance doubled for two equally large catalogues), at the same alpha.
 - headline: two catalogues of 3e5 rows, the size term 0.6 (r_half - 0.3") with r_half uniform
-  in 0.1-0.7" (the issue's setting); and the same with A = 0 (null).
+  in 0.1-0.7" (the issue's setting); and the same with A = 0 (null); the default trees (the
+  quick ones below fit b = 19 where s is tiny and the trees refuse such a model).
 
 Models: trees on the features b_true depends on (mag_w, r_half_arcsec, psf_r2_arcsec2,
 abs_chi_perp), 30 iterations, so that a pair costs about a CPU-second (the comparison's
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
         out = {}
         for amplitude in (0.6, 0.0):
             t0 = time.process_time()
-            rep = pair(0, 300_000, amplitude, quick_gbt(), r_half_range=(0.1, 0.7))
+            rep = pair(0, 300_000, amplitude, GBTBoost(mode="data"), r_half_range=(0.1, 0.7))
             r = rep.table[rep.table["feature"] == "r_half_arcsec"]
             out[str(amplitude)] = {
                 "p_value": rep.p_value, "p_global": rep.p_global, "T": rep.statistic,
