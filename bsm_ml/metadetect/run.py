@@ -697,11 +697,15 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     # Drawn after unit_noise, and only for masked exposures: unmasked ones keep their draws.
     source = _filled(exposure, bad, rng) if interpolate else exposure
     size = _stamp_pixels(cfg, sigma_w, exposure.pixel_scale)
+    local = cfg.psf_evaluation == "local" and not exposure.psf_model.is_constant
+    # Looked up once: the lookup hashes the PSF image, which costs per cell.
+    shared_psf = None if local else cell_psf(exposure, cfg, sigma_w)
     parts, pending, n_pending = [], [], 0
     for b0 in range(0, len(layout), _CELLS_PER_BATCH):
         batch = layout[b0:b0 + _CELLS_PER_BATCH]
         # One operator for all cells of a constant PSF; one per cell of a varying one.
-        psfs = [cell_psf(exposure, cfg, sigma_w, cell) for cell in batch]
+        psfs = [cell_psf(exposure, cfg, sigma_w, cell) for cell in batch] if local else \
+            [shared_psf] * len(batch)
         cutouts = []
         for cell, psf in zip(batch, psfs):
             cell_exp = source.cutout(*cell.extent)
