@@ -26,6 +26,12 @@ def test_train_then_predict(tmp_path, cat_path, capsys, kind):
     assert main(["train", str(cat_path), "--model", kind, "-o", str(model_path)]) == 0
     printed = capsys.readouterr().out
     assert "scalar b_sm =" in printed and "chi2 scalar" in printed and "mag_w" in printed
+    # the rows the selection kept and the early-stopping point
+    m = load(model_path)
+    assert f"of {m.metrics_['n_selected']} the selection kept" in printed
+    stop = m.metrics_["early_stopping"]
+    assert (f"early stopping: {stop['run']} of {stop['budget']} {stop['unit']} run, the best "
+            f"{stop['stopped_at']} kept") in printed
     assert main(["predict", str(model_path), str(cat_path), "-o", str(out_path)]) == 0
     cat, out = read_catalogue(cat_path), read_catalogue(out_path)
     b = load(model_path).predict(cat)

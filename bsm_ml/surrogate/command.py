@@ -113,9 +113,9 @@ def format_metrics(metrics) -> str:
                               if "n_selected" in metrics else "")]
     stop = metrics.get("early_stopping")
     if stop:
-        lines.append(f"early stopping: best at {stop['stopped_at']} of {stop['budget']} "
-                     f"{stop['unit']} (held-out split: {metrics['n_validation']} rows, by "
-                     f"{metrics['validation_split']})"
+        lines.append(f"early stopping: {stop.get('run', '?')} of {stop['budget']} {stop['unit']} "
+                     f"run, the best {stop['stopped_at']} kept (held-out split: "
+                     f"{metrics['n_validation']} rows, by {metrics['validation_split']})"
                      + ("; nothing beat the scalar b_sm: the model IS the scalar"
                         if metrics.get("scalar_fallback") else ""))
     lines += [f"scalar b_sm = {metrics['b_sm_scalar']:.4f}; model b: mean "

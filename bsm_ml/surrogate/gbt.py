@@ -257,7 +257,8 @@ class GBTBoost(BoostModel):
         self.n_iter_ = max(len(trees), 1)   # an iteration that found no split still ran
         self.n_trees_ = best
         self.validation_loss_ = losses
-        stop = {"budget": int(self.max_iter), "stopped_at": best, "unit": "iterations"}
+        stop = {"budget": int(self.max_iter), "stopped_at": best, "run": len(trees),
+                "unit": "iterations"}
         if best == 0 and 2 * msl > len(tr):
             stop["reason"] = (f"a leaf needs {msl} rows (min_samples_leaf) and the training "
                               f"split has {len(tr)}: the catalogue is too small to split")

@@ -288,7 +288,7 @@ class NNBoost(BoostModel):
         self.best_epoch_ = best.best_epoch
         self.n_epochs_ = trainer.current_epoch
         return {"budget": int(self.max_epochs), "stopped_at": best.best_epoch + 1,
-                "unit": "epochs"}
+                "run": int(trainer.current_epoch), "unit": "epochs"}
 
     def _predict_features(self, F):
         with torch.no_grad():
