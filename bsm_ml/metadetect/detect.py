@@ -262,6 +262,15 @@ def detect_arrays(image: np.ndarray, noise, *, pixel_scale: float, zero_point: f
     return {c: np.asarray(table[c], dtype=t) for c, t in DETECT_COLUMNS.items()}
 
 
+@functools.lru_cache(maxsize=256)
+def _pairs(n: int):
+    """Index pairs i < j of n items (np.triu_indices, which costs more than the search when
+    called for every cell image; cached, read-only)."""
+    i, j = np.triu_indices(n, k=1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
 def _duplicates(x, y, flux, dist) -> np.ndarray:
     """Detections within ``dist`` pixels of a brighter one (ties: the later index)."""
     n = len(x)
@@ -271,7 +280,7 @@ def _duplicates(x, y, flux, dist) -> np.ndarray:
     if n <= 256:
         # All pairs at once: a MetaDetection cell has tens of detections, and building a
         # k-d tree per call cost more than the pairs.
-        i, j = np.triu_indices(n, k=1)
+        i, j = _pairs(n)
         close = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 <= dist * dist
         i, j = i[close], j[close]
     else:
