@@ -234,6 +234,20 @@ def test_data_only_and_power_warning():
     assert "WARNING" not in compare_models(None, model_s, data, n_mc=500, delta_b=5.0).summary()
 
 
+def test_chi_par_feature_is_not_binned():
+    """A simulation-mode model with chi_par among its features (trained with per-galaxy truth)
+    is compared on bins of its other features only: bins of chi_par would select on the
+    galaxy's own shape, where sum t / sum s is not b (on a null pair they gave p ~ 1e-22)."""
+    data = observed("null", 71, 4000)
+    sim = boost_catalogue(np.random.default_rng(72), 4000, truth_noise=0.01)[0]
+    model_s = GBTBoost(mode="simulation", features=("r_half_arcsec", "chi_par"), max_iter=20,
+                       min_samples_leaf=500).fit_catalogue(sim)
+    rep = compare_models(None, model_s, data, sim_catalogue=sim, n_mc=500)
+    assert set(rep.table["feature"]) == {"all", "r_half_arcsec"}
+    assert "not binned" in rep.summary()
+    assert rep.p_value > 0.01
+
+
 def test_cli_end_to_end(tmp_path, capsys):
     data, sim = scenario("detector", 51, 4000)
     paths = {k: tmp_path / f"{k}.parquet" for k in ("data", "sim")}

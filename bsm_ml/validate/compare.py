@@ -9,9 +9,11 @@ absorbs anything along s) and the simulation-trained b does not.
 
 Binned comparison
 -----------------
-Every feature is cut into ``n_bins`` quantile bins of the data's evaluation rows (repeated
-edges of exposure-level features merged); an extra entry ``feature="all"`` holds all rows (the
-global offset). In every entry j:
+Every feature of the two models is cut into ``n_bins`` quantile bins of the data's evaluation
+rows (repeated edges of exposure-level features merged), except a feature that selects on
+the galaxy's own chi_par (a simulation model's ``chi_par``: the null condition does not hold
+in its bins, docs/method.md 8); an extra entry ``feature="all"`` holds all rows (the global
+offset). In every entry j:
 
 - ``b_data = sum t / sum s`` over the data rows: the null condition sum (t - b s) = 0 solved
   in the entry (t = chi_par, s the polarisation the PSF anisotropy induces at b = 1,
@@ -103,6 +105,7 @@ from ..calibrate.selection import Selection
 from ..catalog import MCAL_TYPES
 from ..surrogate.base import BoostModel, data_hash
 from ..surrogate.features import (
+    CHI_PAR_FEATURES,
     FEATURES,
     TRUTH_COLUMNS,
     check_features,
@@ -573,7 +576,15 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
                      "ignored: it is treated strictly as data")
     models = [m for m in (model_data, model_sim) if m is not None]
     used = set().union(*(m.features_ for m in models))
-    names = tuple(f for f in FEATURES if f in used)
+    # Bins that select on the galaxy's own chi_par break the null condition on the data (its
+    # intrinsic mean is not zero there, docs/method.md 8): such features are not binned.
+    names = tuple(f for f in FEATURES if f in used and f not in CHI_PAR_FEATURES)
+    if not names:
+        raise ValueError(f"compare: the models' features {sorted(used)} have none to bin the "
+                         "data by (features that select on chi_par cannot be binned)")
+    if used & set(CHI_PAR_FEATURES):
+        notes.append(f"feature(s) {sorted(used & set(CHI_PAR_FEATURES))} not binned: bins of "
+                     "the galaxy's own chi_par break the null condition on the data")
 
     # Data side: the null condition solved in every entry, b_data = sum t / sum s.
     sub, F, t, s, unit, n_units, by, n_bad = _rows(data, names, selection, "data catalogue")
