@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..atomic import write_text_atomic
 from ..calibrate.selection import add_selection_arguments, selection_from_args
 
 DEFAULT_BINS = "mag_w:5,T_pix2:5,noise_sigma:4,psf_chi_abs:4"
@@ -116,7 +117,7 @@ def run(args) -> int:
             plot_truth(truth[1], out / "evaluate_truth.png")
             meta["truth_overall"] = json.loads(truth[0].to_json(orient="records"))
             meta["truth_bins"] = json.loads(truth[1].to_json(orient="records"))
-        (out / "evaluate.json").write_text(json.dumps(meta, indent=1))
+        write_text_atomic(out / "evaluate.json", json.dumps(meta, indent=1))
         plot_evaluation(binned, overall, out / "evaluate.png")
         print(f"wrote {out}/evaluate_overall.csv, evaluate_bins.csv, evaluate.json, evaluate.png")
     return 0
