@@ -264,3 +264,18 @@ def test_background_is_subtracted():
     # The estimate's error is about 1.25 sigma / 32 = 0.04 per 32^2-pixel mesh: allow 0.1.
     back = e.image - out.image
     assert np.sqrt(np.mean((back - sky) ** 2)) < 0.1
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--image", "x.fits", "--bad-bits", "zz"], "--bad-bits: must be an integer bit mask"),
+    (["--weight", "w.fits"], "--weight need"),
+    ([], "give exposure files or directories, or --image"),
+])
+def test_command_line_mistakes_are_one_line(tmp_path, capsys, argv, match):
+    try:
+        rc = main(["metadetect", *argv, "-o", str(tmp_path / "c")])
+    except SystemExit as exit_:        # argparse's own errors
+        rc = exit_.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert match in err[-1]

@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--weight", default=None, help="inverse-variance map (0 = no data)")
     s.add_argument("--variance", default=None, help="variance map (instead of --weight)")
     s.add_argument("--mask", default=None, help="integer bit mask, 0 = good")
-    s.add_argument("--bad-bits", type=lambda v: int(v, 0), default=None, metavar="INT",
+    s.add_argument("--bad-bits", type=_bit_mask, default=None, metavar="INT",
                    help="mask bits that make a pixel bad, e.g. 0x5 (default: every non-zero "
                         "bit except informational planes named in the mask header)")
     s.add_argument("--zero-point", type=float, default=None, help="magnitude zero point")
@@ -100,6 +100,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="field id (default: the exposure id); with --seed it seeds the noise "
                         "fix, shared by the exposures of one field")
     add_parallel_arguments(p)
+
+
+def _bit_mask(text: str) -> int:
+    """--bad-bits: a positive integer, decimal or 0x-hexadecimal."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer bit mask such as 5 or 0x5, got "
+                                         f"{text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive bit mask, got {text!r}")
+    return value
 
 
 _SURVEY_OPTIONS = ("weight", "variance", "mask", "bad_bits", "zero_point", "zp_key", "psf",
