@@ -508,6 +508,19 @@ def write_psf_table(path, images, positions, pixel_scale: float,
     return path
 
 
+def _header_pixscale(header, where: str, default):
+    """The header's PIXSCALE as a positive float (``default`` if absent); a string or another
+    non-number is an error naming ``where`` and the key, never converted or ignored."""
+    if "PIXSCALE" not in header:
+        return default
+    value = header["PIXSCALE"]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)) \
+            or not (np.isfinite(value) and value > 0):
+        raise PSFModelError(f"{where}: header key PIXSCALE must be a positive number of arcsec, "
+                            f"got {value!r}")
+    return float(value)
+
+
 def read_psf_table(path, psf_pixel_scale: float | None = None) -> PSFTable:
     """Read a PSF table file; PIXSCALE from the PSF header, else ``psf_pixel_scale``."""
 
@@ -531,7 +544,7 @@ def read_psf_table(path, psf_pixel_scale: float | None = None) -> PSFTable:
     except Exception as err:
         raise PSFModelError(f"{path}: not a readable PSF table file ({type(err).__name__}: "
                             f"{err})") from None
-    scale = h.get("PIXSCALE", psf_pixel_scale)
+    scale = _header_pixscale(h, f"{path}[PSF]", psf_pixel_scale)
     if scale is None:
         raise PSFModelError(f"{path}: HDU PSF has no PIXSCALE header and no PSF pixel scale was "
                             "given (--psf-pixel-scale); it is never assumed")
@@ -542,6 +555,7 @@ def read_psf_table(path, psf_pixel_scale: float | None = None) -> PSFTable:
 
 
 # -- reading any PSF specification ---------------------------------------------------------
+
 
 def _split_hdu(spec: str):
     """'file.fits[HDU]' -> (path, HDU name or index, or None)."""
@@ -624,7 +638,7 @@ def read_psf_model(spec, *, image_pixel_scale: float, psf_pixel_scale: float | N
     if data is None or data.ndim != 2:
         raise PSFModelError(f"{where}: expected a 2-d PSF image, got shape "
                             f"{None if data is None else data.shape}")
-    scale = header.get("PIXSCALE", psf_pixel_scale)
+    scale = _header_pixscale(header, where, psf_pixel_scale)
     if scale is None:
         raise PSFModelError(f"{where}: the PSF image has no PIXSCALE header and no PSF pixel "
                             "scale was given (--psf-pixel-scale); it is never assumed to be "

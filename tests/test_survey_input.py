@@ -279,3 +279,13 @@ def test_command_line_mistakes_are_one_line(tmp_path, capsys, argv, match):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert match in err[-1]
+
+
+@pytest.mark.parametrize("value", ["abc", "0.02", -0.02])
+def test_psf_pixscale_that_is_not_a_positive_number_names_file_and_key(tmp_path, value):
+    inputs = _files(tmp_path)
+    with fits.open(tmp_path / "psf.fits", mode="update") as h:
+        h["PSF"].header["PIXSCALE"] = value
+    with pytest.raises(ValueError, match=r"psf.fits\[PSF\]: header key PIXSCALE must be a "
+                                         r"positive number"):
+        read_survey_exposure(inputs)
