@@ -34,9 +34,12 @@ def atomic_path(path):
     try:
         yield tmp
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(err, OSError) and err.errno is not None:
+            # Name the file the user asked for, not the temporary file that is gone.
+            raise type(err)(err.errno, err.strerror, str(path)) from err
         raise
 
 

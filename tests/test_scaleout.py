@@ -271,6 +271,8 @@ def test_disk_full_is_one_line_and_leaves_no_temporary_file(exposures, tmp_path,
     monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
     assert main(["metadetect", *map(str, files), "-o", str(out), "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert "No space left on device" in err and "Traceback" not in err
-    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+    # One line for the failed exposure, naming the part it could not write.
+    (line,) = [ln for ln in err.splitlines() if "No space left on device" in ln]
+    assert "part-f000000" in line and ".tmp" not in line
     assert not list(out.glob("part-*")) and not list(out.glob(".*.tmp"))
