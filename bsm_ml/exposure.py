@@ -421,7 +421,8 @@ def variance_from_maps(image_shape, variance=None, weight=None, source: str = "e
                             f"pixels (first at row {yx[0]}, column {yx[1]})")
     with np.errstate(divide="ignore"):
         var = 1.0 / arr if name == "WEIGHT" else arr
-    return np.where(no_data, 1.0, var), no_data
+    # A copy only when needed: a large exposure's maps dominate MetaDetection's peak memory.
+    return (np.where(no_data, 1.0, var) if no_data.any() else var), no_data
 
 
 def read_exposure(path) -> Exposure:

@@ -258,7 +258,9 @@ def _process(unit) -> tuple[str, int | None, list[str]]:
         exposure = read_exposure(path)
         n, notes = _measure(exposure, part_path(out_dir, Path(path)), boost, boost_model,
                             config, seed, options)
-    except (ExposureError, OSError) as err:
+    except ValueError as err:
+        # A bad exposure (ExposureError, PSFModelError, MetacalError are ValueErrors): the
+        # others go on. Environment failures (OSError: disk full, read-only) stop the run.
         return str(path), None, [str(err)]
     return str(path), n, notes
 
