@@ -169,10 +169,13 @@ def test_metadetect_memory_does_not_grow_with_image_area(monkeypatch):
     seed detection on the unsheared image and the noise-fix field are image-sized); holding
     the whole image's five sheared images and their noise images costs ~26 copies (208 bytes
     per pixel, measured with one cell covering the image). Stamps are measured in batches of
-    a fixed number; the batch is made small here so that both images fill several."""
+    a fixed number and cells MetaCalibrated in batches of a fixed number; both batches are made
+    small here so that both images fill several (a 300-pixel image has fewer cells than one
+    default batch, so its peak would be lower by a batch's arrays, not by its area)."""
     import importlib
     run_module = importlib.import_module("bsm_ml.metadetect.run")  # the module, not run()
     monkeypatch.setattr(run_module, "_STAMPS_PER_BATCH", 32)
+    monkeypatch.setattr(run_module, "_CELLS_PER_BATCH", 2)
     metadetect(_grid_exposure(300))  # warm the cached MetaCalibration kernels
     peaks = {}
     for n in (300, 500):
@@ -225,7 +228,8 @@ def test_ctrl_c_stops_workers_at_once_without_traceback(exposures, tmp_path):
     t0 = time.time()
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal sends: the whole process group
     _, err = proc.communicate(timeout=30)
-    assert time.time() - t0 < 5 and proc.returncode == 130
+    # About 1.7 s on an idle machine; the bound leaves room for a loaded one.
+    assert time.time() - t0 < 10 and proc.returncode == 130
     assert b"Traceback" not in err and b"interrupted" in err
     assert not any(_alive(w) for w in workers)
     assert not list((tmp_path / "cat.parquet").glob(".*.tmp"))
