@@ -9,7 +9,7 @@ turn, on the same seeded exposure (``--time-only`` skips the profiled runs, for 
 whose stage functions have other names).
 
 A Euclid-like exposure (Airy PSF, eps = 0.1, random layout with the full population) is run
-through ``bsm_ml.metadetect.run`` under cProfile; the step times are the cumulative times of the
+through ``bsm_ml.metadetect.run()`` under cProfile; the step times are the cumulative times of the
 stage functions (metacal, detection, stamps + moments, PSF), measured in the same run, plus a
 second run without the correlated-noise fix, whose difference is the cost of the fix.
 """
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from bsm_ml.metadetect.run import run
+from bsm_ml.metadetect.pipeline import run
 from bsm_ml.sim import SimConfig, simulate_field
 
 STEPS = {

@@ -15,7 +15,7 @@ trust on a shared machine.
 Codes:
 
 - the project, once per ``--checkout DIR`` (a source tree with ``bsm_ml/``; default: the one this
-  script imports), running ``bsm_ml.metadetect.run.run`` with its defaults: five catalogues
+  script imports), running ``bsm_ml.metadetect.pipeline.run`` with its defaults: five catalogues
   (noshear, 1p, 1m, 2p, 2m), KSB moments, correlated-noise fix. Several checkouts compare code
   versions side by side (e.g. ``git archive COMMIT | tar -x -C DIR``); the catalogues of every
   checkout are compared with the first one's (rows per type, max |difference| of x, y, chi);
@@ -76,7 +76,7 @@ class ProjectCode:
     """The project's MetaDetection + KSB, from whichever ``bsm_ml`` is on the path."""
 
     def __init__(self, exposure, catalogue_out=None):
-        from bsm_ml.metadetect.run import run
+        from bsm_ml.metadetect.pipeline import run
         self.run_md = run
         self.exposure = exposure
         self.catalogue_out = catalogue_out

@@ -10,7 +10,7 @@ random layout with the full population) is written to a temporary file; ``--roun
 alternate (old, new, new, old, ...) subprocesses with PYTHONPATH at ``--old`` (a checkout of the
 code before the change, e.g. ``git archive 388ba11 bsm_ml | tar -x -C /tmp/old``) and at
 ``--new`` (default: this checkout). Each
-reads the file, runs ``bsm_ml.metadetect.run`` once to warm up (imports, the cached operator)
+reads the file, runs ``bsm_ml.metadetect.run()`` once to warm up (imports, the cached operator)
 and then ``--repeat`` times timed (CPU seconds; the minimum is reported), and prints a hash of
 the catalogue: the hashes must be equal (bit-identical catalogues).
 
@@ -33,7 +33,7 @@ WORKER = r"""
 import sys, time
 import numpy as np, pandas as pd
 from bsm_ml.exposure import read_exposure
-from bsm_ml.metadetect.run import run
+from bsm_ml.metadetect.pipeline import run
 exposure = read_exposure(sys.argv[1])
 repeat = int(sys.argv[2])
 cat = run(exposure, rng=np.random.default_rng(1))        # warm-up
@@ -83,7 +83,7 @@ def local_cost(args):
 
     import numpy as np
 
-    from bsm_ml.metadetect.run import run
+    from bsm_ml.metadetect.pipeline import run
     exposure = simulate(args.size, {"e1": {"x": 0.12}})
     for evaluation, label in (("centre", "centre"), ("local", "local, first (operators built)"),
                               ("local", "local, again (operators cached)")):

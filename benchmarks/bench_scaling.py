@@ -79,8 +79,8 @@ def _unit(unit) -> dict:
 def probe(path: Path) -> dict:
     """Peak resident memory of MetaDetecting one exposure in this (fresh) process."""
     from bsm_ml.exposure import read_exposure
-    from bsm_ml.metadetect.run import exposure_rng
-    from bsm_ml.metadetect.run import run as metadetect
+    from bsm_ml.metadetect.pipeline import exposure_rng
+    from bsm_ml.metadetect.pipeline import run as metadetect
 
     after_import = _maxrss_mb()
     exposure = read_exposure(path)

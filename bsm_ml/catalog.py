@@ -105,7 +105,7 @@ FLAGS = {
     "SEP_PHOTOMETRY": 1 << 8,
     "SEP_DEBLEND_DUPLICATE": 1 << 9,
     "IMAGE_EDGE": 1 << 10,
-    # Quality flags set on the finished catalogue of one exposure (bsm_ml.metadetect.run
+    # Quality flags set on the finished catalogue of one exposure (bsm_ml.metadetect.pipeline
     # ``quality_flags``): rows no estimator or model can use.
     "NONPOSITIVE_SNR": 1 << 16,
     "NONPOSITIVE_RHALF": 1 << 17,

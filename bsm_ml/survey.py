@@ -61,7 +61,7 @@ class SurveyInputs:
     pixel_scale : arcsec per image pixel when the image has no WCS and no PIXSCALE header.
     exposure_id : id of the exposure (default: the image file's stem).
     field_id : id of the field (default: the exposure id); seeds the noise fix with the run
-        seed, so exposures of one field share its realisation (``metadetect.run.exposure_rng``).
+        seed, so exposures of one field share its realisation (``metadetect.pipeline.exposure_rng``).
     """
 
     image: str

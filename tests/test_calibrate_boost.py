@@ -138,7 +138,7 @@ def test_undetermined_b_sm_and_c_zero_by_construction_are_reported():
 
 
 def test_bins_below_the_response_floor_are_marked_unreliable():
-    from bsm_ml.calibrate.boost import RESPONSE_FLOOR, bin_reliability
+    from bsm_ml.calibrate.boost_factor import RESPONSE_FLOOR, bin_reliability
 
     cat = synthetic_catalogue(np.random.default_rng(52), 8, 300, b_true=1.2)
     t = boost_in_bins(cat, "mag_w", 3, n_boot=50, rng=np.random.default_rng(0))

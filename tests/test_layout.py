@@ -88,3 +88,21 @@ def test_no_private_names_across_modules(path):
     uses = private_uses(path, _module_name(path))
     assert not uses, f"{path.relative_to(PACKAGE.parent)} uses private names of other modules: " \
         + "; ".join(f"line {n}: {t}" for n, t in uses)
+
+
+def test_no_function_shadows_its_module():
+    """``bsm_ml.<package>.<name>`` is the module <name>.py, never a function or class of the
+    package namespace with the module's name (``import bsm_ml.metadetect.run as m`` once gave
+    the function)."""
+    import importlib
+    import pkgutil
+    import types
+
+    shadowed = []
+    for info in pkgutil.walk_packages([str(PACKAGE)], "bsm_ml."):
+        module = importlib.import_module(info.name)
+        parent, _, name = info.name.rpartition(".")
+        if not isinstance(getattr(importlib.import_module(parent), name), types.ModuleType):
+            shadowed.append(info.name)
+        del module
+    assert not shadowed, f"names of the package namespace shadow these modules: {shadowed}"

@@ -7,10 +7,16 @@ import numpy as np
 import pytest
 
 from bsm_ml.catalog import FLAGS
-from bsm_ml.metadetect.detect import DETECT_COLUMNS, cut_stamps, detect, detect_arrays, stamp_size
+from bsm_ml.metadetect.detection import (
+    DETECT_COLUMNS,
+    cut_stamps,
+    detect,
+    detect_arrays,
+    stamp_size,
+)
 
-# The module (the package namespace exports the function of the same name).
-detect_mod = importlib.import_module("bsm_ml.metadetect.detect")
+# The module itself (for its module-level names).
+detect_mod = importlib.import_module("bsm_ml.metadetect.detection")
 
 SIGMA = 0.5
 GALS = [(50.3, 60.7, 400.0), (150.2, 40.1, 300.0), (100.0, 150.4, 600.0)]

@@ -236,7 +236,7 @@ def test_sheared_noise_level_responds_to_the_step_with_an_anisotropic_psf(euclid
     that of 1m by ~3.6% (first order in step x eps_PSF; a true shear leaves the noise alone),
     as the operator's noise gains predict; run.measurement_variance removes it from the
     thresholds and S/N."""
-    from bsm_ml.metadetect.run import measurement_variance
+    from bsm_ml.metadetect.pipeline import measurement_variance
     sigma, fixed, _ = euclid_noise
     inner = {t: fixed.images[t][40:-40, 40:-40] for t in ("1p", "1m", "2p", "2m")}
 

@@ -8,7 +8,7 @@ from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, TRUTH_COLUMNS
 from bsm_ml.exposure import Exposure
 from bsm_ml.measure import measure_stamps
 from bsm_ml.metadetect.metacal import metacalibrate
-from bsm_ml.metadetect.run import MetadetectConfig, cell_layout, cells, run
+from bsm_ml.metadetect.pipeline import MetadetectConfig, cell_layout, cells, run
 
 SCALE = 0.1
 
@@ -191,7 +191,7 @@ def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
     (pair-averaged over the sheared types)
     (docs/method.md 11): the left and right halves differ in variance by 4x, and each galaxy
     sits closer to the step than its stamp half-width plus cell buffer."""
-    from bsm_ml.metadetect.run import metacal_operator
+    from bsm_ml.metadetect.pipeline import metacal_operator
     rng = np.random.default_rng(12)
     positions = np.array([[138.0, 100.0], [162.0, 100.0]])  # 1.2" either side of the step
     img, psf = _field(rng, n=300, positions=positions)
@@ -222,8 +222,8 @@ def test_stamps_leave_room_for_the_allowed_centroid_shift():
     around every centroid the measurement accepts (the 21-pixel stamp of 5 s around the start
     flagged it)."""
     from bsm_ml.catalog import FLAGS
-    from bsm_ml.metadetect.detect import cut_stamps
-    from bsm_ml.metadetect.run import _stamp_pixels
+    from bsm_ml.metadetect.detection import cut_stamps
+    from bsm_ml.metadetect.pipeline import _stamp_pixels
     gal = galsim.Exponential(half_light_radius=0.3).shear(e1=0.2, e2=-0.1)
     image = _draw([(gal, 40.3, 39.6)], (80, 80), galsim.Gaussian(fwhm=0.2))
     size = _stamp_pixels(MetadetectConfig(), 0.2, SCALE)
@@ -246,7 +246,7 @@ def test_quality_flags_mark_unusable_rows_and_keep_one_of_a_duplicate():
     import pandas as pd
 
     from bsm_ml.catalog import FLAGS
-    from bsm_ml.metadetect.run import quality_flags
+    from bsm_ml.metadetect.pipeline import quality_flags
 
     cat = pd.DataFrame({
         "mcal_type": ["noshear"] * 5 + ["1p"] * 2,

@@ -17,7 +17,7 @@ import yaml
 
 from bsm_ml.catalog import empty_catalogue, read_catalogue, write_catalogue
 from bsm_ml.cli import main
-from bsm_ml.metadetect.run import run as metadetect
+from bsm_ml.metadetect.pipeline import run as metadetect
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import simulate_field
 from bsm_ml.status import status
@@ -173,7 +173,7 @@ def test_metadetect_memory_does_not_grow_with_image_area(monkeypatch):
     small here so that both images fill several (a 300-pixel image has fewer cells than one
     default batch, so its peak would be lower by a batch's arrays, not by its area)."""
     import importlib
-    run_module = importlib.import_module("bsm_ml.metadetect.run")  # the module, not run()
+    run_module = importlib.import_module("bsm_ml.metadetect.pipeline")  # the module, not run()
     monkeypatch.setattr(run_module, "_STAMPS_PER_BATCH", 32)
     monkeypatch.setattr(run_module, "_CELLS_PER_BATCH", 2)
     metadetect(_grid_exposure(300))  # warm the cached MetaCalibration kernels
@@ -194,7 +194,7 @@ def test_detection_pixel_stack_grows_on_demand_with_the_same_detections():
     stack sized for the whole image gives."""
     import sep
 
-    from bsm_ml.metadetect.detect import detect
+    from bsm_ml.metadetect.detection import detect
 
     y, x = np.mgrid[:600, :600]
     rng = np.random.default_rng(2)

@@ -41,9 +41,9 @@ def test_truth_isolates_the_psf_induced_polarisation():
 
 def test_truth_from_images_agrees_with_the_psf_sign_boost():
     """One simulated Euclid-like field (+-eps_PSF only): the b_sm of the per-galaxy truth equals
-    the b_sm of the PSF-sign estimator (bsm_ml.calibrate.boost) within the latter's error."""
-    from bsm_ml.metadetect.run import exposure_rng
-    from bsm_ml.metadetect.run import run as metadetect
+    the b_sm of the PSF-sign estimator (bsm_ml.calibrate.boost_factor) within the latter's error."""
+    from bsm_ml.metadetect.pipeline import exposure_rng
+    from bsm_ml.metadetect.pipeline import run as metadetect
     from bsm_ml.sim import SimConfig, simulate_field
 
     cfg = SimConfig.from_dict({"setup": "euclid", "layout": "grid", "image_size": 400,

@@ -12,7 +12,7 @@ from bsm_ml.metadetect.masks import (
     mask_flag_radius,
     masked_neighbour,
 )
-from bsm_ml.metadetect.run import run
+from bsm_ml.metadetect.pipeline import run
 
 SCALE = 0.1
 PSF = galsim.Gaussian(fwhm=0.2)

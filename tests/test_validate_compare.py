@@ -29,7 +29,7 @@ from bsm_ml.surrogate import GBTBoost, save
 from bsm_ml.surrogate.features import feature_table, psf_frame, training_rows
 from bsm_ml.testing import boost_catalogue, observed_catalogue, size_term
 from bsm_ml.validate import compare, compare_models
-from bsm_ml.validate.compare import (
+from bsm_ml.validate.comparison import (
     ratio_estimate,
     simulated_or_tail,
     studentised,

@@ -5,14 +5,13 @@ images. See docs/method.md sections 5 (selection, response, shear), 6 (matched v
 (the boost).
 """
 
-from bsm_ml.calibrate.bias import (
-    BIAS_ESTIMATES,
-    BiasResult,
-    bias,
-    bias_from_sums,
-    paired_bias_replicates,
+from bsm_ml.calibrate.boost_factor import (
+    BoostResult,
+    bin_rows,
+    boost,
+    boost_from_sums,
+    boost_in_bins,
 )
-from bsm_ml.calibrate.boost import BoostResult, bin_rows, boost, boost_from_sums, boost_in_bins
 from bsm_ml.calibrate.response import (
     CHI,
     CHI_CORR,
@@ -31,6 +30,13 @@ from bsm_ml.calibrate.response import (
     shear_response,
 )
 from bsm_ml.calibrate.selection import Selection, select, selection_weight
+from bsm_ml.calibrate.shear_bias import (
+    BIAS_ESTIMATES,
+    BiasResult,
+    bias,
+    bias_from_sums,
+    paired_bias_replicates,
+)
 
 __all__ = ["Selection", "select", "selection_weight", "corrected_chi", "mcal_step",
            "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "CatalogueSums", "component",

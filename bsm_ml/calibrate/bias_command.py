@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from bsm_ml.atomic import write_text_atomic
-from bsm_ml.calibrate.bias import bias
 from bsm_ml.calibrate.reduced import is_reduced, read_reduced
 from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.calibrate.shear_bias import bias
 from bsm_ml.catalog import read_catalogue
 
 __all__ = ["add_arguments", "run", "add_common_arguments", "check_common_arguments",

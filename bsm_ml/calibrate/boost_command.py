@@ -6,7 +6,7 @@ the bins); ``--bins COLUMN:N`` (repeatable) adds N quantile bins of COLUMN, writ
 ``bsm-ml bias``; identical numbers, no ``--bins``). Undefined values print as "undefined
 (reason)" (null in the JSON, reason under ``reasons``); an undetermined b_sm and c at b_sm
 that is zero by construction are marked, with a warning; bins with a response below
-``bsm_ml.calibrate.boost.RESPONSE_FLOOR`` or an undetermined b_sm have ``reliable`` False and
+``bsm_ml.calibrate.boost_factor.RESPONSE_FLOOR`` or an undetermined b_sm have ``reliable`` False and
 the reason in ``unreliable_reason`` (CSV and JSON).
 """
 
@@ -26,7 +26,7 @@ from bsm_ml.calibrate.bias_command import (
     warnings_to_stderr,
     write_json,
 )
-from bsm_ml.calibrate.boost import boost, boost_in_bins
+from bsm_ml.calibrate.boost_factor import boost, boost_in_bins
 from bsm_ml.catalog import require_columns
 
 __all__ = ["add_arguments", "run", "parse_bins"]

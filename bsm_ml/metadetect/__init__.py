@@ -1,6 +1,6 @@
 """MetaDetection stage (docs/method.md sections 4, 5): MetaCalibration images, detection, stamps."""
 
-from bsm_ml.metadetect.detect import (
+from bsm_ml.metadetect.detection import (
                                       DETECT_COLUMNS,
                                       DetectConfig,
                                       cut_stamps,
@@ -19,10 +19,10 @@ from bsm_ml.metadetect.metacal import (
                                       metacalibrate,
 )
 
-# The public entry point: ``bsm_ml.metadetect.run(exposure, boost=..., config=..., rng=...)``
-# (this name now refers to the function; the module stays importable as
-# ``bsm_ml.metadetect.run`` through ``from bsm_ml.metadetect.run import ...``).
-from bsm_ml.metadetect.run import MetadetectConfig, run  # noqa: E402
+# The public entry point: ``bsm_ml.metadetect.run(exposure, boost=..., config=..., rng=...)``,
+# defined in ``bsm_ml.metadetect.pipeline`` (and ``detect`` in ``detection``): no function
+# shadows its module.
+from bsm_ml.metadetect.pipeline import MetadetectConfig, run  # noqa: E402
 
 __all__ = [
     "DETECT_COLUMNS", "DetectConfig", "cut_stamps", "detect", "gaussian_kernel", "stamp_size",

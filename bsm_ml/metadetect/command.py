@@ -37,8 +37,8 @@ import yaml
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.exposure import ExposureError, psf_fwhm_arcsec, read_exposure
-from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng, flag_radius_pix
-from bsm_ml.metadetect.run import run as metadetect_exposure
+from bsm_ml.metadetect.pipeline import MetadetectConfig, exposure_rng, flag_radius_pix
+from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 from bsm_ml.parallel import add_parallel_arguments, map_units
 
 __all__ = ["add_arguments", "run_command", "part_path", "find_exposures", "run_settings",

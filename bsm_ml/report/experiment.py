@@ -74,8 +74,8 @@ from bsm_ml.catalog import (
     with_derived_columns,
     write_catalogue,
 )
-from bsm_ml.metadetect.run import MetadetectConfig, exposure_rng
-from bsm_ml.metadetect.run import run as metadetect_exposure
+from bsm_ml.metadetect.pipeline import MetadetectConfig, exposure_rng
+from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 from bsm_ml.parallel import map_units
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import simulate_field

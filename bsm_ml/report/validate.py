@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from ..atomic import write_text_atomic  # noqa: E402
-from ..validate.compare import CompareReport, fmt  # noqa: E402
+from ..validate.comparison import CompareReport, fmt  # noqa: E402
 
 __all__ = ["plot_evaluation", "plot_truth", "plot_b", "plot_significance",
            "compare_markdown", "write_compare_report"]
@@ -165,7 +165,7 @@ def compare_markdown(rep: CompareReport) -> str:
                 "model's own error is NOT included, the p-value is too small unless the "
                 "simulations are far larger than the data")
              + "; the overall p-value is the single-step max-|t| test with a simulated null "
-             "and an analytic tail (bsm_ml/validate/compare.py).", "",
+             "and an analytic tail (bsm_ml/validate/comparison.py).", "",
              "![b of both models against each feature](compare_b.png)", "",
              "![delta / sigma per feature bin](compare_significance.png)", ""]
     if rep.additive_bias is not None:

@@ -11,7 +11,7 @@ the PSF ellipticity +eps and -eps. For a detection seen in both, with chi(+) and
 so chi - chi_round = +/-(chi(+) - chi(-)) / 2 is the PSF-induced polarisation of each row, free
 of intrinsic shape, shear and (to first order) pixel noise. The O(eps^2) term is even in eps and
 isotropic on average; it is the same approximation the PSF-sign estimator of c_psf makes
-(bsm_ml.calibrate.bias), so a model trained on this truth nulls exactly what c_psf measures.
+(bsm_ml.calibrate.shear_bias), so a model trained on this truth nulls exactly what c_psf measures.
 
 Detections are matched between the two variants by position only (MetaDetection never matches
 across the five MetaCalibration catalogues; this matches one catalogue type across two

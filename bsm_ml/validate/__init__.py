@@ -8,7 +8,7 @@ are in ``bsm_ml.report.validate``.
     print(report.summary())
 """
 
-from .compare import CompareReport, TrainingSet, compare, compare_models
+from .comparison import CompareReport, TrainingSet, compare, compare_models
 from .evaluate import correction_response, evaluate_boosts, truth_residuals
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "evaluate_boosts",

@@ -1,5 +1,5 @@
 """The ``bsm-ml compare`` verb: the observed catalogue's b_sm(x) against a simulation-trained
-model (docs/method.md 8; bsm_ml/validate/compare.py).
+model (docs/method.md 8; bsm_ml/validate/comparison.py).
 
     bsm-ml compare MODEL_DATA MODEL_SIM CAT [-o REPORT_DIR] [--sim-train CAT_SIM]
                    [--delta-b D] [--n-bins K] [--alpha A] [--n-boot N]
@@ -47,7 +47,7 @@ def run(args) -> int:
     from ..catalog import read_catalogue
     from ..report.validate import write_compare_report
     from ..surrogate import load
-    from .compare import compare_models
+    from .comparison import compare_models
 
     selection = selection_from_args(args)
     model_d, model_s = load(args.model_data), load(args.model_sim)

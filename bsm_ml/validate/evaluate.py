@@ -2,7 +2,7 @@
 
 On simulated fields that no model saw (matched shear-sign, rotated and PSF-sign variants), each
 boost -- the scalar b_sm of the training set and the per-row predictions of the models, on all
-five mcal types -- corrects the same catalogue, and the estimators of ``bsm_ml.calibrate.bias``
+five mcal types -- corrects the same catalogue, and the estimators of ``bsm_ml.calibrate.shear_bias``
 are computed:
 
 - overall: m, c1, c2, c_psf1, c_psf2 (sky frame; c_psf from the PSF-sign difference) and
@@ -23,7 +23,7 @@ are computed:
 Errors are bootstrap errors over fields (``bsm_ml.calibrate.response``) with ONE set of field
 resampling weights for every boost and every binning, so the changes are paired: shape and
 pixel noise, common to all boosts, cancel in Delta m. Bins are the quantile bins of
-``bsm_ml.calibrate.boost.bin_rows`` (each row binned on its own value in every mcal type).
+``bsm_ml.calibrate.boost_factor.bin_rows`` (each row binned on its own value in every mcal type).
 """
 
 from __future__ import annotations
@@ -32,8 +32,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ..calibrate.bias import bias_from_sums
-from ..calibrate.boost import bin_rows
+from ..calibrate.boost_factor import bin_rows
 from ..calibrate.response import (
     CHI_CORR,
     TRUE_G,
@@ -44,6 +43,7 @@ from ..calibrate.response import (
     shear_from_sums,
 )
 from ..calibrate.selection import Selection, select
+from ..calibrate.shear_bias import bias_from_sums
 from ..catalog import with_derived_columns
 from ..surrogate.features import psf_frame_view
 from ..surrogate.loss import quantile_bins
@@ -165,7 +165,7 @@ def correction_response(cat: pd.DataFrame, b_rows: dict, *, selection: Selection
 
     Against the first boost b_0, a boost b changes every corrected polarisation by
     D = (b - b_0) P^sm p (per row, per mcal type; ``b`` per row when it is a model). The
-    estimator of ``bsm_ml.calibrate.bias`` then changes by
+    estimator of ``bsm_ml.calibrate.shear_bias`` then changes by
 
         Delta m_a ~ M - T_a,    M = (M_11 + M_22) / 2,
 

@@ -4,7 +4,7 @@ docs/method.md 11.1).
     python -m training.diagnostics.m_noise_budget CAT [--lensed-positions] [--image-size 600]
         [--match-pix 1.0] [--mag-ramp 0] [--snr-ramp 0] [--first-fields N] [--json OUT]
 
-m_a + 1 = (<e>_+ - <e>_-) / (2 g R_a) (``bsm_ml.calibrate.bias``) is linear, to first order, in
+m_a + 1 = (<e>_+ - <e>_-) / (2 g R_a) (``bsm_ml.calibrate.shear_bias``) is linear, to first order, in
 per-field sums, so sigma_m^2 = sum over fields of (dm_f - mean)^2 with
 
     dm_f = T_f / (N_a 2 g R_a) - (M_f,11 + M_f,22) / (2 N_R 2 step R_a),

@@ -28,11 +28,11 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 
-from bsm_ml.calibrate.bias import bias, paired_bias_replicates
 from bsm_ml.calibrate.response import bootstrap_error
+from bsm_ml.calibrate.shear_bias import bias, paired_bias_replicates
 from bsm_ml.catalog import FLAGS, write_catalogue
 from bsm_ml.metadetect.masks import masked_neighbour
-from bsm_ml.metadetect.run import exposure_rng, run
+from bsm_ml.metadetect.pipeline import exposure_rng, run
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import simulate_field
 

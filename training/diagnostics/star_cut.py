@@ -24,8 +24,8 @@ from scipy.spatial import cKDTree
 
 from bsm_ml.calibrate import Selection, paired_bias_replicates, select
 from bsm_ml.catalog import STAR_T_RATIO_MAX, star_candidate
-from bsm_ml.metadetect.run import exposure_rng
-from bsm_ml.metadetect.run import run as metadetect
+from bsm_ml.metadetect.pipeline import exposure_rng
+from bsm_ml.metadetect.pipeline import run as metadetect
 from bsm_ml.sim import SimConfig, simulate_field
 
 

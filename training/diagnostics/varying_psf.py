@@ -28,8 +28,8 @@ import pandas as pd
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate import Selection, bias, boost, boost_in_bins
 from bsm_ml.catalog import read_catalogue, write_catalogue
-from bsm_ml.metadetect.run import exposure_rng
-from bsm_ml.metadetect.run import run as metadetect_exposure
+from bsm_ml.metadetect.pipeline import exposure_rng
+from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 from bsm_ml.report.experiment import load_experiment
 from bsm_ml.sim.config import SimConfig
 from bsm_ml.sim.scene import SETUPS, simulate_field

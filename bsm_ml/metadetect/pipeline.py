@@ -31,7 +31,7 @@ from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, SKY_COLUMNS, TRUTH_COLUMN
 from bsm_ml.exposure import Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
-from bsm_ml.metadetect.detect import DetectConfig, cut_stamps, detect_arrays, stamp_size
+from bsm_ml.metadetect.detection import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.masks import fill_masked, mask_flag_radius, masked_neighbour
 from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate_many
 from bsm_ml.parallel import single_threaded

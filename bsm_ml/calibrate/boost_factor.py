@@ -35,13 +35,6 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.bias import (
-    bias_from_sums,
-    estimate_reasons,
-    format_value,
-    resampling_label,
-    warn_undefined_errors,
-)
 from bsm_ml.calibrate.patches import with_patch_units
 from bsm_ml.calibrate.response import (
     CHI,
@@ -52,6 +45,13 @@ from bsm_ml.calibrate.response import (
     sums_for,
 )
 from bsm_ml.calibrate.selection import Selection, select
+from bsm_ml.calibrate.shear_bias import (
+    bias_from_sums,
+    estimate_reasons,
+    format_value,
+    resampling_label,
+    warn_undefined_errors,
+)
 from bsm_ml.catalog import CatalogueError, require_columns
 
 __all__ = ["BoostResult", "boost", "boost_from_sums", "boost_in_bins", "bin_rows",
