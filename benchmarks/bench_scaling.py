@@ -65,11 +65,11 @@ def prepare(data: Path, size: int, n: int, seed: int) -> list[Path]:
 
 def _unit(unit) -> dict:
     """Worker: MetaDetect one exposure (b = 1), write its part; time, rows, worker memory."""
-    from bsm_ml.metadetect.command import _process
+    from bsm_ml.metadetect.command import process_exposure_file
 
     path, out_dir = unit
     t0, c0 = time.perf_counter(), time.process_time()
-    _, n_rows, _ = _process((path, out_dir, 1.0, None, {}, 0,
+    _, n_rows, _ = process_exposure_file((path, out_dir, 1.0, None, {}, 0,
                              {"sigma_w": None, "background": False, "background_box": 64}))
     return {"file": Path(path).name, "pid": os.getpid(), "rows": n_rows,
             "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,

@@ -76,11 +76,11 @@ def main():
     # Fast, whole field (stamp sizing included in the timing). The Sersic tables are built
     # first and timed separately: each worker process builds them once (80 indices) and reuses
     # them for every field it draws.
-    from bsm_ml.sim.scene import _unit_sersic
+    from bsm_ml.sim.scene import unit_sersic
     t0 = time.process_time()
     for n in Population().sersic_grid():
         for _, gs in GSPARAMS_TIERS:
-            galsim.Convolve(_unit_sersic(n, gs), psf_fast.withGSParams(gs)).drawImage(
+            galsim.Convolve(unit_sersic(n, gs), psf_fast.withGSParams(gs)).drawImage(
                 nx=9, ny=9, scale=p)
     t_tables = time.process_time() - t0
     (half, fast_img), t_fast = cpu(lambda: (h := stamp_half_widths(

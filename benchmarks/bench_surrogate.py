@@ -102,7 +102,7 @@ def _thread_ratio():
     import torch
 
     from bsm_ml.surrogate.loss import group_null_loss_torch
-    from bsm_ml.surrogate.nn import BoostNet, _random_groups
+    from bsm_ml.surrogate.nn import BoostNet, random_groups
     out = {}
     for nt in (1, 2):
         torch.set_num_threads(nt)
@@ -114,7 +114,7 @@ def _thread_ratio():
         t0 = time.perf_counter()
         for _ in range(30):
             r = t - net(x) * s
-            loss = group_null_loss_torch(r, _random_groups(net.standardise(x), 2, 6, g), t * t,
+            loss = group_null_loss_torch(r, random_groups(net.standardise(x), 2, 6, g), t * t,
                                          49)
             opt.zero_grad()
             loss.backward()

@@ -43,7 +43,7 @@ from bsm_ml.parallel import add_parallel_arguments, map_units
 
 __all__ = ["add_arguments", "run_command", "part_path", "find_exposures", "run_settings",
            "prepare_output", "file_sha256", "SETTINGS_FILE", "resolve_sigma_w",
-           "SIGMA_W_AUTO_RULE"]
+           "SIGMA_W_AUTO_RULE", "process_exposure_file"]
 
 #: ``--sigma-w auto``: sigma_w_arcsec = SIGMA_W_AUTO_FACTOR x the effective PSF's FWHM.
 #: About the project's set-ups (Euclid-like 0.2" on a 0.18" effective FWHM; ground 0.6" on
@@ -250,7 +250,7 @@ def _measure(exposure, part: Path, boost, boost_model, config, seed, options) ->
     return len(cat), notes
 
 
-def _process(unit) -> tuple[str, int | None, list[str]]:
+def process_exposure_file(unit) -> tuple[str, int | None, list[str]]:
     """One exposure file; a bad exposure gives (path, None, [its error]) instead of raising,
     so the others go on."""
     path, out_dir, boost, boost_model, config, seed, options = unit
@@ -324,7 +324,7 @@ def run_command(args) -> int:
     n_rows, failed, n_done = 0, [], 0
     with tqdm(total=len(units), desc="metadetect", unit="exp",
               disable=True if args.no_progress else None) as bar:
-        for _, (_, n, notes) in map_units(_process, units, jobs=args.jobs,
+        for _, (_, n, notes) in map_units(process_exposure_file, units, jobs=args.jobs,
                                              backend=args.backend, scheduler=args.scheduler):
             if n is None:
                 failed.append(notes[0])

@@ -148,7 +148,7 @@ STAMP_TOLERANCE = 2e-4
 _SERSIC_CACHE: dict = {}
 
 
-def _unit_sersic(n: float, gsparams: galsim.GSParams) -> galsim.Sersic:
+def unit_sersic(n: float, gsparams: galsim.GSParams) -> galsim.Sersic:
     """Unit-flux, unit-half-light-radius truncated Sersic, one object per index (GalSim caches
     its lookup table on the object, so dilating this one is much cheaper than a new Sersic)."""
     key = (float(n), gsparams)
@@ -312,7 +312,7 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
         if not overlap.isDefined():
             continue
         gs = GSPARAMS_TIERS[tier][1]
-        gal = _unit_sersic(n, gs).dilate(r_h).withFlux(flux)
+        gal = unit_sersic(n, gs).dilate(r_h).withFlux(flux)
         gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
         stamp = galsim.ImageD(bounds, scale=pixel_scale)
         p = psf_list[i].withGSParams(gs) if per_galaxy else psfs[tier]

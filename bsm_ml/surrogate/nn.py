@@ -80,7 +80,7 @@ def _quantile_groups(proj, n_bins, shift=None):
     return groups
 
 
-def _random_groups(z, n_proj, n_bins, generator):
+def random_groups(z, n_proj, n_bins, generator):
     """Group labels from shifted quantile bins (``_quantile_groups``) of ``n_proj`` random
     directions in the standardised feature space ``z`` (n, d): each direction is a random
     feature axis with probability 1/2 (so the one-feature dependences are constrained
@@ -121,7 +121,7 @@ def _module(net, cfg, val_groups):
         def training_step(self, batch, _):
             x, t, s = batch
             r = t - self.net(x) * s
-            groups = _random_groups(self.net.standardise(x), cfg.n_proj, cfg.n_bins,
+            groups = random_groups(self.net.standardise(x), cfg.n_proj, cfg.n_bins,
                                     self.generator)
             n_groups = (cfg.n_bins + 1) ** cfg.n_proj
             return group_null_loss_torch(r, groups, t * t, n_groups) / n_groups
