@@ -82,8 +82,12 @@ def test_the_checker_sees_private_imports(tmp_path):
     assert len(found) == 5                      # the module's own _own is not flagged
 
 
-@pytest.mark.parametrize("path", sorted(PACKAGE.rglob("*.py")), ids=lambda p: str(
-    p.relative_to(PACKAGE)))
+#: The library and the repository's scripts, which use the library as any user would.
+SOURCES = sorted(p for d in (PACKAGE, PACKAGE.parent / "benchmarks", PACKAGE.parent / "training")
+                 for p in d.rglob("*.py"))
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE.parent)))
 def test_no_private_names_across_modules(path):
     uses = private_uses(path, _module_name(path))
     assert not uses, f"{path.relative_to(PACKAGE.parent)} uses private names of other modules: " \
