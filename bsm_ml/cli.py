@@ -73,8 +73,10 @@ def main(argv=None) -> int:
         print(f"bsm-ml {args.command}: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"\nbsm-ml {args.command}: interrupted; finished units are kept, and running the "
-              f"same command again resumes", file=sys.stderr)
+        again = "the same command with --resume" if args.command == "experiment" else \
+            "the same command again"
+        print(f"\nbsm-ml {args.command}: interrupted; finished units are kept, and {again} "
+              f"resumes", file=sys.stderr)
         return 130
     finally:
         if in_main_thread:
