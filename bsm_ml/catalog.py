@@ -133,6 +133,16 @@ def empty_catalogue() -> pd.DataFrame:
                          _all_columns().items()})
 
 
+def chi_out_of_range(cat: pd.DataFrame) -> np.ndarray:
+    """True for rows whose measured or corrected polarisation has |chi| > 1 (``chi1, chi2`` or
+    ``chi_corr1, chi_corr2``): no physical shape has it, so such rows get ``CHI_OUT_OF_RANGE``.
+    NaN polarisations are not out of range here (they are flagged by what made them NaN)."""
+    with np.errstate(invalid="ignore"):
+        return ((np.hypot(cat["chi1"].to_numpy(float), cat["chi2"].to_numpy(float)) > 1)
+                | (np.hypot(cat["chi_corr1"].to_numpy(float),
+                            cat["chi_corr2"].to_numpy(float)) > 1))
+
+
 def require_columns(df: pd.DataFrame, columns, source: str = "catalogue") -> None:
     """Raise CatalogueError listing every column of ``columns`` that ``df`` lacks."""
     missing = [c for c in columns if c not in df.columns]

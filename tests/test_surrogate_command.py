@@ -99,3 +99,35 @@ def test_train_passes_estimator_parameters(tmp_path, cat_path, capsys):
     assert main(["train", str(cat_path), "--model", "nn", "--param", "min_leaf=3", "-o",
                  str(tmp_path / "n")]) == 2
     assert "min_leaf" in capsys.readouterr().err
+
+
+def test_predict_flags_corrected_chi_out_of_range(tmp_path, cat_path):
+    """Rows the model's b takes beyond |chi_corr| = 1 get CHI_OUT_OF_RANGE; rows flagged only
+    for an earlier chi_corr that the new b brings back within 1 lose it (docs/formats.md)."""
+    from bsm_ml.catalog import FLAGS
+    bit = FLAGS["CHI_OUT_OF_RANGE"]
+    model_path = tmp_path / "model"
+    assert main(["train", str(cat_path), "--model", "gbt", "--param", "max_iter=3",
+                 "-o", str(model_path)]) == 0
+    cat = read_catalogue(cat_path)
+    cat["flags"] = 0
+    # chi_corr1 = chi1 - b psm11 p1 = 0.9 + 0.5 b > 1 for any b > 0.2 (the model's b is ~1).
+    wild = np.arange(len(cat)) % 97 == 0
+    cat.loc[wild, "chi1"], cat.loc[wild, "chi2"] = 0.9, 0.0
+    cat.loc[wild, "p1"] = -0.5 / cat.loc[wild, "psm11"]
+    # flagged by an earlier b, but physical with any b: chi = chi_corr = 0 here
+    stale = (np.arange(len(cat)) % 89 == 1) & ~wild
+    cat.loc[stale, ["chi1", "chi2"]] = 0.0
+    cat.loc[stale, ["p1", "p2"]] = 0.0
+    cat.loc[stale, "flags"] = bit
+    in_path, out_path = tmp_path / "in.parquet", tmp_path / "out.parquet"
+    write_catalogue(cat, in_path)
+    assert main(["predict", str(model_path), str(in_path), "-o", str(out_path)]) == 0
+    out = read_catalogue(out_path)
+    assert (out["b_sm_pred"][wild] > 0.2).all()
+    corr = np.hypot(out["chi_corr1"], out["chi_corr2"]).to_numpy()
+    raw = np.hypot(out["chi1"], out["chi2"]).to_numpy()
+    assert (corr[wild] > 1).all()
+    flagged = (out["flags"].to_numpy() & bit) != 0
+    np.testing.assert_array_equal(flagged, (corr > 1) | (raw > 1))
+    assert flagged[wild].all() and not flagged[stale].any()

@@ -27,7 +27,15 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from bsm_ml.catalog import COLUMNS, FLAGS, MCAL_TYPES, SKY_COLUMNS, TRUTH_COLUMNS, empty_catalogue
+from bsm_ml.catalog import (
+    COLUMNS,
+    FLAGS,
+    MCAL_TYPES,
+    SKY_COLUMNS,
+    TRUTH_COLUMNS,
+    chi_out_of_range,
+    empty_catalogue,
+)
 from bsm_ml.exposure import Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
@@ -766,10 +774,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
                 ext[1] - ext[0], ext[3] - ext[2]) * 1.01 + 1.0
         near = masked_neighbour(bad, cat["x"].to_numpy(), cat["y"].to_numpy(), radius)
         flags[near] |= FLAGS["MASKED_NEIGHBOUR"]
-    with np.errstate(invalid="ignore"):
-        wild = ((np.hypot(cat["chi1"], cat["chi2"]) > 1)
-                | (np.hypot(cat["chi_corr1"], cat["chi_corr2"]) > 1)).to_numpy()
-    flags[wild] |= FLAGS["CHI_OUT_OF_RANGE"]
+    flags[chi_out_of_range(cat)] |= FLAGS["CHI_OUT_OF_RANGE"]
     cat["flags"] = flags
     cat["mask_flag_radius_pix"] = radius
     for name, values in _sky_columns(cat, exposure.wcs).items():

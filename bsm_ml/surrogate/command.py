@@ -166,13 +166,21 @@ def run_train(args) -> int:
 
 
 def apply_model(model, cat):
-    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``."""
+    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``, and the
+    CHI_OUT_OF_RANGE flag recomputed for the new chi_corr (docs/formats.md, flags): a row the
+    model's b takes beyond |chi_corr| = 1 is flagged, and one it brings back (|chi| <= 1) is not."""
+    import numpy as np
+
     from ..calibrate.response import corrected_chi
+    from ..catalog import FLAGS, chi_out_of_range
     b = model.predict(cat)
     out = cat.copy()
     out["b_sm_pred"] = b
     out["b_sm"] = b
     out["chi_corr1"], out["chi_corr2"] = corrected_chi(cat, b)
+    bit = np.int64(FLAGS["CHI_OUT_OF_RANGE"])
+    out["flags"] = ((out["flags"].to_numpy(np.int64) & ~bit)
+                    | np.where(chi_out_of_range(out), bit, 0))
     return out
 
 
