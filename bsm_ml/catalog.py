@@ -20,6 +20,7 @@ __all__ = [
     "catalogue_parts",
     "require_columns", "DERIVED_COLUMNS", "nearest_neighbour_arcsec", "psf_chi_abs",
     "with_derived_columns", "t_ratio", "star_candidate", "STAR_T_RATIO_MAX",
+    "t_ratio_err", "size_excess_sigma", "point_source", "STAR_N_SIGMA", "STAR_SIZE_FLOOR",
 ]
 
 MCAL_TYPES = ("noshear", "1p", "1m", "2p", "2m")
@@ -271,9 +272,56 @@ def star_candidate(cat: pd.DataFrame, source: str = "catalogue",
         return t_ratio(cat, source) < t_ratio_max
 
 
+def t_ratio_err(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
+    """The pixel-noise error of T_ratio for a point source (docs/method.md 5.8):
+
+        sigma(T_ratio) = sqrt(2 s^4 - 2 T* s^2 + T*^2) / (snr_w T*),
+
+    with s = sigma_w_arcsec / pixel_scale and T* = psf_T_pix2 (pixel^2): the linear error of
+    T = S[W r^2 I] / S[W I] under white noise, whose pixel sums are replaced by their integrals.
+    NaN where snr_w is not positive."""
+    require_columns(cat, ("psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"), source)
+    t_psf, snr, sigma_w, scale = (cat[c].to_numpy(float, na_value=np.nan) for c in (
+        "psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"))
+    s2 = (sigma_w / scale) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.sqrt(2 * s2**2 - 2 * t_psf * s2 + t_psf**2) / (snr * t_psf)
+    return np.where(snr > 0, err, np.nan)
+
+
+def size_excess_sigma(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
+    """(T_ratio - 1) / sigma(T_ratio): the size excess over the PSF at the row's position in
+    units of its noise error (:func:`t_ratio_err`); mean 0 and variance 1 for a point source
+    in white noise to first order in 1 / snr_w (docs/method.md 5.8)."""
+    with np.errstate(invalid="ignore"):
+        return (t_ratio(cat, source) - 1.0) / t_ratio_err(cat, source)
+
+
+#: Threshold of :func:`point_source` in units of sigma(T_ratio), and its floor (the size
+#: excess a star may have from a PSF-model size error): fixed before any measurement, from the
+#: Gaussian tail (3 sigma: 0.13% of stars kept) and a 5% PSF size tolerance.
+STAR_N_SIGMA = 3.0
+STAR_SIZE_FLOOR = 0.05
+
+
+def point_source(cat: pd.DataFrame, source: str = "catalogue", n_sigma: float = STAR_N_SIGMA,
+                 floor: float = STAR_SIZE_FLOOR) -> np.ndarray:
+    """True for rows not resolved against the PSF at their noise level (docs/method.md 5.8):
+
+        T_ratio < 1 + floor + n_sigma sigma(T_ratio).
+
+    At high S/N this is a size cut just above the PSF; at low S/N it widens with the noise, so
+    noisy stars are removed and small faint galaxies with them. False where T_ratio or its
+    error is undefined (those rows are flagged anyway). Applied to every mcal type on its own
+    rows (``Selection(reject_stars=True, star_cut="size_sigma")``)."""
+    with np.errstate(invalid="ignore"):
+        return t_ratio(cat, source) < 1.0 + floor + n_sigma * t_ratio_err(cat, source)
+
+
 #: Columns computed from a catalogue on request (name -> function of the catalogue).
 DERIVED_COLUMNS = {"nn_dist_arcsec": nearest_neighbour_arcsec, "psf_chi_abs": psf_chi_abs,
-                   "T_ratio": t_ratio, "star": star_candidate}
+                   "T_ratio": t_ratio, "star": star_candidate, "T_ratio_err": t_ratio_err,
+                   "size_excess_sigma": size_excess_sigma, "point_source": point_source}
 
 
 def with_derived_columns(cat: pd.DataFrame, columns, source: str = "catalogue") -> pd.DataFrame:

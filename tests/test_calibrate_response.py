@@ -1,5 +1,7 @@
 """Selection, corrected polarisations, response and shear estimate (docs/method.md 3, 5, 11)."""
 
+import dataclasses
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -45,6 +47,18 @@ def test_select_cuts_each_row_on_its_own_values():
     assert select(sizes, Selection(reject_stars=True, star_t_ratio_max=1.2))[2]
     with pytest.raises(CatalogueError, match="psf_T_pix2"):
         select(cat.assign(T_pix2=1.0), Selection(reject_stars=True))
+    # The cut in units of the noise (s = 1 pixel, T* = 1: sigma(T_ratio) = 1 / snr_w): the
+    # threshold 1 + 0.05 + 3 / snr_w is 1.11 at snr_w 50 (row 2 is a galaxy), 1.347 at 10.1
+    # (row 5 is a point source).
+    sigma = Selection(reject_stars=True, star_cut="size_sigma")
+    both = sizes.assign(sigma_w_arcsec=0.2, pixel_scale=0.2)
+    np.testing.assert_array_equal(select(both, sigma),
+                                  np.array(expected) & [1, 0, 1, 1, 1, 0, 1, 1, 1])
+    assert select(both, dataclasses.replace(sigma, star_n_sigma=2.0))[5]
+    with pytest.raises(CatalogueError, match="sigma_w_arcsec"):
+        select(sizes, sigma)
+    with pytest.raises(ValueError, match="star_cut"):
+        Selection(star_cut="spread_model")
 
 
 def test_ramped_cuts_weigh_rows_linearly_about_the_cut():

@@ -69,3 +69,67 @@ def test_t_ratio_is_one_for_the_psf_itself_and_flags_point_sources():
     nan = pd.DataFrame({"T_pix2": [np.nan], "psf_T_pix2": [1.0]})
     assert not star_candidate(nan)[0]
     assert "T_ratio" in with_derived_columns(cat, ["T_ratio", "star"])
+
+
+@pytest.mark.parametrize("profile", ["gaussian", "moffat"])
+def test_size_excess_of_a_point_source_in_white_noise_is_unit_normal(profile):
+    """Stars (the PSF at random sub-pixel positions) in white noise of known sigma, measured like
+    detections, against the noise-free PSF: (T_ratio - 1) / sigma(T_ratio) has mean 0 and
+    standard deviation 1 (docs/method.md 5.8), each within 4 of its own errors (1/sqrt(N),
+    1/sqrt(2N)); a galaxy (the PSF convolved with a Gaussian of the same FWHM) at the same
+    S/N is not a point source."""
+    import galsim
+
+    from bsm_ml.catalog import point_source, size_excess_sigma
+    from bsm_ml.measure import measure_psf, measure_stamps
+    from bsm_ml.metadetect.pipeline import fixed_weight_snr
+
+    scale, sigma_w, n, size, noise = 0.2, 0.6, 4000, 33, 1.0
+    psf = (galsim.Gaussian(fwhm=0.7) if profile == "gaussian"
+           else galsim.Moffat(beta=3.0, fwhm=0.7)).shear(g1=0.03, g2=-0.02)
+    rng = np.random.default_rng(16)
+    # 40 sub-pixel positions, each with n / 40 noise realisations (drawing is the slow part).
+    offsets = np.repeat(rng.uniform(-0.5, 0.5, (40, 2)), n // 40, axis=0)
+    # snr_w ~ 100: the statistic's O(1 / snr_w) noise bias (0.05 at snr_w ~ 50) is then below
+    # the tolerance.
+    flux = 80.0 * noise * np.sqrt(np.pi) * sigma_w / scale / 0.6
+    clean = np.stack([psf.withFlux(flux).drawImage(nx=size, ny=size, scale=scale,
+                                                   offset=tuple(o)).array
+                      for o in offsets[::n // 40]])
+    stamps = np.repeat(clean, n // 40, axis=0) + rng.normal(0.0, noise, (n, size, size))
+    eff = galsim.Convolve(psf, galsim.Pixel(scale)).drawImage(
+        nx=5 * size, ny=5 * size, scale=scale / 5, method="no_pixel").array
+    psf_cols = measure_psf(eff / eff.sum(), psf_pixel_scale=scale / 5, image_pixel_scale=scale,
+                           sigma_w_arcsec=sigma_w)
+    centres = offsets + (size - 1) / 2
+    shapes = measure_stamps(stamps, pixel_scale=scale, sigma_w_arcsec=sigma_w, centres=centres)
+    assert (shapes["flags"] == 0).all()
+    cat = shapes.assign(psf_T_pix2=psf_cols["psf_T_pix2"], sigma_w_arcsec=sigma_w,
+                        pixel_scale=scale,
+                        snr_w=fixed_weight_snr(shapes, noise**2, sigma_w / scale))
+    z = size_excess_sigma(cat)
+    assert 70 < np.median(cat["snr_w"]) < 130
+    assert abs(z.mean()) < 4 / np.sqrt(n)
+    assert abs(z.std() - 1) < 4 / np.sqrt(2 * n)
+    # The flag: a 3-sigma cut without floor keeps (calls galaxies) ~0.13% of the stars.
+    kept = ~point_source(cat, n_sigma=3.0, floor=0.0)
+    assert kept.mean() < 0.0013 + 4 * np.sqrt(0.0013 / n)
+    galaxy = galsim.Convolve(psf, galsim.Gaussian(fwhm=0.7)).withFlux(flux).drawImage(
+        nx=size, ny=size, scale=scale).array + rng.normal(0.0, noise, (size, size))
+    g = measure_stamps(galaxy[None], pixel_scale=scale, sigma_w_arcsec=sigma_w)
+    g = g.assign(psf_T_pix2=psf_cols["psf_T_pix2"], sigma_w_arcsec=sigma_w, pixel_scale=scale,
+                 snr_w=fixed_weight_snr(g, noise**2, sigma_w / scale))
+    assert not point_source(g)[0] and size_excess_sigma(g)[0] > 5
+
+
+def test_t_ratio_error_needs_its_columns_and_is_undefined_without_signal():
+    from bsm_ml.catalog import point_source, t_ratio_err
+
+    cat = pd.DataFrame({"T_pix2": [3.0, 3.0], "psf_T_pix2": [3.0, 3.0], "snr_w": [10.0, 0.0],
+                        "sigma_w_arcsec": 0.6, "pixel_scale": 0.2})
+    err = t_ratio_err(cat)
+    # s^2 = 9: sqrt(2 81 - 2 3 9 + 9) / (10 3), by hand.
+    assert err[0] == pytest.approx(np.sqrt(117.0) / 30.0, rel=1e-12) and np.isnan(err[1])
+    assert point_source(cat).tolist() == [True, False]
+    with pytest.raises(CatalogueError, match="snr_w"):
+        t_ratio_err(cat.drop(columns="snr_w"), "cat.parquet")

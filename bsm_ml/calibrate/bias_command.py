@@ -22,7 +22,11 @@ import numpy as np
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate.reduced import is_reduced, read_reduced
-from bsm_ml.calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.calibrate.selection import (
+    SELECTION_OPTIONS,
+    add_selection_arguments,
+    selection_from_args,
+)
 from bsm_ml.calibrate.shear_bias import bias
 from bsm_ml.catalog import read_catalogue
 
@@ -81,9 +85,8 @@ def read_input(args):
     if not is_reduced(args.catalogue):
         return read_catalogue(args.catalogue), selection
     sums = read_reduced(args.catalogue)
-    given = args.selection or any(getattr(args, k, None) is not None for k in (
-        "mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
-        "snr_ramp", "reject_stars", "star_t_ratio_max"))
+    given = args.selection or any(getattr(args, k, None) is not None
+                                  for k in SELECTION_OPTIONS)
     if given and selection != sums.selection:
         raise ValueError(f"{args.catalogue}: reduced with the selection "
                          f"{sums.selection.to_dict()}, not {selection.to_dict()}; give no "

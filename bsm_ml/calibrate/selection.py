@@ -28,14 +28,20 @@ import yaml
 
 from bsm_ml.catalog import (
     MCAL_TYPES,
+    STAR_N_SIGMA,
+    STAR_SIZE_FLOOR,
     STAR_T_RATIO_MAX,
     CatalogueError,
+    point_source,
     require_columns,
     star_candidate,
 )
 
+#: The star cuts of ``Selection.star_cut``: a fixed size cut, or one in units of the noise.
+STAR_CUTS = ("t_ratio", "size_sigma")
+
 __all__ = ["Selection", "select", "selection_weight", "require_selected",
-           "add_selection_arguments", "selection_from_args"]
+           "add_selection_arguments", "selection_from_args", "SELECTION_OPTIONS", "STAR_CUTS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,10 +71,18 @@ class Selection:
         Full width, in ln(S/N), of the ramp replacing the S/N cut (0.2: S/N from 0.905 to
         1.105 times ``snr_min``); 0 keeps it sharp.
     reject_stars : bool
-        Also reject rows with T_ratio = T_pix2 / psf_T_pix2 < ``star_t_ratio_max``, the size of
-        a point source (``bsm_ml.catalog.star_candidate``; docs/method.md 12). Off by default.
+        Also reject point sources (stars), by ``star_cut``. Off by default.
+    star_cut : str
+        ``"t_ratio"``: T_ratio = T_pix2 / psf_T_pix2 < ``star_t_ratio_max``
+        (``bsm_ml.catalog.star_candidate``; docs/method.md 12), for set-ups whose weight
+        resolves galaxies against the PSF; ``"size_sigma"``: T_ratio < 1 + ``star_size_floor``
+        + ``star_n_sigma`` sigma(T_ratio), the size excess in units of its noise error
+        (``bsm_ml.catalog.point_source``; docs/method.md 5.8).
     star_t_ratio_max : float
-        The size cut of ``reject_stars`` (default ``bsm_ml.catalog.STAR_T_RATIO_MAX``).
+        The size cut of ``star_cut="t_ratio"`` (default ``bsm_ml.catalog.STAR_T_RATIO_MAX``).
+    star_n_sigma, star_size_floor : float
+        Threshold (sigma) and floor of ``star_cut="size_sigma"`` (defaults
+        ``bsm_ml.catalog.STAR_N_SIGMA``, ``STAR_SIZE_FLOOR``).
     """
 
     mag_min: float = 20.0
@@ -80,7 +94,10 @@ class Selection:
     mag_ramp: float = 0.0
     snr_ramp: float = 0.0
     reject_stars: bool = False
+    star_cut: str = "t_ratio"
     star_t_ratio_max: float = STAR_T_RATIO_MAX
+    star_n_sigma: float = STAR_N_SIGMA
+    star_size_floor: float = STAR_SIZE_FLOOR
 
     def __post_init__(self):
         if not self.mag_min < self.mag_max:
@@ -92,6 +109,12 @@ class Selection:
         if not self.star_t_ratio_max > 0:
             raise ValueError(f"Selection: star_t_ratio_max must be > 0, got "
                              f"{self.star_t_ratio_max!r}")
+        if self.star_cut not in STAR_CUTS:
+            raise ValueError(f"Selection: star_cut must be one of {list(STAR_CUTS)}, got "
+                             f"{self.star_cut!r}")
+        for name in ("star_n_sigma", "star_size_floor"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"Selection: {name} must be >= 0, got {getattr(self, name)!r}")
         if int(self.flags) != self.flags or self.flags < 0:
             raise ValueError(f"Selection: flags must be a non-negative integer bit mask, "
                              f"got {self.flags!r}")
@@ -104,8 +127,11 @@ class Selection:
     @property
     def columns(self) -> tuple[str, ...]:
         """Catalogue columns the cut reads."""
-        return (self.mag_column, self.snr_column, "flags") + (
-            ("T_pix2", "psf_T_pix2") if self.reject_stars else ())
+        stars = {"t_ratio": ("T_pix2", "psf_T_pix2"),
+                 "size_sigma": ("T_pix2", "psf_T_pix2", "snr_w", "sigma_w_arcsec",
+                                "pixel_scale")}[self.star_cut]
+        return (self.mag_column, self.snr_column, "flags") + (stars if self.reject_stars
+                                                               else ())
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Selection":
@@ -161,8 +187,11 @@ def selection_weight(cat: pd.DataFrame, selection: Selection = Selection()) -> n
               * _ramp(selection.mag_max - mag, selection.mag_ramp)
               * _ramp(log_snr, selection.snr_ramp))
     good = np.isfinite(mag) & np.isfinite(snr) & ((flags & ~np.int64(selection.flags)) == 0)
-    if selection.reject_stars:
+    if selection.reject_stars and selection.star_cut == "t_ratio":
         good &= ~star_candidate(cat, t_ratio_max=selection.star_t_ratio_max)
+    elif selection.reject_stars:
+        good &= ~point_source(cat, n_sigma=selection.star_n_sigma,
+                              floor=selection.star_size_floor)
     return np.where(good, weight, 0.0)
 
 
@@ -170,6 +199,12 @@ def select(cat: pd.DataFrame, selection: Selection = Selection()) -> np.ndarray:
     """Boolean mask of the rows of ``cat`` with a selection weight above 0 (for sharp cuts:
     the rows that pass; see :func:`selection_weight`)."""
     return selection_weight(cat, selection) > 0
+
+
+#: The Selection fields that ``add_selection_arguments`` sets from options (argparse names).
+SELECTION_OPTIONS = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column",
+                     "mag_ramp", "snr_ramp", "reject_stars", "star_cut", "star_t_ratio_max",
+                     "star_n_sigma", "star_size_floor")
 
 
 def add_selection_arguments(parser) -> None:
@@ -191,18 +226,24 @@ def add_selection_arguments(parser) -> None:
                    help="full width in ln(S/N) of a linear ramp replacing the S/N cut "
                         "(default 0: sharp)")
     g.add_argument("--reject-stars", action="store_true", default=None,
-                   help="reject rows with T_ratio = T_pix2 / psf_T_pix2 below "
-                        "--star-t-ratio-max (point sources; default off)")
+                   help="reject point sources (stars) by --star-cut (default off)")
+    g.add_argument("--star-cut", choices=STAR_CUTS,
+                   help="t_ratio: T_ratio = T_pix2 / psf_T_pix2 < --star-t-ratio-max; "
+                        "size_sigma: T_ratio < 1 + --star-size-floor + --star-n-sigma "
+                        "sigma(T_ratio), for ground-based set-ups (docs/method.md 5.8; "
+                        f"default {d.star_cut})")
     g.add_argument("--star-t-ratio-max", type=float,
-                   help=f"size cut of --reject-stars (default {d.star_t_ratio_max})")
+                   help=f"size cut of --star-cut t_ratio (default {d.star_t_ratio_max})")
+    g.add_argument("--star-n-sigma", type=float,
+                   help=f"threshold in sigma of --star-cut size_sigma (default {d.star_n_sigma})")
+    g.add_argument("--star-size-floor", type=float,
+                   help=f"floor of --star-cut size_sigma (default {d.star_size_floor})")
 
 
 def selection_from_args(args) -> Selection:
     """The Selection given by the options of ``add_selection_arguments``."""
     sel = Selection.from_yaml(args.selection) if args.selection else Selection()
-    keys = ("mag_min", "mag_max", "snr_min", "flags", "mag_column", "snr_column", "mag_ramp",
-            "snr_ramp", "reject_stars", "star_t_ratio_max")
-    overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in SELECTION_OPTIONS if getattr(args, k) is not None}
     return dataclasses.replace(sel, **overrides)
 
 

@@ -1,29 +1,42 @@
 """The star cut on m and c: the same simulated fields without stars, with stars, and with
-stars rejected by the size cut (``Selection(reject_stars=True)``; docs/method.md 12).
+stars rejected by the size cut (``Selection(reject_stars=True)``; docs/method.md 12) or by the
+cut in units of the size's noise error (``star_cut="size_sigma"``; docs/method.md 5.8).
 
 Stars are drawn after the galaxies and the noise (``bsm_ml.sim.scene.field_stars``), so the
 fields with and without stars share every galaxy and noise pixel, and the four estimates
 
-    (a) no stars, (b) no stars + cut, (c) stars, (d) stars + cut
+    (a) no stars, (b) no stars + cut, (c) stars, (d) stars + cut,
+    (e) no stars + sigma cut, (f) stars + sigma cut
 
 are resampled with the same field counts: their differences get paired errors
 (``bsm_ml.calibrate.paired_bias_replicates``). Detections are matched to the truth only to
 count the stars in the selected sample (diagnostics; the estimators never match).
 
     python training/diagnostics/star_cut.py --setup euclid --n-fields 12 --image-size 500
+
+``--save DIR`` writes the two catalogues as Parquet, ``--load DIR`` analyses saved ones again
+(other cuts) without simulating.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
 from bsm_ml.calibrate import Selection, paired_bias_replicates, select
-from bsm_ml.catalog import STAR_T_RATIO_MAX, star_candidate
+from bsm_ml.catalog import (
+    STAR_N_SIGMA,
+    STAR_SIZE_FLOOR,
+    STAR_T_RATIO_MAX,
+    point_source,
+    size_excess_sigma,
+    star_candidate,
+)
 from bsm_ml.metadetect.pipeline import exposure_rng
 from bsm_ml.metadetect.pipeline import run as metadetect
 from bsm_ml.sim import SimConfig, simulate_field
@@ -60,15 +73,34 @@ def main(argv=None) -> int:
     p.add_argument("--n-boot", type=int, default=500)
     p.add_argument("--star-t-ratio-max", type=float, default=STAR_T_RATIO_MAX,
                    help=f"the size cut (default {STAR_T_RATIO_MAX})")
+    p.add_argument("--star-n-sigma", type=float, default=STAR_N_SIGMA,
+                   help=f"threshold of the sigma cut (default {STAR_N_SIGMA})")
+    p.add_argument("--star-size-floor", type=float, default=STAR_SIZE_FLOOR,
+                   help=f"floor of the sigma cut (default {STAR_SIZE_FLOOR})")
+    p.add_argument("--save", type=Path, help="write the two catalogues to this directory")
+    p.add_argument("--load", type=Path, help="read the two catalogues from this directory")
     args = p.parse_args(argv)
     t0 = time.process_time()
     config = {"setup": args.setup, "image_size": args.image_size, "n_fields": args.n_fields,
               "seed": args.seed, "variants": ["shear_sign", "rotation"]}
-    plain, starry = catalogues(config, args.star_density)
+    names = ("no_stars.parquet", "stars.parquet")
+    if args.load:
+        plain, starry = (pd.read_parquet(args.load / n) for n in names)
+    else:
+        plain, starry = catalogues(config, args.star_density)
+    if args.save:
+        args.save.mkdir(parents=True, exist_ok=True)
+        for n, c in zip(names, (plain, starry)):
+            c.to_parquet(args.save / n)
     cut = args.star_t_ratio_max
+
+    def sigma_cut(c):
+        return c[~point_source(c, n_sigma=args.star_n_sigma, floor=args.star_size_floor)]
+
     cats = {"(a) no stars": plain,
             "(b) no stars, cut": plain[~star_candidate(plain, t_ratio_max=cut)],
-            "(c) stars": starry, "(d) stars, cut": starry[~star_candidate(starry, t_ratio_max=cut)]}
+            "(c) stars": starry, "(d) stars, cut": starry[~star_candidate(starry, t_ratio_max=cut)],
+            "(e) no stars, sigma": sigma_cut(plain), "(f) stars, sigma": sigma_cut(starry)}
     sel = Selection()
     reps = paired_bias_replicates(list(cats.values()), b=None, selection=sel,
                                   n_boot=args.n_boot, rng=np.random.default_rng(args.seed))
@@ -77,7 +109,8 @@ def main(argv=None) -> int:
         return 0.5 * np.subtract(*np.nanpercentile(x[1:], [84.135, 15.865]))
 
     print(f"{args.setup}, {args.n_fields} fields of {args.image_size}^2 pixels x 4 variants, "
-          f"stars {args.star_density}/arcmin^2; cut T_ratio < {cut}; selection "
+          f"stars {args.star_density}/arcmin^2; cut T_ratio < {cut}; sigma cut T_ratio < 1 + "
+          f"{args.star_size_floor} + {args.star_n_sigma} sigma(T_ratio); selection "
           f"{sel.to_dict()}")
     print(f"{'':20s} {'N':>6s} {'stars':>6s} {'m':>10s} {'err':>8s} {'m-m(a)':>10s} "
           f"{'err':>8s} {'c1':>10s} {'err':>8s} {'c1-c1(a)':>10s} {'err':>8s}")
@@ -93,6 +126,18 @@ def main(argv=None) -> int:
     for name, g in ((" stars", t[ns.is_star]), (" galaxies", t[~ns.is_star])):
         print(f"T_ratio of selected{name}: n = {len(g)}, percentiles 1/5/50/95/99 = "
               f"{np.round(np.percentile(g, [1, 5, 50, 95, 99]), 3).tolist()}")
+    z = size_excess_sigma(ns)
+    for name, keep in ((" stars", ns.is_star.to_numpy()), (" galaxies", ~ns.is_star.to_numpy())):
+        zs = z[keep]
+        print(f"(T_ratio - 1) / sigma of selected{name}: mean {np.mean(zs):.3f}, std "
+              f"{np.std(zs):.3f}, median {np.median(zs):.3f}, percentiles 1/5/50/95/99 = "
+              f"{np.round(np.percentile(zs, [1, 5, 50, 95, 99]), 2).tolist()}")
+    snr = ns["snr_w"].to_numpy()
+    for lo, hi in ((10, 30), (30, 100), (100, np.inf)):
+        zs = z[ns.is_star.to_numpy() & (snr > lo) & (snr <= hi)]
+        if len(zs) > 2:
+            print(f"  stars with {lo} < snr_w <= {hi}: n = {len(zs)}, mean {np.mean(zs):.3f}, "
+                  f"std {np.std(zs):.3f}, median {np.median(zs):.3f}")
     print(f"CPU time {time.process_time() - t0:.0f} s")
     return 0
 
