@@ -65,7 +65,7 @@ def prepare(data: Path, size: int, n: int, seed: int) -> list[Path]:
 
 def _unit(unit) -> dict:
     """Worker: MetaDetect one exposure (b = 1), write its part; time, rows, worker memory."""
-    from bsm_ml.metadetect.command import process_exposure_file
+    from bsm_ml.metadetect.catalogues import process_exposure_file
 
     path, out_dir = unit
     t0, c0 = time.perf_counter(), time.process_time()

@@ -13,9 +13,9 @@ Results are yielded as units finish (``ordered=False``, the default, for progres
 incremental writing) or in input order.
 
 Every verb that maps over units (``bsm-ml simulate``, ``metadetect``, ``experiment``) takes the
-same ``--jobs/--backend/--scheduler`` options, added by ``add_parallel_arguments``. With Dask, the
-workers read inputs and write their results themselves, so every worker must see the input and
-output directories at the same paths (a shared file system).
+same ``--jobs/--backend/--scheduler`` options (``bsm_ml.cli.options``). With Dask, the workers
+read inputs and write their results themselves, so every worker must see the input and output
+directories at the same paths (a shared file system).
 """
 
 from __future__ import annotations
@@ -31,8 +31,7 @@ from typing import Callable, Iterable, Iterator
 
 from threadpoolctl import threadpool_limits
 
-__all__ = ["map_units", "BACKENDS", "add_parallel_arguments", "parallel_options",
-           "single_threaded"]
+__all__ = ["map_units", "BACKENDS", "single_threaded"]
 
 
 def single_threaded(func: Callable) -> Callable:
@@ -50,25 +49,6 @@ def single_threaded(func: Callable) -> Callable:
     return wrapper
 
 BACKENDS = ("local", "dask")
-
-
-def add_parallel_arguments(parser) -> None:
-    """Add ``--jobs``, ``--backend`` and ``--scheduler`` (the arguments of ``map_units``) to an
-    argparse parser, in their own group; ``parallel_options(args)`` reads them back."""
-    g = parser.add_argument_group("parallel execution")
-    g.add_argument("--jobs", type=int, default=1,
-                   help="worker processes: the local pool, or the LocalCluster of --scheduler "
-                        "local-dask (default 1: run in this process)")
-    g.add_argument("--backend", choices=BACKENDS, default="local",
-                   help="local processes (default) or Dask distributed")
-    g.add_argument("--scheduler", default=None,
-                   help="Dask scheduler address tcp://host:port (its workers do the work; "
-                        "--jobs is ignored), or local-dask; implies --backend dask")
-
-
-def parallel_options(args) -> dict:
-    """The ``map_units`` keyword arguments from options added by ``add_parallel_arguments``."""
-    return {"jobs": args.jobs, "backend": args.backend, "scheduler": args.scheduler}
 
 
 #: Seconds between a worker's checks that the process that started it is still alive.

@@ -22,12 +22,11 @@ Nothing is computed or imported beyond the configs: status is cheap while a run 
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import yaml
 
-__all__ = ["Progress", "status", "add_arguments", "run"]
+__all__ = ["Progress", "status"]
 
 
 @dataclasses.dataclass
@@ -128,7 +127,7 @@ def simulate_status(directory: Path) -> Progress:
 def metadetect_status(directory: Path, inputs=None) -> Progress:
     """Parts of a ``bsm-ml metadetect`` catalogue; with ``inputs`` (exposure files or
     directories, as given to metadetect) also the exposures that still lack a part."""
-    from bsm_ml.metadetect.command import find_exposures, part_path
+    from bsm_ml.metadetect.catalogues import find_exposures, part_path
 
     parts = _parts(directory)
     prog = Progress("metadetect", directory, len(parts), None, "part", rows=_n_rows(parts),
@@ -216,25 +215,3 @@ def status(directory, *, inputs=None, experiment=None, quick: bool = False,
         return experiment_status(directory, experiment, quick, fields_dir)
     raise ValueError(f"{directory}: not a bsm-ml run directory (no config_resolved.yaml, "
                      f"no part-*.parquet, no scan-point sub-directories with parts)")
-
-
-def add_arguments(p) -> None:
-    p.add_argument("directory", type=Path,
-                   help="a simulate output, metadetect catalogue or experiment run directory")
-    p.add_argument("--inputs", nargs="+", type=Path, default=None,
-                   help="metadetect: the exposure files/directories of the run, to count those "
-                        "remaining")
-    p.add_argument("--experiment", default=None,
-                   help="experiment: YAML of the run (default: the experiment.yaml in the "
-                        "directory)")
-    p.add_argument("--quick", action="store_true", help="experiment: the --quick size")
-    p.add_argument("--fields-dir", type=Path, default=None,
-                   help="experiment: the reduced tables' directory of the run, if not the "
-                        "default RUN_DIR/reduced/NAME")
-
-
-def run(args) -> int:
-    prog = status(args.directory, inputs=args.inputs, experiment=args.experiment,
-                  quick=args.quick, fields_dir=args.fields_dir)
-    print("\n".join(prog.lines()), file=sys.stdout)
-    return 0

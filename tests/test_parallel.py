@@ -40,7 +40,7 @@ def test_failure_propagates_and_bad_arguments_are_named():
 
 def test_simulate_metadetect_experiment_share_the_parallel_options():
     from bsm_ml.cli import build_parser
-    from bsm_ml.parallel import parallel_options
+    from bsm_ml.cli.options import parallel_options
 
     parser = build_parser()
     opts = ["--jobs", "3", "--backend", "dask", "--scheduler", "tcp://node1:8786"]

@@ -9,8 +9,8 @@ import yaml
 
 from bsm_ml.cli import main
 from bsm_ml.exposure import read_exposure
-from bsm_ml.sim.command import default_config_path
 from bsm_ml.sim.config import SimConfig
+from bsm_ml.sim.runner import default_config_path
 
 TINY = {"setup": "euclid", "image_size": 64, "n_fields": 2, "layout": "random",
         "density_factor": 0.3, "variants": ["shear_sign"], "psf_e1": {"uniform": [-0.05, 0.05]},

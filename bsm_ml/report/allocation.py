@@ -6,13 +6,10 @@ c_psf (half the +eps / -eps difference) and the total c1, c2 left by the fixed b
 "exceeded" if |c| - 2 sigma > limit, "met" if |c| + 2 sigma < limit, else "not resolved"
 (the error is too large to tell).
 
-    python -m bsm_ml.report.allocation docs/figures/noise_factor/noise_factor.json ... > table.md
+    python -m bsm_ml.cli.allocation docs/figures/noise_factor/noise_factor.json ... > table.md
 """
 
 from __future__ import annotations
-
-import argparse
-import json
 
 from bsm_ml.report.plots import C_REQUIREMENT
 
@@ -51,18 +48,3 @@ def markdown(rows, estimates=("c_psf1", "c1")) -> str:
         cells = [f"{r[e]:.1e} +- {r[e + '_err']:.1e} ({r[e + '_verdict']})" for e in estimates]
         lines.append(f"| {r['experiment']} | {r['point']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("json", nargs="+", help="experiment result JSON files")
-    args = ap.parse_args(argv)
-    rows = []
-    for path in args.json:
-        with open(path) as fh:
-            rows += allocation_rows(json.load(fh))
-    print(markdown(rows))
-
-
-if __name__ == "__main__":
-    main()

@@ -7,12 +7,11 @@ is the one at the weight width of the measurement. This module measures chi* of 
 effective PSF (pixel included) with round Gaussian weights of several widths and converts it
 to the shear-like ellipticity |eps*| = |chi*| / (1 + sqrt(1 - |chi*|^2)) (docs/method.md 2).
 
-    python -m bsm_ml.report.psf_weight ground_gradient --e1 0.05 --sigma-w 0.3 0.45 0.6 0.9 1.5
+    python -m bsm_ml.cli.psf_weight ground_gradient --e1 0.05 --sigma-w 0.3 0.45 0.6 0.9 1.5
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
@@ -45,19 +44,3 @@ def psf_ellipticity_vs_weight(setup: str, sigmas_arcsec, *, e1: float = 0.05, e2
         rows.append({"setup": setup, "sigma_w_arcsec": float(sigma), "psf_chi1": m["psf_chi1"],
                      "psf_chi2": m["psf_chi2"], "eps1": float(eps1), "eps2": float(eps2)})
     return rows
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("setup", choices=sorted(SETUPS))
-    ap.add_argument("--e1", type=float, default=0.05)
-    ap.add_argument("--sigma-w", type=float, nargs="+", default=[0.3, 0.45, 0.6, 0.9, 1.5],
-                    help="weight widths, arcsec")
-    args = ap.parse_args(argv)
-    print(f"{'sigma_w [arcsec]':>16s} {'chi*_1':>9s} {'eps*_1':>9s}")
-    for r in psf_ellipticity_vs_weight(args.setup, args.sigma_w, e1=args.e1):
-        print(f"{r['sigma_w_arcsec']:16.2f} {r['psf_chi1']:9.5f} {r['eps1']:9.5f}")
-
-
-if __name__ == "__main__":
-    main()

@@ -43,13 +43,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import galsim
 import numpy as np
 import pandas as pd
-import yaml
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.measure import measure_psf, measure_stamps
@@ -58,7 +56,7 @@ from bsm_ml.sim.scene import SERSIC_TRUNC, SETUPS
 
 __all__ = ["SingleGalaxyConfig", "ellipticity_grid", "psf_spec", "draw_stamps", "psf_quantities",
            "galaxy_boost", "ensemble_boost", "run_single_galaxy", "summary_table",
-           "plot_single_galaxy", "write_single_galaxy", "run_command", "DRAW_GSPARAMS"]
+           "plot_single_galaxy", "write_single_galaxy", "DRAW_GSPARAMS"]
 
 #: Noise-free drawing settings. folding_threshold 5e-3 (instead of 1e-3) cuts the Airy FFT box
 #: 3x; it changes chi and P^sm by < 3e-6 against 2e-4 (1e-4 of the PSF-induced dchi at
@@ -338,18 +336,3 @@ def write_single_galaxy(cfg: SingleGalaxyConfig, df: pd.DataFrame, out_dir, *, q
     write_text_atomic(files[1], json.dumps(meta, indent=1))
     plot_single_galaxy(df, cfg.eps_psf, files[2], title=cfg.description or cfg.name)
     return files
-
-
-def run_command(args, path, command: str) -> int:
-    """``bsm-ml experiment`` for a ``kind: single_galaxy`` YAML at ``path``."""
-    cfg = SingleGalaxyConfig.from_dict(yaml.safe_load(Path(path).read_text()) or {}, str(path))
-    t0 = time.process_time()
-    df = run_single_galaxy(cfg.resolved(args.quick))
-    cpu = time.process_time() - t0
-    files = write_single_galaxy(cfg, df, args.out, quick=args.quick, cpu_s=cpu, command=command)
-    table = summary_table(df, cfg.eps_psf)
-    print(table.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-    print(f"CPU time: {cpu:.0f} s")
-    for f in files:
-        print(f"wrote {f}")
-    return 0

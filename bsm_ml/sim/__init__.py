@@ -9,12 +9,12 @@ Simulate one field in Python::
     field_id, seed, field_cfg = cfg.field_configs()[0]
     exposures = simulate_field(field_cfg, np.random.default_rng(seed), field_id, seed=seed)
 
-or from the command line: ``bsm-ml simulate CONFIG.yaml -o DIR`` (``bsm_ml.sim.command``).
+or from the command line: ``bsm-ml simulate CONFIG.yaml -o DIR`` (``bsm_ml.sim.runner``).
 """
 
 import importlib
 
-# Names are loaded on first use (PEP 562) so that the CLI can import bsm_ml.sim.command without
+# Names are loaded on first use (PEP 562) so that the CLI can import bsm_ml.sim.runner without
 # paying for GalSim.
 _WHERE = {"SimConfig": "config", "field_seed": "config", "Population": "population",
           "PSFSpec": "psf", "effective_psf_image": "psf", "SETUPS": "scene",

@@ -28,12 +28,12 @@ from sklearn.model_selection import GroupKFold
 
 from bsm_ml.calibrate import shear_response
 from bsm_ml.catalog import read_catalogue
-from bsm_ml.surrogate.command import parse_params
+from bsm_ml.cli.evaluate import DEFAULT_BINS, parse_bins
+from bsm_ml.cli.train import parse_params
 from bsm_ml.surrogate.gbt import GBTBoost
 from bsm_ml.surrogate.nn import NNBoost
 from bsm_ml.surrogate.truth import psf_sign_truth
 from bsm_ml.validate.evaluate import truth_residuals
-from bsm_ml.validate.evaluate_command import DEFAULT_BINS, parse_bins
 
 SPLITS = {"rows": None, "fields": "field_id"}
 

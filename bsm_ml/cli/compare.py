@@ -18,7 +18,7 @@ warns when CAT cannot.
 
 from __future__ import annotations
 
-from ..calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.cli.options import add_selection_arguments, selection_from_args
 
 
 def add_arguments(parser):
@@ -44,10 +44,10 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    from ..catalog import read_catalogue
-    from ..report.validate import write_compare_report
-    from ..surrogate import load
-    from .comparison import compare_models
+    from bsm_ml.catalog import read_catalogue
+    from bsm_ml.report.validate import write_compare_report
+    from bsm_ml.surrogate import load
+    from bsm_ml.validate.comparison import compare_models
 
     selection = selection_from_args(args)
     model_d, model_s = load(args.model_data), load(args.model_sim)

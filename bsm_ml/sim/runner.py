@@ -1,9 +1,7 @@
-"""``bsm-ml simulate``: FITS exposures, their truth and the resolved config from a YAML config.
+"""A simulation run into a directory (``bsm-ml simulate``, ``bsm_ml.cli.simulate``): FITS
+exposures, their truth and the resolved config from a SimConfig.
 
-    bsm-ml simulate CONFIG.yaml -o DIR [--jobs N] [--backend local|dask] [--scheduler ADDR]
-    bsm-ml simulate --default -o DIR          (bsm_ml/configs/default.yaml)
-
-Writes into DIR:
+``run_simulation(cfg, DIR)`` writes into DIR:
 
 - ``{exposure_id}.fits``, one per exposure (``Exposure.write``: atomic, so an existing file is a
   finished exposure and a re-run skips it);
@@ -31,12 +29,10 @@ from pathlib import Path
 
 from bsm_ml.atomic import atomic_path, write_text_atomic
 
-from ..parallel import add_parallel_arguments, parallel_options
+# GalSim and the stage's modules are imported inside the functions: ``bsm-ml simulate``
+# imports this module to build its parser, and ``--help`` should not pay for GalSim.
 
-# GalSim and the stage's modules are imported inside the functions: the CLI builds every verb's
-# parser at start-up, and ``bsm-ml --help`` should not pay for GalSim.
-
-__all__ = ["add_arguments", "run", "run_simulation", "default_config_path", "SURVEY_DIR"]
+__all__ = ["run_simulation", "write_truth_table", "default_config_path", "SURVEY_DIR"]
 
 #: Subdirectory of a simulate output holding the survey-style products.
 SURVEY_DIR = "survey"
@@ -44,30 +40,6 @@ SURVEY_DIR = "survey"
 
 def default_config_path() -> Path:
     return Path(str(resources.files("bsm_ml") / "configs" / "default.yaml"))
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("config", nargs="?", help="YAML config (see bsm_ml/sim/config.py)")
-    parser.add_argument("--default", action="store_true",
-                        help="use the built-in default config (a small Euclid-like run)")
-    parser.add_argument("-o", "--output", required=True, help="output directory")
-    add_parallel_arguments(parser)
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--survey-products", action="store_true",
-                        help="also write survey-style SCI/WHT/MASK/PSF files into DIR/survey/")
-
-
-def run(args) -> int:
-    from .config import SimConfig
-
-    if bool(args.config) == bool(args.default):
-        raise ValueError("give either a CONFIG.yaml or --default (not both)")
-    path = default_config_path() if args.default else Path(args.config)
-    cfg = SimConfig.from_yaml(path)
-    done = run_simulation(cfg, args.output, progress=not args.no_progress,
-                          survey_products=args.survey_products, **parallel_options(args))
-    print(f"{done} exposures in {args.output}")
-    return 0
 
 
 def _field_exposure_ids(field_id, cfg) -> list[str]:

@@ -19,15 +19,15 @@ import numpy as np
 import pandas as pd
 
 from bsm_ml.atomic import atomic_path
-from bsm_ml.calibrate.bias_command import (
+from bsm_ml.calibrate.boost_factor import boost, boost_in_bins
+from bsm_ml.catalog import require_columns
+from bsm_ml.cli.bias import (
     add_common_arguments,
     check_common_arguments,
     read_input,
     warnings_to_stderr,
     write_json,
 )
-from bsm_ml.calibrate.boost_factor import boost, boost_in_bins
-from bsm_ml.catalog import require_columns
 
 __all__ = ["add_arguments", "run", "parse_bins"]
 

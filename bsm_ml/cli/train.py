@@ -1,4 +1,4 @@
-"""The ``bsm-ml train`` and ``bsm-ml predict`` verbs (docs/method.md 8).
+"""The ``bsm-ml train`` verb (docs/method.md 8); ``bsm-ml predict`` is in ``bsm_ml.cli.predict``.
 
     bsm-ml train CAT [CAT ...] --model gbt|nn [--mode data|simulation] [--truth psf-sign]
                  -o MODEL
@@ -14,25 +14,14 @@ and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a`` (sect
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
-from ..atomic import write_text_atomic
-from ..calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.atomic import write_text_atomic
+from bsm_ml.cli.options import add_selection_arguments, selection_from_args
 
 
 def add_arguments(parser):
-    """The cli.py contract for both verbs; the verb is the last word of the parser's prog."""
-    {"train": _add_train_arguments, "predict": _add_predict_arguments}[
-        parser.prog.split()[-1]](parser)
-
-
-def run(args) -> int:
-    return {"train": run_train, "predict": run_predict}[args.command](args)
-
-
-def _add_train_arguments(parser):
     parser.add_argument("catalogue", nargs="+",
                         help="catalogue(s) (Parquet file or directory of parts) to train on")
     parser.add_argument("--model", choices=("gbt", "nn"), required=True,
@@ -58,7 +47,7 @@ def _add_train_arguments(parser):
 
 def model_card(model, args, cat, cpu_s: float) -> str:
     """The Markdown model card of a freshly trained model (what `--card` writes)."""
-    from .features import FEATURE_SCHEMA
+    from bsm_ml.surrogate.features import FEATURE_SCHEMA
     fields = cat["field_id"].nunique() if "field_id" in cat else "?"
     setups = sorted(map(str, cat["setup"].unique())) if "setup" in cat else ["?"]
     params = {k: v for k, v in model.get_params().items() if k not in ("mode", "features")}
@@ -100,12 +89,6 @@ def parse_params(items, model_class) -> dict:
     return out
 
 
-def _add_predict_arguments(parser):
-    parser.add_argument("model", help="model file written by `bsm-ml train`")
-    parser.add_argument("catalogue", help="catalogue (Parquet) to correct")
-    parser.add_argument("-o", "--output", required=True, help="corrected catalogue to write")
-
-
 def format_metrics(metrics) -> str:
     """The training metrics as a small text table."""
     lines = [f"rows used {metrics['n_train']} (dropped {metrics['n_dropped']}: s <= 0 or "
@@ -130,25 +113,25 @@ def format_metrics(metrics) -> str:
     return "\n".join(lines)
 
 
-def run_train(args) -> int:
+def run(args) -> int:
     import pandas as pd
 
-    from ..catalog import read_catalogue
-    from . import save
+    from bsm_ml.catalog import read_catalogue
+    from bsm_ml.surrogate import save
 
     if args.truth == "psf-sign" and args.mode != "simulation":
         raise ValueError("--truth psf-sign is simulation truth: use it with --mode simulation")
     cats = [read_catalogue(path) for path in args.catalogue]
     if args.truth == "psf-sign":
-        from .truth import psf_sign_truth
+        from bsm_ml.surrogate.truth import psf_sign_truth
         cats = [psf_sign_truth(c) for c in cats]
     cat = pd.concat(cats, ignore_index=True) if len(cats) > 1 else cats[0]
     features = None if args.features is None else \
         [f.strip() for f in args.features.split(",") if f.strip()]
     if args.model == "gbt":
-        from .gbt import GBTBoost as Model
+        from bsm_ml.surrogate.gbt import GBTBoost as Model
     else:
-        from .nn import NNBoost as Model
+        from bsm_ml.surrogate.nn import NNBoost as Model
     t0 = time.process_time()
     model = Model(mode=args.mode, features=features, random_state=args.seed,
                   **parse_params(args.param, Model)).fit_catalogue(
@@ -162,46 +145,4 @@ def run_train(args) -> int:
         card = Path(str(args.output) + ".md")
         write_text_atomic(card, model_card(model, args, cat, cpu_s))
         print(f"model card -> {card}")
-    return 0
-
-
-def apply_model(model, cat):
-    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``, and the
-    CHI_OUT_OF_RANGE flag recomputed for the new chi_corr (docs/formats.md, flags): a row the
-    model's b takes beyond |chi_corr| = 1 is flagged, and one it brings back (|chi| <= 1) is not."""
-    import numpy as np
-
-    from ..calibrate.response import corrected_chi
-    from ..catalog import FLAGS, chi_out_of_range
-    b = model.predict(cat)
-    out = cat.copy()
-    out["b_sm_pred"] = b
-    out["b_sm"] = b
-    out["chi_corr1"], out["chi_corr2"] = corrected_chi(cat, b)
-    bit = np.int64(FLAGS["CHI_OUT_OF_RANGE"])
-    out["flags"] = ((out["flags"].to_numpy(np.int64) & ~bit)
-                    | np.where(chi_out_of_range(out), bit, 0))
-    return out
-
-
-def run_predict(args) -> int:
-    import numpy as np
-
-    from ..catalog import read_catalogue, write_catalogue
-    from . import load
-    from .features import CHI_PAR_FEATURES
-    model = load(args.model)
-    cat = read_catalogue(args.catalogue)
-    chi_par = [f for f in model.features_ if f in CHI_PAR_FEATURES]
-    if chi_par:
-        print(f"warning: {args.model} is a simulation-mode model with the feature(s) "
-              f"{', '.join(chi_par)}: its b depends on each galaxy's own polarisation along the "
-              "PSF and was learned from simulation truth; on a catalogue it is only as right as "
-              "the simulations are, and on observed data there is no truth to check it "
-              "(docs/method.md 8)", file=sys.stderr)
-    out = apply_model(model, cat)
-    write_catalogue(out, args.output)
-    n_nan = int(np.sum(~np.isfinite(out["b_sm_pred"])))
-    print(f"b_sm for {len(out)} rows -> {args.output} (b mean {np.nanmean(out['b_sm_pred']):.4f}"
-          f"; {n_nan} rows NaN: non-finite features)", file=sys.stdout)
     return 0

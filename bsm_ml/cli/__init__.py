@@ -1,8 +1,10 @@
-"""The ``bsm-ml`` command: one verb per stage.
+"""The ``bsm-ml`` command: one verb per stage, all command-line glue in this package.
 
-Each verb lives in the module of its stage, which defines ``add_arguments(parser)`` and
-``run(args) -> int``; they are imported only when that verb is used, so ``bsm-ml --help`` stays
-fast and one stage's heavy imports (torch, dask) never slow another's.
+Each verb is one module here (``bsm_ml.cli.<verb>``) that defines ``add_arguments(parser)`` and
+``run(args) -> int`` and calls the stages' public library functions; the stages themselves
+parse no arguments and never import this package. A verb's module is imported only when that
+verb is used, so ``bsm-ml --help`` stays fast and one stage's heavy imports (torch, dask) never
+slow another's.
 """
 
 from __future__ import annotations
@@ -15,19 +17,19 @@ import threading
 
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
-    "demo": ("bsm_ml.report.demo", "small end-to-end demo: m and c for b = 0, 1 and b_sm"),
-    "simulate": ("bsm_ml.sim.command", "simulate exposures (FITS) and their truth from a YAML config"),
-    "metadetect": ("bsm_ml.metadetect.command",
+    "demo": ("bsm_ml.cli.demo", "small end-to-end demo: m and c for b = 0, 1 and b_sm"),
+    "simulate": ("bsm_ml.cli.simulate", "simulate exposures (FITS) and their truth from a YAML config"),
+    "metadetect": ("bsm_ml.cli.metadetect",
                    "MetaDetection + KSB catalogues (five mcal types) from exposure FITS files"),
-    "train": ("bsm_ml.surrogate.command", "train a b_sm(x) model (trees or network) on a catalogue"),
-    "predict": ("bsm_ml.surrogate.command", "apply a b_sm(x) model: per-row b_sm, corrected chi"),
-    "evaluate": ("bsm_ml.validate.evaluate_command",
+    "train": ("bsm_ml.cli.train", "train a b_sm(x) model (trees or network) on a catalogue"),
+    "predict": ("bsm_ml.cli.predict", "apply a b_sm(x) model: per-row b_sm, corrected chi"),
+    "evaluate": ("bsm_ml.cli.evaluate",
                  "b_sm(x) models vs the scalar b_sm on held-out fields: c_psf in bins, Delta m"),
-    "compare": ("bsm_ml.validate.compare_command", "data-trained vs simulation-trained b_sm(x): Delta b, p-value, c"),
-    "boost": ("bsm_ml.calibrate.boost_command", "scalar b_sm and b_sm in bins, c before/after"),
-    "bias": ("bsm_ml.calibrate.bias_command", "m and c with errors, from matched variants"),
-    "experiment": ("bsm_ml.report.command", "run an experiment: simulate, metadetect, m, c, b_sm"),
-    "status": ("bsm_ml.status", "what a simulate, metadetect or experiment run has finished"),
+    "compare": ("bsm_ml.cli.compare", "data-trained vs simulation-trained b_sm(x): Delta b, p-value, c"),
+    "boost": ("bsm_ml.cli.boost", "scalar b_sm and b_sm in bins, c before/after"),
+    "bias": ("bsm_ml.cli.bias", "m and c with errors, from matched variants"),
+    "experiment": ("bsm_ml.cli.experiment", "run an experiment: simulate, metadetect, m, c, b_sm"),
+    "status": ("bsm_ml.cli.status", "what a simulate, metadetect or experiment run has finished"),
 }
 
 
@@ -88,6 +90,3 @@ def _terminated(signum, frame):
     # are stopped and unfinished temporary files removed on the way out.
     raise KeyboardInterrupt
 
-
-if __name__ == "__main__":
-    sys.exit(main())

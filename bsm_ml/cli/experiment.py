@@ -19,10 +19,10 @@ from pathlib import Path
 
 import yaml
 
-from bsm_ml.parallel import add_parallel_arguments
+from bsm_ml.cli.options import add_parallel_arguments
 from bsm_ml.report.experiment import analyse, load_experiment, run_experiment, write_results
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "run", "run_single_galaxy_command"]
 
 
 def add_arguments(p) -> None:
@@ -68,10 +68,9 @@ def run(args) -> int:
     path = _experiment_path(args)
     if path is not None and (yaml.safe_load(path.read_text()) or {}).get(
             "kind") == "single_galaxy":
-        from bsm_ml.report.single_galaxy import run_command
         if args.out is None:
             args.out = (args.run_dir or Path("runs") / path.stem) / "report"
-        return run_command(args, path, _command_line(args))
+        return run_single_galaxy_command(args, path, _command_line(args))
     exp = load_experiment(args.name, args.experiments_dir)
     run_dir = args.run_dir or Path("runs") / (exp.name + ("_quick" if args.quick else ""))
     t0 = time.time()
@@ -93,6 +92,28 @@ def run(args) -> int:
     print(f"CPU time of the fields: {cpu:.0f} s recorded, {result.cpu_s:.0f} s in this call "
           f"({result.resumed} field(s) resumed from reduced tables); wall "
           f"{time.time() - t0:.0f} s")
+    for f in files:
+        print(f"wrote {f}")
+    return 0
+
+
+def run_single_galaxy_command(args, path, command: str) -> int:
+    """``bsm-ml experiment`` for a ``kind: single_galaxy`` YAML at ``path``."""
+    from bsm_ml.report.single_galaxy import (
+        SingleGalaxyConfig,
+        run_single_galaxy,
+        summary_table,
+        write_single_galaxy,
+    )
+
+    cfg = SingleGalaxyConfig.from_dict(yaml.safe_load(Path(path).read_text()) or {}, str(path))
+    t0 = time.process_time()
+    df = run_single_galaxy(cfg.resolved(args.quick))
+    cpu = time.process_time() - t0
+    files = write_single_galaxy(cfg, df, args.out, quick=args.quick, cpu_s=cpu, command=command)
+    table = summary_table(df, cfg.eps_psf)
+    print(table.to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+    print(f"CPU time: {cpu:.0f} s")
     for f in files:
         print(f"wrote {f}")
     return 0

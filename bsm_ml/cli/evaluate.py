@@ -20,8 +20,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..atomic import write_text_atomic
-from ..calibrate.selection import add_selection_arguments, selection_from_args
+from bsm_ml.atomic import write_text_atomic
+from bsm_ml.cli.options import add_selection_arguments, selection_from_args
 
 DEFAULT_BINS = "mag_w:5,T_pix2:5,noise_sigma:4,psf_chi_abs:4"
 
@@ -59,10 +59,10 @@ def run(args) -> int:
     import numpy as np
     import pandas as pd
 
-    from ..catalog import read_catalogue
-    from ..report.validate import plot_evaluation, plot_truth
-    from ..surrogate import load
-    from .evaluate import correction_response, evaluate_boosts, truth_residuals
+    from bsm_ml.catalog import read_catalogue
+    from bsm_ml.report.validate import plot_evaluation, plot_truth
+    from bsm_ml.surrogate import load
+    from bsm_ml.validate.evaluate import correction_response, evaluate_boosts, truth_residuals
 
     models = {Path(p).stem: load(p) for p in args.models}
     scalar = (args.scalar_b if args.scalar_b is not None

@@ -22,13 +22,13 @@ import numpy as np
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.calibrate.reduced import is_reduced, read_reduced
-from bsm_ml.calibrate.selection import (
+from bsm_ml.calibrate.shear_bias import bias
+from bsm_ml.catalog import read_catalogue
+from bsm_ml.cli.options import (
     SELECTION_OPTIONS,
     add_selection_arguments,
     selection_from_args,
 )
-from bsm_ml.calibrate.shear_bias import bias
-from bsm_ml.catalog import read_catalogue
 
 __all__ = ["add_arguments", "run", "add_common_arguments", "check_common_arguments",
            "write_json", "read_input", "warnings_to_stderr"]

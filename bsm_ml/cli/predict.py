@@ -1,0 +1,62 @@
+"""The ``bsm-ml predict`` verb (docs/method.md 8).
+
+    bsm-ml predict MODEL CAT -o CAT2
+
+Applies a model to every row of CAT (all five mcal types) and writes CAT2 with ``b_sm_pred``,
+``b_sm`` set to it, and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a``
+(section 3).
+"""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["add_arguments", "run", "apply_model"]
+
+
+def add_arguments(parser):
+    parser.add_argument("model", help="model file written by `bsm-ml train`")
+    parser.add_argument("catalogue", help="catalogue (Parquet) to correct")
+    parser.add_argument("-o", "--output", required=True, help="corrected catalogue to write")
+
+
+def apply_model(model, cat):
+    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``, and the
+    CHI_OUT_OF_RANGE flag recomputed for the new chi_corr (docs/formats.md, flags): a row the
+    model's b takes beyond |chi_corr| = 1 is flagged, and one it brings back (|chi| <= 1) is not."""
+    import numpy as np
+
+    from bsm_ml.calibrate.response import corrected_chi
+    from bsm_ml.catalog import FLAGS, chi_out_of_range
+    b = model.predict(cat)
+    out = cat.copy()
+    out["b_sm_pred"] = b
+    out["b_sm"] = b
+    out["chi_corr1"], out["chi_corr2"] = corrected_chi(cat, b)
+    bit = np.int64(FLAGS["CHI_OUT_OF_RANGE"])
+    out["flags"] = ((out["flags"].to_numpy(np.int64) & ~bit)
+                    | np.where(chi_out_of_range(out), bit, 0))
+    return out
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from bsm_ml.catalog import read_catalogue, write_catalogue
+    from bsm_ml.surrogate import load
+    from bsm_ml.surrogate.features import CHI_PAR_FEATURES
+    model = load(args.model)
+    cat = read_catalogue(args.catalogue)
+    chi_par = [f for f in model.features_ if f in CHI_PAR_FEATURES]
+    if chi_par:
+        print(f"warning: {args.model} is a simulation-mode model with the feature(s) "
+              f"{', '.join(chi_par)}: its b depends on each galaxy's own polarisation along the "
+              "PSF and was learned from simulation truth; on a catalogue it is only as right as "
+              "the simulations are, and on observed data there is no truth to check it "
+              "(docs/method.md 8)", file=sys.stderr)
+    out = apply_model(model, cat)
+    write_catalogue(out, args.output)
+    n_nan = int(np.sum(~np.isfinite(out["b_sm_pred"])))
+    print(f"b_sm for {len(out)} rows -> {args.output} (b mean {np.nanmean(out['b_sm_pred']):.4f}"
+          f"; {n_nan} rows NaN: non-finite features)", file=sys.stdout)
+    return 0

@@ -1,0 +1,166 @@
+"""One exposure's MetaDetection catalogue as a part of a resumable catalogue directory (the
+library side of ``bsm-ml metadetect``, whose options are in ``bsm_ml.cli.metadetect``).
+
+``find_exposures`` lists the inputs, ``prepare_output`` records (or checks) the settings beside
+the parts, ``process_exposure_file`` / ``measure_exposure`` measure one exposure into
+``part_path(out, exposure)``, written atomically; ``resolve_sigma_w`` is the weight-width rule.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from pathlib import Path
+
+import yaml
+
+from bsm_ml.atomic import write_text_atomic
+from bsm_ml.catalog import write_catalogue
+from bsm_ml.exposure import ExposureError, psf_fwhm_arcsec, read_exposure
+from bsm_ml.metadetect.pipeline import MetadetectConfig, exposure_rng, flag_radius_pix
+from bsm_ml.metadetect.pipeline import run as metadetect_exposure
+
+__all__ = ["part_path", "find_exposures", "prepare_output", "file_sha256", "SETTINGS_FILE",
+           "resolve_sigma_w", "SIGMA_W_AUTO_RULE", "measure_exposure", "process_exposure_file"]
+
+#: ``--sigma-w auto``: sigma_w_arcsec = SIGMA_W_AUTO_FACTOR x the effective PSF's FWHM.
+#: About the project's set-ups (Euclid-like 0.2" on a 0.18" effective FWHM; ground 0.6" on
+#: 0.74"): wide enough for a responsivity well above zero, narrow enough for the noise.
+SIGMA_W_AUTO_FACTOR = 1.0
+SIGMA_W_AUTO_RULE = "sigma_w_arcsec = 1.0 x the effective PSF FWHM (--sigma-w auto)"
+
+
+def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
+    """The weight width (arcsec) for an exposure, and a note when a rule chose it.
+
+    ``option`` (--sigma-w: a number or 'auto') first, then the config's ``sigma_w_arcsec``,
+    then the exposure's ``meta['sigma_w_arcsec']`` (header BSM SIGMA_W_ARCSEC); none of them is
+    an ExposureError: there is no default for foreign data.
+    """
+    name = exposure.exposure_id or "exposure"
+    if option is not None and str(option).lower() == "auto":
+        fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
+        value = SIGMA_W_AUTO_FACTOR * fwhm
+        return value, f"{name}: sigma_w_arcsec = {value:.4g} ({SIGMA_W_AUTO_RULE})"
+    if option is not None:
+        try:
+            value = float(option)
+        except ValueError:
+            raise ValueError(f"--sigma-w must be a number of arcsec or 'auto', got "
+                             f"{option!r}") from None
+        if not value > 0:
+            raise ValueError(f"--sigma-w must be positive, got {option!r}")
+        return value, None
+    if config_value is not None:
+        return float(config_value), None
+    if exposure.meta.get("sigma_w_arcsec") is not None:
+        return float(exposure.meta["sigma_w_arcsec"]), None
+    raise ExposureError(f"{name}: no weight width (the file has no BSM SIGMA_W_ARCSEC header); "
+                        f"give --sigma-w ARCSEC or --sigma-w auto")
+
+
+#: The file beside the parts that records the settings they were made with.
+SETTINGS_FILE = "metadetect_settings.yaml"
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes (the identity of a boost model a catalogue was made with)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    keys = sorted(set(old) | set(new))
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)]
+
+
+def prepare_output(out: Path, settings: dict, overwrite: bool = False) -> None:
+    """Create ``out`` and record ``settings`` there, or check them against the record of an
+    earlier run into the same directory (a ValueError naming what differs, unless
+    ``overwrite``, which deletes that run's parts first)."""
+    record = out / SETTINGS_FILE
+    parts = sorted(out.glob("part-*.parquet")) if out.is_dir() else []
+    if record.exists() or parts:
+        old = yaml.safe_load(record.read_text()) if record.exists() else None
+        if old != settings:
+            if not overwrite:
+                what = ("; ".join(_differences(old, settings)) if isinstance(old, dict)
+                        else f"its {len(parts)} part(s) have no record of their settings")
+                raise ValueError(f"{out}: holds catalogue parts made with other settings "
+                                 f"({what}); use a new output or --overwrite")
+            for part in parts:
+                part.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(record, yaml.safe_dump(settings, sort_keys=True))
+
+
+def find_exposures(inputs) -> list[Path]:
+    """The exposure files named by ``inputs`` (files, or directories searched for *.fits)."""
+    files = []
+    for item in inputs:
+        item = Path(item)
+        if item.is_dir():
+            files.extend(sorted(item.glob("*.fits")))
+        elif item.exists():
+            files.append(item)
+        else:
+            raise FileNotFoundError(f"{item}: no such file or directory")
+    if not files:
+        raise FileNotFoundError(f"no exposure files (*.fits) in {[str(i) for i in inputs]}")
+    return files
+
+
+def part_path(out_dir: Path, exposure_file: Path) -> Path:
+    safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", exposure_file.stem)
+    return Path(out_dir) / f"part-{safe}.parquet"
+
+
+def _prepare(exposure, options: dict, config: dict) -> tuple[object, dict, list[str]]:
+    """Background subtraction and the resolved weight width: (exposure, config, notes)."""
+    notes = []
+    if options["background"]:
+        from bsm_ml.survey import subtract_background
+        exposure, note = subtract_background(exposure, box_size=options["background_box"])
+        notes.append(note)
+    sigma_w, note = resolve_sigma_w(exposure, options["sigma_w"], config.get("sigma_w_arcsec"))
+    notes += [note] if note else []
+    config = {**config, "sigma_w_arcsec": sigma_w}
+    if exposure.mask is not None and (exposure.mask != 0).any():
+        cfg = MetadetectConfig.from_dict(config)
+        notes.append(f"{exposure.exposure_id}: {int((exposure.mask != 0).sum())} masked pixels "
+                     f"({'interpolated' if cfg.interpolate_masked else 'set to zero'}); "
+                     f"MASKED_NEIGHBOUR radius {flag_radius_pix(exposure, cfg, sigma_w):.2f} px")
+    return exposure, config, notes
+
+
+def measure_exposure(exposure, part: Path, boost, boost_model, config, seed,
+                     options) -> tuple[int, list]:
+    """Prepare (background, sigma_w), measure and write one exposure's catalogue to ``part``:
+    (rows, notes). ``options``: sigma_w, background, background_box."""
+    exposure, config, notes = _prepare(exposure, options, config)
+    if boost_model is not None:
+        # A trained model is an input to this stage, made by an earlier run of a later stage.
+        from bsm_ml.surrogate import load
+        boost = load(boost_model)
+    cat = metadetect_exposure(exposure, boost=boost, config=config,
+                              rng=exposure_rng(exposure, seed))
+    write_catalogue(cat, part)
+    return len(cat), notes
+
+
+def process_exposure_file(unit) -> tuple[str, int | None, list[str]]:
+    """One exposure file; a bad exposure gives (path, None, [its error]) instead of raising,
+    so the others go on."""
+    path, out_dir, boost, boost_model, config, seed, options = unit
+    try:
+        exposure = read_exposure(path)
+        n, notes = measure_exposure(exposure, part_path(out_dir, Path(path)), boost,
+                                    boost_model, config, seed, options)
+    except ValueError as err:
+        # A bad exposure (ExposureError, PSFModelError, MetacalError are ValueErrors): the
+        # others go on. Environment failures (OSError: disk full, read-only) stop the run.
+        return str(path), None, [str(err)]
+    return str(path), n, notes
