@@ -110,3 +110,53 @@ def test_no_function_shadows_its_module():
             shadowed.append(info.name)
         del module
     assert not shadowed, f"names of the package namespace shadow these modules: {shadowed}"
+
+
+def imported_modules(path: Path, module: str) -> set:
+    """The absolute names of every module ``path`` imports (lazy imports too)."""
+    tree = ast.parse(path.read_text(), str(path))
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            out.add(_resolve(module, node, path.name == "__init__.py"))
+        elif isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+    return out
+
+
+def test_the_import_checker_sees_relative_and_lazy_imports(tmp_path):
+    src = tmp_path / "bsm_ml" / "stage" / "mod.py"
+    src.parent.mkdir(parents=True)
+    src.write_text("import argparse\nfrom .. import cli\ndef f():\n    from ..cli.train import x\n")
+    global PACKAGE
+    saved, PACKAGE = PACKAGE, tmp_path / "bsm_ml"
+    try:
+        found = imported_modules(src, _module_name(src))
+    finally:
+        PACKAGE = saved
+    assert {"argparse", "bsm_ml", "bsm_ml.cli.train"} <= found
+
+
+#: The library's modules outside the command-line layer bsm_ml/cli.
+STAGES = sorted(p for p in PACKAGE.rglob("*.py") if "cli" not in p.relative_to(PACKAGE).parts)
+
+
+@pytest.mark.parametrize("path", STAGES, ids=lambda p: str(p.relative_to(PACKAGE.parent)))
+def test_command_line_glue_only_in_the_cli_package(path):
+    """Argument parsing lives in bsm_ml/cli alone, and no stage imports it (data flows one way:
+    the command line calls the library, never the reverse)."""
+    tree = ast.parse(path.read_text(), str(path))
+    names = imported_modules(path, _module_name(path))
+    cli = sorted(n for n in names if n == "bsm_ml.cli" or n.startswith("bsm_ml.cli."))
+    cli += [f"from bsm_ml import {a.name}" for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom) and _resolve(
+                _module_name(path), node, path.name == "__init__.py") == "bsm_ml"
+            for a in node.names if a.name == "cli"]
+    assert "argparse" not in names, f"{path.relative_to(PACKAGE.parent)} imports argparse"
+    assert not cli, f"{path.relative_to(PACKAGE.parent)} imports the CLI: {cli}"
+
+
+def test_every_verb_lives_in_the_cli_package():
+    from bsm_ml.cli import COMMANDS
+
+    assert all(module.startswith("bsm_ml.cli.") for module, _ in COMMANDS.values())
