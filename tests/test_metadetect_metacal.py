@@ -257,3 +257,40 @@ def test_sheared_noise_level_responds_to_the_step_with_an_anisotropic_psf(euclid
     assert abs(other) < 3 * err2 + 0.1 * predicted
     used = measurement_variance(fixed.noise_variance)
     assert used["1p"] == used["1m"] and used["noshear"] == fixed.noise_variance["noshear"]
+
+
+@pytest.mark.parametrize("shape", [(61, 61), (59, 66)])
+def test_pruned_transforms_equal_the_full_fine_grid(shape):
+    """The folded noshear transform and the pruned sheared ones give what the full 2x grid
+    gives: its inverse FFT sampled at the even nodes (noshear) or evaluated with scipy's
+    B-spline at S^-1 x about the image centre (sheared; grid-wrap, no prefilter: the kernels
+    carry it). Odd and non-square padded grids included."""
+    from scipy import ndimage
+
+    from bsm_ml.metadetect.metacal import shear_matrix
+    psf = _psf_image(OPTICS, PIX / 5, 101)
+    op = MetacalOperator(psf, PIX / 5, PIX, step=STEP)
+    image = np.random.default_rng(5).standard_normal(shape)
+    padded = op._padded_shape(shape)
+    s = op.oversample
+    fy, fx = s * padded[0], s * padded[1]
+    modes = op._kept_modes(np.fft.rfft2(image[None], s=padded), padded)
+    for t in MCAL_TYPES:
+        kern, ky_max, _ = op._kernel(padded, t)
+        spec = modes[0] * kern
+        z = np.zeros((fy, fx // 2 + 1), dtype=complex)
+        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
+        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
+        fine = np.fft.irfft2(z, s=(fy, fx))
+        if t == "noshear":
+            expected = fine[:shape[0] * s:s, :shape[1] * s:s]
+        else:
+            sinv = np.linalg.inv(shear_matrix(*mcal_shears(STEP)[t]))
+            cy, cx = (shape[0] - 1) / 2, (shape[1] - 1) / 2
+            jj, ii = np.indices(shape)
+            x = sinv[0, 0] * (ii - cx) + sinv[0, 1] * (jj - cy) + cx
+            y = sinv[1, 0] * (ii - cx) + sinv[1, 1] * (jj - cy) + cy
+            expected = ndimage.map_coordinates(fine, [s * y, s * x], order=5,
+                                               mode="grid-wrap", prefilter=False)
+        np.testing.assert_allclose(op.apply(image, t), expected, rtol=0,
+                                   atol=1e-12 * np.abs(expected).max())

@@ -182,6 +182,27 @@ def _shared_resampler(shape, padded, s: int, sinv: tuple, order: int):
     return spline_resampler(coords, (s * padded[0], s * padded[1]), order)
 
 
+@functools.lru_cache(maxsize=16)
+def _pruned_resampler(shape, padded, s: int, sinv: tuple, order: int):
+    """:func:`_shared_resampler` restricted to the fine-grid rows it reads: (rows, matrix).
+
+    The spline taps of a cell's output pixels touch ~140 of the 168 rows of a 67-pixel cell's
+    fine grid; the inverse FFT's last pass is then run on those rows only, and the matrix's
+    columns index the rows kept (row ``rows[i]`` becomes row ``i``).
+    """
+    import scipy.sparse as sp
+    full = _shared_resampler(shape, padded, s, sinv, order)
+    fx = s * padded[1]
+    row_of = full.indices // fx
+    rows = np.unique(row_of)
+    position = np.zeros(s * padded[0], dtype=np.int64)
+    position[rows] = np.arange(len(rows))
+    cols = position[row_of] * fx + full.indices % fx
+    matrix = sp.csr_matrix((full.data, cols, full.indptr), shape=(full.shape[0], len(rows) * fx))
+    rows.flags.writeable = False
+    return rows, matrix
+
+
 class MetacalOperator:
     """The five MetaCalibration maps for one PSF, reusable over many images (cells).
 
@@ -402,25 +423,58 @@ class MetacalOperator:
         spec[:, :, nd:] = np.conj(f[:, gth["ky_neg"][:, None], gth["kx_conj"][None, :]])
         return spec
 
-    def _fine_coefficients(self, modes: np.ndarray, padded, mcal_type: str) -> np.ndarray:
-        """Q_t on the oversampled grid (B-spline coefficients for the sheared types), (n, fy, fx),
-        from n images' :meth:`_kept_modes` (one batched inverse FFT)."""
+    def _type_pixels(self, modes: np.ndarray, padded, shape, mcal_type: str) -> list:
+        """Output images of ``shape`` of one type from n images' :meth:`_kept_modes`.
+
+        Q_t lives on the 2x oversampled grid (module docstring); one batched inverse FFT for
+        all n images, doing only the work the output pixels need:
+
+        - noshear: its output pixels are the even fine-grid nodes, which are the samples of the
+          spectrum folded onto the image's own padded grid (k and k +- N give the same phase
+          at even nodes), so a quarter-size inverse FFT gives them;
+        - sheared types: the B-spline coefficients on the fine grid, the first pass of the
+          inverse FFT on the spectrum's non-zero columns only, the last pass on the rows the
+          spline reads (:func:`_pruned_resampler`), then one sparse product for all n.
+
+        Both equal the full fine-grid transform sampled or resampled at the output pixels to
+        rounding (1e-15 of the peak; tests/test_metadetect_metacal.py).
+        """
         kern, ky_max, _ = self._kernel(padded, mcal_type)
         spec = modes * kern
+        n, nk = len(spec), kern.shape[1]
         s = self.oversample
+        if mcal_type == "noshear":
+            py, px = padded
+            folded = np.zeros((n, py, nk), dtype=np.complex128)
+            folded[:, :ky_max + 1] = spec[:, :ky_max + 1]
+            folded[:, py - ky_max:] += spec[:, ky_max + 1:]
+            # The half spectrum of the folded grid: bin b gets kx = b and, via Hermitian
+            # symmetry, kx = b - px (conj of (-ky, px - b)), where px - b < nk.
+            half = np.zeros((n, py, px // 2 + 1), dtype=np.complex128)
+            m = min(nk, px // 2 + 1)
+            half[:, :, :m] = folded[:, :, :m]
+            b = np.arange(px - nk + 1, px // 2 + 1)
+            if len(b):
+                half[:, :, b] += np.conj(folded[:, (-np.arange(py)) % py][:, :, px - b])
+            # irfft2 normalises by 1 / (py px), the fine grid's by 1 / (s^2 py px).
+            out = sfft.irfft2(half, s=(py, px))[:, :shape[0], :shape[1]] * (1.0 / (s * s))
+            return list(np.ascontiguousarray(out))
         fy, fx = s * padded[0], s * padded[1]
-        z = np.zeros((len(modes), fy, fx // 2 + 1), dtype=np.complex128)
-        z[:, :ky_max + 1, :kern.shape[1]] = spec[:, :ky_max + 1]
-        z[:, fy - ky_max:, :kern.shape[1]] = spec[:, ky_max + 1:]
-        return sfft.irfft2(z, s=(fy, fx))
+        z = np.zeros((n, fy, nk), dtype=np.complex128)
+        z[:, :ky_max + 1] = spec[:, :ky_max + 1]
+        z[:, fy - ky_max:] = spec[:, ky_max + 1:]
+        rows, matrix = self._resampler(shape, mcal_type)
+        coeffs = sfft.irfft(sfft.ifft(z, axis=1)[:, rows], n=fx, axis=2)
+        values = matrix @ coeffs.reshape(n, -1).T
+        return [v.reshape(shape) for v in values.T]
 
     def _resampler(self, shape, mcal_type: str):
-        """Sparse map from the fine coefficients to the output pixels of a sheared type.
+        """The fine-grid rows read and the sparse map from them to the output pixels of a
+        sheared type (:func:`_pruned_resampler`).
 
         It depends on the shape, the shear and the spline only, not on the PSF, so operators
-        of different PSFs (one per cell with a varying PSF model) share it
-        (:func:`_shared_resampler`)."""
-        return _shared_resampler(tuple(shape), self._padded_shape(shape), self.oversample,
+        of different PSFs (one per cell with a varying PSF model) share it."""
+        return _pruned_resampler(tuple(shape), self._padded_shape(shape), self.oversample,
                                  tuple(self.inverse_shear(mcal_type).ravel()),
                                  self.spline_order)
 
@@ -439,8 +493,7 @@ class MetacalOperator:
         modes = self._kept_modes(sfft.rfft2(np.stack(images), s=padded), padded)
         out = [{} for _ in images]
         for t in MCAL_TYPES:
-            pixels = self._to_pixels(self._fine_coefficients(modes, padded, t), shape, t)
-            for o, p in zip(out, pixels):
+            for o, p in zip(out, self._type_pixels(modes, padded, shape, t)):
                 o[t] = p
         return out
 
@@ -452,17 +505,7 @@ class MetacalOperator:
         image = np.asarray(image, dtype=np.float64)
         padded = self._padded_shape(image.shape)
         modes = self._kept_modes(sfft.rfft2(image[None], s=padded), padded)
-        return self._to_pixels(self._fine_coefficients(modes, padded, mcal_type),
-                               image.shape, mcal_type)[0]
-
-    def _to_pixels(self, coeffs: np.ndarray, shape, mcal_type: str) -> list:
-        """Output images of ``shape`` from fine-grid coefficients (n, fy, fx) (one sparse product
-        for all n; noshear's output pixels are fine-grid nodes and need no resampling)."""
-        s = self.oversample
-        if mcal_type == "noshear":
-            return list(np.ascontiguousarray(coeffs[:, :shape[0] * s:s, :shape[1] * s:s]))
-        values = self._resampler(shape, mcal_type) @ coeffs.reshape(len(coeffs), -1).T
-        return [v.reshape(shape) for v in values.T]
+        return self._type_pixels(modes, padded, image.shape, mcal_type)[0]
 
     def impulse_response(self, mcal_type: str) -> np.ndarray:
         """Response to a unit pixel at the centre of a (4 pad + 1)^2 image (cached)."""
