@@ -182,7 +182,7 @@ def test_one_field_gives_undefined_errors_with_the_reason():
     the dict (NaN; reasons)."""
     cat = synthetic_catalogue(np.random.default_rng(40), 1, 300, m_true=M_TRUE)
     with pytest.warns(UserWarning, match="error undefined for m1: one field"):
-        r = bias(cat, n_boot=50, rng=np.random.default_rng(0))
+        r = bias(cat, n_boot=50, rng=np.random.default_rng(0), patch_arcsec=None)
     assert np.isfinite(r.m1) and np.isnan(r.m1_err) and np.isnan(r.c1_err)
     assert r.reasons["m1_err"] == r.reasons["c1_err"] == "one field"
     assert r.reasons["m2"] == "no +g/-g variants along g2"
@@ -215,18 +215,76 @@ def test_patch_ids_follow_the_position_and_patch_size():
         patch_ids(cat, 0.0)
 
 
+def _one_field_realisations(k: int, **kwargs):
+    """c1, c2 and their errors from ``bias`` on k independent observed one-field catalogues."""
+    out = np.empty((k, 4))
+    for i in range(k):
+        cat = _observed(synthetic_catalogue(np.random.default_rng(500 + i), 1, 600,
+                                            shear=(0.0, 0.0), variants=(), c_true=C_TRUE))
+        r = bias(cat, b=1.0, n_boot=200, rng=np.random.default_rng(i), **kwargs)
+        out[i] = r.c1, r.c2, r.c1_err, r.c2_err
+    return out, r
+
+
 def test_patch_bootstrap_error_of_one_field_matches_the_scatter_over_realisations():
     """Observed data, one field each: the bootstrap over 15" patches (36 of them) gives the
     error of c1, checked against the scatter of c1 over 30 independent realisations (tolerance
     3 x the scatter's own relative error, 1 / sqrt(2 (k - 1)) = 0.13)."""
     k = 30
-    c, c_err, n_units = np.empty(k), np.empty(k), set()
-    for i in range(k):
-        cat = _observed(synthetic_catalogue(np.random.default_rng(500 + i), 1, 600,
-                                            shear=(0.0, 0.0), variants=(), c_true=C_TRUE))
-        r = bias(cat, b=1.0, n_boot=200, rng=np.random.default_rng(i), patch_arcsec=15.0)
-        c[i], c_err[i] = r.c1, r.c1_err
-        n_units.add(r.n_fields)
-    assert n_units == {36} and r.resampling == "patches of 15 arcsec"
-    assert abs(c_err.mean() / c.std(ddof=1) - 1) < 3 / np.sqrt(2 * (k - 1))
-    assert "patches of 15 arcsec" in r.table()
+    out, r = _one_field_realisations(k, patch_arcsec=15.0, error_method="bootstrap")
+    assert r.n_fields == 36 and r.resampling == "patches of 15 arcsec"
+    assert abs(out[:, 2].mean() / out[:, 0].std(ddof=1) - 1) < 3 / np.sqrt(2 * (k - 1))
+    assert "200 bootstrap resamples of patches of 15 arcsec (36)" in r.table()
+
+
+def test_automatic_patch_jackknife_of_one_field_matches_the_scatter_over_realisations():
+    """The default for one field: a delete-one jackknife over automatic patches (a 90" field:
+    25 patches of 18"). Its mean error of c1 and of c2 against the scatter of c1, c2 over 30
+    independent realisations, within 3 x the scatter's relative error 1 / sqrt(2 (k - 1)) =
+    0.13 (the mean of 30 jackknife errors is itself known to 0.29 / sqrt(30) = 0.05)."""
+    k = 30
+    out, r = _one_field_realisations(k)
+    assert r.error_method == "jackknife" and r.n_fields == 25
+    assert r.resampling == "patches of 18 arcsec (automatic for one field)"
+    assert "delete-one jackknife over 25 patches of 18 arcsec (automatic" in r.table()
+    for a in (0, 1):
+        assert abs(out[:, 2 + a].mean() / out[:, a].std(ddof=1) - 1) < 3 / np.sqrt(2 * (k - 1))
+
+
+def test_jackknife_error_of_a_mean_is_its_standard_error():
+    """For the mean of n unit values the delete-one jackknife variance is exactly
+    s^2 / n (s^2 the sample variance): an identity, checked to rounding."""
+    from bsm_ml.calibrate.response import jackknife_error, jackknife_weights
+
+    x = np.random.default_rng(3).normal(2.0, 0.7, 17)
+    w = jackknife_weights(x.size)
+    replicates = (w @ x) / w.sum(axis=1)
+    assert replicates[0] == pytest.approx(x.mean(), rel=1e-14)
+    assert jackknife_error(replicates) == pytest.approx(x.std(ddof=1) / np.sqrt(x.size),
+                                                        rel=1e-12)
+    # Undefined replicates beyond 10% make the error undefined; fewer are left out.
+    some = replicates.copy()
+    some[1] = np.nan
+    assert np.isfinite(jackknife_error(some)) and np.isnan(jackknife_error(
+        np.where(np.arange(18) < 4, np.nan, replicates)))
+
+
+def test_automatic_patches_follow_the_field_extent():
+    from bsm_ml.calibrate.patches import MIN_PATCH_ARCSEC, default_patch_arcsec, resampling_for
+
+    cat = pd.DataFrame({"field_id": "f1", "exposure_id": "e1", "x": [0.0, 399.5, 10.0],
+                        "y": [5.0, 20.0, 99.5], "pixel_scale": 0.2})
+    # Extent (399.5 + 0.5) 0.2 = 80" by (99.5 + 0.5) 0.2 = 20": sqrt(1600 / 16) = 10", 8 x 2
+    # patches; for 12: s0 = 11.55", 7 x 2 patches, side max(80 / 7, 20 / 2) = 11.43".
+    assert default_patch_arcsec(cat, 16) == pytest.approx(10.0)
+    assert default_patch_arcsec(cat, 12) == pytest.approx(80.0 / 7)
+    assert default_patch_arcsec(cat, 100) == MIN_PATCH_ARCSEC
+    one = resampling_for(cat, "auto")
+    assert one.automatic and one.method == "jackknife" and one.patch_arcsec >= MIN_PATCH_ARCSEC
+    two = resampling_for(cat.assign(field_id=["f1", "f2", "f2"]), "auto")
+    assert two.patch_arcsec is None and two.method == "bootstrap"
+    assert resampling_for(cat, 15.0, "bootstrap").method == "bootstrap"
+    with pytest.raises(ValueError, match="error method"):
+        resampling_for(cat, "auto", "delete-two")
+    with pytest.raises(ValueError, match="number of patches"):
+        default_patch_arcsec(cat, 1)

@@ -111,11 +111,17 @@ def test_bins_with_edges_and_bad_input():
 
 
 def test_one_field_boost_error_is_undefined_not_zero():
+    """Resampling one field (asked for with patch_arcsec=None) gives no error, never 0; by
+    default one field is cut into patches and gets a jackknife error."""
     cat = synthetic_catalogue(np.random.default_rng(50), 1, 300, b_true=1.2)
     with pytest.warns(UserWarning, match="b_sm: one field"):
-        r = boost(cat, n_boot=50, rng=np.random.default_rng(0))
+        r = boost(cat, n_boot=50, rng=np.random.default_rng(0), patch_arcsec=None)
     assert np.isfinite(r.b_sm) and np.isnan(r.b_sm_err) and r.reasons["b_sm_err"] == "one field"
     assert "+- undefined (one field)" in r.table() and "0.0000" not in r.table()
+    auto = boost(cat, n_boot=50, rng=np.random.default_rng(0))
+    assert auto.b_sm == pytest.approx(r.b_sm, rel=1e-12) and auto.b_sm_err > 0
+    assert auto.error_method == "jackknife"
+    assert "delete-one jackknife over 25 patches" in auto.table()
 
 
 def test_undetermined_b_sm_and_c_zero_by_construction_are_reported():

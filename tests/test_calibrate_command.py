@@ -84,35 +84,58 @@ def test_bad_input_gives_a_clear_error(main, catalogue, tmp_path, capsys):
 
 
 def test_undefined_statistics_print_and_serialise_with_their_reason(main, tmp_path, capsys):
-    """One field: no error can be estimated; the table says "undefined (one field)" and the
-    JSON has null with the reason under "reasons". --patch-arcsec gives errors from patches."""
+    """One patch (here 1000" on a 90" field): no error can be estimated; the table says
+    "undefined (one patch)" and the JSON has null with the reason under "reasons"."""
     cat = synthetic_catalogue(np.random.default_rng(31), 1, 400, b_true=1.2)
     path = tmp_path / "one.parquet"
     write_catalogue(cat, path)
     out = tmp_path / "bias.json"
-    assert main(["bias", str(path), "--json", str(out), "--n-boot", "20"]) == 0
+    one_patch = ["--n-boot", "20", "--patch-arcsec", "1000"]
+    assert main(["bias", str(path), "--json", str(out)] + one_patch) == 0
     printed = capsys.readouterr()
-    assert "+- undefined (one field)" in printed.out and "nan" not in printed.out.lower()
-    assert "warning: " in printed.err and "error undefined for m1: one field" in printed.err
+    assert "+- undefined (one patch)" in printed.out and "nan" not in printed.out.lower()
+    assert "warning: " in printed.err and "error undefined for m1: one patch" in printed.err
     assert "--patch-arcsec" in printed.err                 # the way to an error
     assert "warnings.warn" not in printed.err and "bias(" not in printed.err
     d = json.loads(out.read_text())
-    assert d["m_err"] is None and d["reasons"]["m_err"] == "one field"
+    assert d["m_err"] is None and d["reasons"]["m_err"] == "one patch"
     assert d["m2"] is None and d["reasons"]["m2"] == "no +g/-g variants along g2"
     out = tmp_path / "boost.json"
-    assert main(["boost", str(path), "--json", str(out), "--n-boot", "20",
-                 "--bins", "mag_w:2"]) == 0
+    assert main(["boost", str(path), "--json", str(out), "--bins", "mag_w:2"] + one_patch) == 0
     printed = capsys.readouterr()
-    assert "b_sm = " in printed.out and "+- undefined (one field)" in printed.out
+    assert "b_sm = " in printed.out and "+- undefined (one patch)" in printed.out
     assert "+- 0.0000" not in printed.out and "warning: " in printed.err
     d = json.loads(out.read_text())
-    assert d["b_sm_err"] is None and d["reasons"]["b_sm_err"] == "one field"
+    assert d["b_sm_err"] is None and d["reasons"]["b_sm_err"] == "one patch"
     bins = pd.read_csv(tmp_path / "boost_bins.csv")
     assert {"reliable", "unreliable_reason", "R11_b1", "R22_b1"} <= set(bins.columns)
-    # Patches of 20": errors defined.
-    assert main(["bias", str(path), "--json", str(out), "--n-boot", "20",
-                 "--patch-arcsec", "20"]) == 0
+
+
+def test_one_field_gets_jackknife_errors_over_automatic_patches(main, tmp_path, capsys):
+    """A catalogue of one field: by default a delete-one jackknife over about 25 patches, the
+    patch size printed; --patch-arcsec sets it, --errors bootstrap switches the estimator."""
+    cat = synthetic_catalogue(np.random.default_rng(31), 1, 400, b_true=1.2)
+    path = tmp_path / "one.parquet"
+    write_catalogue(cat, path)
+    out = tmp_path / "bias.json"
+    for verb in ("bias", "boost"):
+        assert main([verb, str(path), "--json", str(out)]) == 0
+        printed = capsys.readouterr()
+        assert "delete-one jackknife over 25 patches of 18 arcsec (automatic for one field)" \
+            in printed.out and "undefined (one" not in printed.out
+        d = json.loads(out.read_text())
+        assert d["error_method"] == "jackknife" and d["n_fields"] == 25
+        assert (d["m1_err"] if verb == "bias" else d["b_sm_err"]) > 0
+    assert main(["bias", str(path), "--json", str(out), "--patch-arcsec", "20"]) == 0
     d = json.loads(out.read_text())
     assert d["m1_err"] > 0 and d["resampling"] == "patches of 20 arcsec"
+    assert d["error_method"] == "jackknife"
+    assert main(["bias", str(path), "--json", str(out), "--errors", "bootstrap",
+                 "--n-boot", "30"]) == 0
+    d = json.loads(out.read_text())
+    assert d["error_method"] == "bootstrap" and d["m1_err"] > 0 and d["n_boot"] == 30
+    assert "30 bootstrap resamples of patches of 18 arcsec" in capsys.readouterr().out
+    assert main(["bias", str(path), "--n-patches", "1"]) == 2
+    assert "--n-patches" in capsys.readouterr().err
     assert main(["bias", str(path), "--patch-arcsec", "-1"]) == 2
     assert "--patch-arcsec" in capsys.readouterr().err

@@ -35,13 +35,19 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.patches import with_patch_units
+from bsm_ml.calibrate.patches import (
+    DEFAULT_N_PATCHES,
+    describe_errors,
+    resampling_for,
+    with_patch_units,
+)
 from bsm_ml.calibrate.response import (
     CHI,
     PSM_P,
-    bootstrap_error_with_reason,
     component,
+    error_with_reason,
     reduce_catalogue,
+    resampling_weights,
     sums_for,
 )
 from bsm_ml.calibrate.selection import Selection, select
@@ -49,7 +55,6 @@ from bsm_ml.calibrate.shear_bias import (
     bias_from_sums,
     estimate_reasons,
     format_value,
-    resampling_label,
     warn_undefined_errors,
 )
 from bsm_ml.catalog import CatalogueError, require_columns
@@ -170,6 +175,7 @@ class BoostResult:
     n_fields: int
     n_boot: int
     resampling: str = "fields"
+    error_method: str = "bootstrap"
     reasons: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -190,8 +196,8 @@ class BoostResult:
         lines = [f"b_sm = {b_sm}",
                  f"b_sm,1 = {format_value(self.b_sm_1, self.b_sm_1_err, self.reasons, 'b_sm_1')}"
                  f", b_sm,2 = {format_value(self.b_sm_2, self.b_sm_2_err, self.reasons, 'b_sm_2')}",
-                 f"({self.method}; n = {self.n}; errors: {self.n_boot} bootstrap resamples of "
-                 f"{self.resampling} ({self.n_fields}))"]
+                 f"({self.method}; n = {self.n}; errors: "
+                 f"{describe_errors(self.error_method, self.resampling, self.n_boot, self.n_fields)})"]
         for name, label in (("b0", "0"), ("b1", "1"), ("bsm", "b_sm")):
             for prefix in ("c", "c_psf"):
                 key = f"{prefix}_{name}"
@@ -222,26 +228,29 @@ def zero_by_construction(replicates: np.ndarray, uncorrected: np.ndarray) -> np.
 
 def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
           rng: np.random.Generator, source: str = "catalogue",
-          patch_arcsec: float | None = None) -> BoostResult:
+          patch_arcsec: float | str | None = "auto", error_method: str = "auto",
+          n_patches: int = DEFAULT_N_PATCHES) -> BoostResult:
     """The scalar b_sm of ``cat`` (docs/method.md 7) and c at b = 0, 1, b_sm, with errors.
 
     ``cat``: a catalogue DataFrame or its ``CatalogueSums`` (e.g. from reduced tables; the
     same numbers: every b here is applied to the sums). ``selection`` as in ``bias``.
-    ``patch_arcsec``: resample square patches of that side instead of fields
-    (``bsm_ml.calibrate.patches``). Undefined values and errors are NaN with their reason in
+    ``patch_arcsec``, ``error_method``, ``n_patches``: the error units and estimator, as in
+    ``bsm_ml.calibrate.bias`` (default: a jackknife over patches for one field, else a
+    bootstrap over fields). Undefined values and errors are NaN with their reason in
     ``reasons``; b_sm with an error above ``B_SM_ERR_MAX`` is flagged undetermined there, and
     a c at b_sm that is zero by construction is NaN with that reason; each with a warning.
     """
-    sums, _ = sums_for(with_patch_units(cat, patch_arcsec, source), b=0.0,
+    resampling = resampling_for(cat, patch_arcsec, error_method, n_patches, source)
+    sums, _ = sums_for(with_patch_units(cat, resampling.patch_arcsec, source), b=0.0,
                        selection=selection, source=source)
-    est, method = _estimates(sums.resampled(n_boot, rng), sums.classes, sums.step)
-    unit = "field" if patch_arcsec is None else "patch"
+    weights = resampling_weights(resampling.method, sums.n_fields, n_boot, rng)
+    est, method = _estimates(sums.resampled(weights=weights), sums.classes, sums.step)
     variant_reasons = estimate_reasons(bias_from_sums(sums.data[None], sums.classes,
                                                       sums.step, b=0.0))
     reasons, out = {}, {}
     for k, v in est.items():
         v = v[:, 0]
-        err, why = bootstrap_error_with_reason(v, sums.n_fields, unit)
+        err, why = error_with_reason(v, sums.n_fields, resampling.unit, resampling.method)
         if k.startswith(("c", "m")):
             prefix, label = k.rsplit("_", 1)
             kind = prefix[:-1] if prefix[-1] in "12" else prefix
@@ -282,12 +291,12 @@ def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
     if zero:
         warnings.warn(f"{source}: {', '.join(zero)} {_ZERO}: not a measurement of the residual "
                       "(measure it on other fields)", UserWarning, stacklevel=2)
-    if n_boot >= 2:     # n_boot < 2 asks for no errors: nothing to warn about
+    if n_boot >= 2 or resampling.method == "jackknife":    # n_boot < 2: no bootstrap errors
         warn_undefined_errors({k: values[k] for k in ("b_sm", "m_b0", "m_bsm")}, reasons,
                               source)
     return BoostResult(**values, method=method, n=int(round(sums.component("n", mcal="noshear").sum())),
-                       n_fields=sums.n_fields, n_boot=n_boot,
-                       resampling=resampling_label(patch_arcsec), reasons=reasons)
+                       n_fields=sums.n_fields, n_boot=n_boot, resampling=resampling.label,
+                       error_method=resampling.method, reasons=reasons)
 
 
 def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = Selection(),
@@ -326,7 +335,8 @@ def bin_rows(cat: pd.DataFrame, column: str, bins=8, *, selection: Selection = S
 def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
                   selection: Selection = Selection(), n_boot: int = 200,
                   rng: np.random.Generator, source: str = "catalogue",
-                  patch_arcsec: float | None = None) -> pd.DataFrame:
+                  patch_arcsec: float | str | None = "auto", error_method: str = "auto",
+                  n_patches: int = DEFAULT_N_PATCHES) -> pd.DataFrame:
     """b_sm, and c at b = 0, 1, b_sm, in bins of ``column`` (docs/method.md 7).
 
     Parameters
@@ -335,7 +345,8 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     bins : int (that many quantile bins of the selected noshear rows' values; the outer bins
         are open, so sheared rows beyond the noshear range stay in) or a sequence of edges
         (rows outside [edges[0], edges[-1]) are left out).
-    patch_arcsec : None (bootstrap over fields) or the side of square patches resampled instead.
+    patch_arcsec, error_method, n_patches : the error units and estimator, as in
+        ``bsm_ml.calibrate.bias``.
 
     Each row is binned on its own value, in every mcal_type, so the response of a bin includes
     migration across bin edges. Returns one row per bin: ``column``, ``bin``, ``lo``, ``hi``,
@@ -349,9 +360,11 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
     values, index, edges, noshear = bin_rows(cat, column, bins, selection=selection,
                                              source=source)
     n_bins = edges.size - 1
-    sums = reduce_catalogue(with_patch_units(cat, patch_arcsec, source), b=0.0,
+    resampling = resampling_for(cat, patch_arcsec, error_method, n_patches, source)
+    sums = reduce_catalogue(with_patch_units(cat, resampling.patch_arcsec, source), b=0.0,
                             selection=selection, bin_index=index, n_bins=n_bins, source=source)
-    resampled = sums.resampled(n_boot, rng)
+    resampled = sums.resampled(weights=resampling_weights(resampling.method, sums.n_fields,
+                                                          n_boot, rng))
     scalar = boost_from_sums(resampled.sum(axis=-2, keepdims=True), sums.classes)["b"]
     est, _ = _estimates(resampled, sums.classes, sums.step, b_scalar=scalar)
 
@@ -365,7 +378,8 @@ def boost_in_bins(cat: pd.DataFrame, column: str, bins=8, *,
             # The bin's own b_sm nulls its own c (or c_psf): zero by construction.
             v = np.where(zero_by_construction(v, est[k[:-3] + "b0"]), np.nan, v)
         table[k] = v[0]
-        table[k + "_err"] = bootstrap_error_with_reason(v, sums.n_fields)[0]   # NaN where undefined
+        table[k + "_err"] = error_with_reason(v, sums.n_fields,   # NaN where undefined
+                                              method=resampling.method)[0]
     table = pd.DataFrame(table)
     table["reliable"], table["unreliable_reason"] = bin_reliability(table)
     return table

@@ -31,7 +31,8 @@ from bsm_ml.measure.ksb import correct
 __all__ = [
     "DEFAULT_STEP", "QUANTITIES", "CHI_CORR", "CHI", "PSM_P", "TRUE_G", "corrected_chi",
     "mcal_step", "CatalogueSums", "component", "reduce_catalogue", "sums_for",
-    "bootstrap_weights", "bootstrap_error", "bootstrap_error_with_reason", "EnsembleShear",
+    "bootstrap_weights", "bootstrap_error", "error_with_reason", "EnsembleShear",
+    "jackknife_weights", "jackknife_error", "resampling_weights", "ERROR_METHODS",
     "shear_from_sums", "ShearResponse", "shear_response",
 ]
 
@@ -411,10 +412,53 @@ def bootstrap_error(x: np.ndarray) -> np.ndarray:
     return np.where(defined >= MIN_DEFINED_REPLICATES, std, np.nan)
 
 
-def bootstrap_error_with_reason(x: np.ndarray, n_units: int, unit: str = "field"):
-    """The bootstrap error of replicates ``x`` (axis 0; replicate 0 the estimate) and, where it
-    is undefined (NaN), why: returns (error, reason), reason an object array of str ('' where
-    the error is defined); a float and a str for replicates of a scalar.
+def jackknife_weights(n_units: int) -> np.ndarray:
+    """(1 + n_units, n_units) unit counts of the delete-one jackknife: row 0 all ones (the
+    estimate), row i + 1 every unit but unit i (docs/method.md 6.9)."""
+    return np.vstack([np.ones((1, n_units)), 1.0 - np.eye(n_units)])
+
+
+def jackknife_error(x: np.ndarray) -> np.ndarray:
+    """Delete-one jackknife error over the replicate axis 0 (replicate 0 is the estimate, then
+    one replicate per left-out unit, from :func:`jackknife_weights`):
+
+        sigma^2 = (n - 1) / n sum_i (x_(i) - mean_i x_(i))^2
+
+    over the n replicates that define the estimate; NaN with fewer than two, or when fewer than
+    ``MIN_DEFINED_REPLICATES`` of them define it."""
+    rep = np.asarray(x, dtype=float)[1:]
+    finite = np.isfinite(rep)
+    n = finite.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(finite, rep, 0.0).sum(axis=0) / n
+        var = (n - 1) / n * (np.where(finite, rep - mean, 0.0) ** 2).sum(axis=0)
+    ok = (n >= 2) & (n >= MIN_DEFINED_REPLICATES * max(len(rep), 1))
+    return np.where(ok, np.sqrt(var), np.nan)
+
+
+#: Error estimators over resampling units: the bootstrap (random draws with replacement) or
+#: the delete-one jackknife (docs/method.md 6.9).
+ERROR_METHODS = ("bootstrap", "jackknife")
+
+
+def resampling_weights(method: str, n_units: int, n_boot: int,
+                       rng: np.random.Generator | None) -> np.ndarray:
+    """Unit counts (1 + replicates, n_units) of ``method``: :func:`bootstrap_weights` with
+    ``n_boot`` resamples, or :func:`jackknife_weights` (``n_boot`` and ``rng`` unused)."""
+    if method == "jackknife":
+        return jackknife_weights(n_units)
+    if method == "bootstrap":
+        return bootstrap_weights(n_units, n_boot, rng)
+    raise ValueError(f"error method must be one of {list(ERROR_METHODS)}, got {method!r}")
+
+
+def error_with_reason(x: np.ndarray, n_units: int, unit: str = "field",
+                                method: str = "bootstrap"):
+    """The error of replicates ``x`` (axis 0; replicate 0 the estimate) and, where it is
+    undefined (NaN), why: returns (error, reason), reason an object array of str ('' where
+    the error is defined); a float and a str for replicates of a scalar. ``method``: how the
+    replicates were made (:func:`resampling_weights`): :func:`bootstrap_error` or
+    :func:`jackknife_error`.
 
     Undefined: the estimate itself is (reason "estimate undefined"); fewer than 2 resampling
     units ("one field": every resample is the sample, so the spread of the replicates, 0, is
@@ -422,7 +466,8 @@ def bootstrap_error_with_reason(x: np.ndarray, n_units: int, unit: str = "field"
     resamples define the estimate (few fields, e.g. no field sheared along a component).
     """
     x = np.asarray(x, dtype=float)
-    err = np.array(bootstrap_error(x), dtype=float)
+    err = np.array(jackknife_error(x) if method == "jackknife" else bootstrap_error(x),
+                   dtype=float)
     reason = np.full(err.shape, "", dtype=object)
     with np.errstate(invalid="ignore"):
         defined = np.isfinite(x[1:]).mean(axis=0) if len(x) > 1 else np.zeros(err.shape)
@@ -435,7 +480,8 @@ def bootstrap_error_with_reason(x: np.ndarray, n_units: int, unit: str = "field"
         pct = np.round(100 * (1 - defined)).astype(int)
         for i in np.ndindex(err.shape):
             if not np.isfinite(err[i]):
-                reason[i] = (f"undefined in {pct[i]}% of the bootstrap resamples of {n_units} "
+                what = "jackknife replicates" if method == "jackknife" else "bootstrap resamples"
+                reason[i] = (f"undefined in {pct[i]}% of the {what} of {n_units} "
                              f"{unit}s (at most {100 - 100 * MIN_DEFINED_REPLICATES:.0f}% "
                              f"allowed)")
     reason[~np.isfinite(x[0])] = "estimate undefined"

@@ -35,17 +35,23 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from bsm_ml.calibrate.patches import with_patch_units
+from bsm_ml.calibrate.patches import (
+    DEFAULT_N_PATCHES,
+    describe_errors,
+    resampling_for,
+    with_patch_units,
+)
 from bsm_ml.calibrate.response import (
-    bootstrap_error_with_reason,
     bootstrap_weights,
+    error_with_reason,
+    resampling_weights,
     shear_from_sums,
     sums_for,
 )
 from bsm_ml.calibrate.selection import Selection
 
 __all__ = ["BIAS_ESTIMATES", "BiasResult", "bias", "bias_from_sums",
-           "paired_bias_replicates", "estimate_reasons", "format_value", "resampling_label",
+           "paired_bias_replicates", "estimate_reasons", "format_value",
            "warn_undefined_errors"]
 
 
@@ -119,11 +125,6 @@ def estimate_reasons(est: dict) -> dict:
     return out
 
 
-def resampling_label(patch_arcsec: float | None) -> str:
-    """The bootstrap unit in words: "fields" or "patches of P arcsec"."""
-    return "fields" if patch_arcsec is None else f"patches of {patch_arcsec:g} arcsec"
-
-
 def format_value(value: float, err: float, reasons: dict, name: str, digits: int = 4) -> str:
     """``value +- err``, or "undefined (reason)" for either, from ``reasons`` ({name: why},
     {name_err: why})."""
@@ -142,7 +143,9 @@ class BiasResult:
     Attributes ``m1, m2, m, c1, c2, c_psf1, c_psf2, R, R11, R22`` and their ``*_err``; ``N``
     selected noshear rows, ``n_fields`` (resampling units: fields or patches), ``n_exposures``,
     ``n_boot``, ``b`` (the boost used: a float, or "stored" for the catalogue's chi_corr
-    columns, or "per-row"), ``resampling`` ("fields" or "patches of P arcsec") and ``reasons``:
+    columns, or "per-row"), ``resampling`` ("fields" or "patches of P arcsec", with
+    "(automatic for one field)" when chosen so), ``error_method`` ("bootstrap" or
+    "jackknife") and ``reasons``:
     {name: why} for every estimate or error that is undefined (NaN; null in JSON), e.g.
     {"m_err": "one field", "c_psf1": "no PSF-sign variants"}.
     """
@@ -173,6 +176,7 @@ class BiasResult:
     n_boot: int
     b: float | str
     resampling: str = "fields"
+    error_method: str = "bootstrap"
     reasons: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -181,9 +185,9 @@ class BiasResult:
 
     def table(self) -> str:
         """The result as a small text table; undefined values and errors with their reason."""
+        errors = describe_errors(self.error_method, self.resampling, self.n_boot, self.n_fields)
         lines = [f"N = {self.N} selected noshear rows, {self.n_exposures} exposures, b = "
-                 f"{self.b}; errors: {self.n_boot} bootstrap resamples of {self.resampling} "
-                 f"({self.n_fields})",
+                 f"{self.b}; errors: {errors}",
                  f"{'':8s} value +- error"]
         for k in BIAS_ESTIMATES:
             lines.append(f"{k:8s} " + format_value(getattr(self, k), getattr(self, k + "_err"),
@@ -201,14 +205,15 @@ def warn_undefined_errors(values: dict, reasons: dict, what: str) -> None:
     if bad:
         listed = "; ".join(f"{k}: {r}" for k, r in bad.items())
         hint = (" (errors from spatial patches: patch_arcsec, --patch-arcsec)"
-                if "one field" in bad.values() else "")
+                if {"one field", "one patch"} & set(bad.values()) else "")
         warnings.warn(f"{what}: error undefined for {listed}{hint}", UserWarning, stacklevel=3)
 
 
 def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
          rng: np.random.Generator, source: str = "catalogue",
-         patch_arcsec: float | None = None) -> BiasResult:
-    """m and c of ``cat`` with bootstrap errors over fields (docs/method.md 5, 6).
+         patch_arcsec: float | str | None = "auto", error_method: str = "auto",
+         n_patches: int = DEFAULT_N_PATCHES) -> BiasResult:
+    """m and c of ``cat`` with errors over fields or spatial patches (docs/method.md 5, 6).
 
     Parameters
     ----------
@@ -219,22 +224,27 @@ def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
         array (catalogues only): the boost.
     selection : the science cut, applied to each mcal_type's own rows (default
         ``Selection()``; for sums, None or the cut they were made with).
-    n_boot : bootstrap resamples of fields.
-    rng : numpy Generator for the resampling.
-    patch_arcsec : None (resample fields) or the side of square patches that are resampled
-        instead (``bsm_ml.calibrate.patches``; for one field or observed data, docs/method.md 12).
+    n_boot : bootstrap resamples (unused by the jackknife).
+    rng : numpy Generator for the bootstrap.
+    patch_arcsec : None (resample fields), the side of square patches that are resampled
+        instead (``bsm_ml.calibrate.patches``; for observed data, docs/method.md 12), or
+        "auto" (the default): patches of about ``n_patches`` for a catalogue of one field,
+        else fields (``bsm_ml.calibrate.patches.resampling_for``).
+    error_method : "bootstrap", "jackknife" (delete-one unit) or "auto" (the default: the
+        jackknife over patches, the bootstrap over fields; docs/method.md 6.9).
 
     Errors that cannot be estimated (one field, too few fields for the variants) are NaN with
     the reason in ``reasons``, and a warning names them.
     """
-    sums, b_sums = sums_for(with_patch_units(cat, patch_arcsec, source), b=b,
+    resampling = resampling_for(cat, patch_arcsec, error_method, n_patches, source)
+    sums, b_sums = sums_for(with_patch_units(cat, resampling.patch_arcsec, source), b=b,
                             selection=selection, source=source)
-    est = bias_from_sums(sums.resampled(n_boot, rng), sums.classes, sums.step, b=b_sums)
-    unit = "field" if patch_arcsec is None else "patch"
+    weights = resampling_weights(resampling.method, sums.n_fields, n_boot, rng)
+    est = bias_from_sums(sums.resampled(weights=weights), sums.classes, sums.step, b=b_sums)
     values, reasons = {}, estimate_reasons(est)
     for k in BIAS_ESTIMATES:
         v = est[k][..., 0]
-        err, why = bootstrap_error_with_reason(v, sums.n_fields, unit)
+        err, why = error_with_reason(v, sums.n_fields, resampling.unit, resampling.method)
         values[k], values[k + "_err"] = float(v[0]), float(err)
         if not np.isfinite(v[0]):
             reasons.setdefault(k, "not finite (zero response?)")
@@ -243,13 +253,13 @@ def bias(cat, *, b=None, selection: Selection | None = None, n_boot: int = 500,
             reasons[k + "_err"] = why
         else:
             reasons.pop(k, None)
-    if n_boot >= 2:     # n_boot < 2 asks for no errors: nothing to warn about
+    if n_boot >= 2 or resampling.method == "jackknife":    # n_boot < 2: no bootstrap errors
         warn_undefined_errors({k: values[k] for k in BIAS_ESTIMATES}, reasons, source)
     n = int(round(sums.component("n", mcal="noshear")[..., 0].sum()))
     b_label = sums.boost if b is None else ("per-row" if np.ndim(b) else float(b))
     return BiasResult(**values, N=n, n_fields=sums.n_fields, n_exposures=sums.n_exposures,
-                      n_boot=n_boot, b=b_label, resampling=resampling_label(patch_arcsec),
-                      reasons=reasons)
+                      n_boot=n_boot, b=b_label, resampling=resampling.label,
+                      error_method=resampling.method, reasons=reasons)
 
 
 def paired_bias_replicates(cats: list, *, b, selection: Selection | None = None, n_boot: int,

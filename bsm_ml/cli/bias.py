@@ -1,11 +1,13 @@
-"""``bsm-ml bias CAT``: m and c with bootstrap errors over fields (docs/method.md 5, 6).
+"""``bsm-ml bias CAT``: m and c with errors over fields or spatial patches (docs/method.md 5, 6).
 
 CAT is a catalogue Parquet file or a partitioned Parquet directory (``bsm-ml metadetect``
 output), or a reduced table or a directory of them (``bsm_ml.calibrate.reduced``, e.g. an
 experiment's ``fields/`` directory): both give identical numbers. The table goes to stdout,
 the full result optionally to a JSON file. Estimates and errors that are undefined print as
-"undefined (reason)" and are null in the JSON, with the reason under ``reasons``;
-``--patch-arcsec`` resamples spatial patches instead of fields (catalogues only).
+"undefined (reason)" and are null in the JSON, with the reason under ``reasons``.
+Errors: a bootstrap over fields; for a catalogue of one field (observed data) a delete-one
+jackknife over about ``--n-patches`` spatial patches, whose size is printed; ``--patch-arcsec``
+sets the patch size (catalogues only) and ``--errors`` the estimator (docs/method.md 6.9).
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from bsm_ml.atomic import write_text_atomic
+from bsm_ml.calibrate.patches import DEFAULT_N_PATCHES, MIN_PATCH_ARCSEC
 from bsm_ml.calibrate.reduced import is_reduced, read_reduced
+from bsm_ml.calibrate.response import ERROR_METHODS
 from bsm_ml.calibrate.shear_bias import bias
 from bsm_ml.catalog import read_catalogue
 from bsm_ml.cli.options import (
@@ -31,23 +35,31 @@ from bsm_ml.cli.options import (
 )
 
 __all__ = ["add_arguments", "run", "add_common_arguments", "check_common_arguments",
-           "write_json", "read_input", "warnings_to_stderr"]
+           "write_json", "read_input", "warnings_to_stderr", "resampling_arguments"]
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    """CAT, --json, --n-boot, --seed and the selection options (shared with ``boost``)."""
+    """CAT, --json, --n-boot, --seed, the error options and the selection options (shared
+    with ``boost``)."""
     p.add_argument("catalogue", type=Path, metavar="CAT",
                    help="catalogue (Parquet file or partitioned Parquet directory), or reduced "
                         "table(s) of an experiment (a file or a directory; the selection is "
                         "then the one they were made with)")
     p.add_argument("--json", type=Path, metavar="OUT", help="write the result as JSON to OUT")
     p.add_argument("--n-boot", type=int, default=500,
-                   help="bootstrap resamples of fields (default 500)")
+                   help="bootstrap resamples (default 500; unused by the jackknife)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     p.add_argument("--patch-arcsec", type=float, default=None, metavar="P",
-                   help="resample square patches of P arcsec instead of fields (for one field "
-                        "or observed data without matched variants; P much larger than a "
-                        "galaxy, docs/method.md 12). Default: fields")
+                   help="errors over square patches of P arcsec instead of fields (observed "
+                        "data without matched variants; P much larger than a galaxy, "
+                        "docs/method.md 12). Default: fields, or for a catalogue of one field "
+                        f"about --n-patches patches (at least {MIN_PATCH_ARCSEC:g} arcsec)")
+    p.add_argument("--n-patches", type=int, default=DEFAULT_N_PATCHES, metavar="N",
+                   help="patches the automatic patch size aims at for one field (default "
+                        f"{DEFAULT_N_PATCHES})")
+    p.add_argument("--errors", choices=("auto",) + ERROR_METHODS, default="auto",
+                   help="error estimator: delete-one jackknife or bootstrap over the units "
+                        "(default auto: the jackknife over patches, the bootstrap over fields)")
     add_selection_arguments(p)
 
 
@@ -114,6 +126,15 @@ def check_common_arguments(args) -> None:
     if args.patch_arcsec is not None and not (math.isfinite(args.patch_arcsec)
                                               and args.patch_arcsec > 0):
         raise ValueError(f"--patch-arcsec must be a positive number, got {args.patch_arcsec}")
+    if args.n_patches < 2:
+        raise ValueError(f"--n-patches must be >= 2, got {args.n_patches}")
+
+
+def resampling_arguments(args) -> dict:
+    """The keyword arguments of ``bias``/``boost`` for the error options (``--patch-arcsec``
+    absent: "auto")."""
+    return {"patch_arcsec": "auto" if args.patch_arcsec is None else args.patch_arcsec,
+            "error_method": args.errors, "n_patches": args.n_patches}
 
 
 def run(args) -> int:
@@ -122,7 +143,7 @@ def run(args) -> int:
     with warnings_to_stderr():
         result = bias(data, b=args.boost, selection=selection, n_boot=args.n_boot,
                       rng=np.random.default_rng(args.seed), source=str(args.catalogue),
-                      patch_arcsec=args.patch_arcsec)
+                      **resampling_arguments(args))
     print(result.table())
     if args.json:
         write_json(args.json, {"catalogue": str(args.catalogue), "selection":

@@ -25,6 +25,7 @@ from bsm_ml.cli.bias import (
     add_common_arguments,
     check_common_arguments,
     read_input,
+    resampling_arguments,
     warnings_to_stderr,
     write_json,
 )
@@ -61,10 +62,10 @@ def run(args) -> int:
     rng = np.random.default_rng(args.seed)
     with warnings_to_stderr():
         result = boost(cat, selection=selection, n_boot=args.n_boot, rng=rng, source=source,
-                       patch_arcsec=args.patch_arcsec)
+                       **resampling_arguments(args))
         print(result.table())
         tables = [boost_in_bins(cat, column, n, selection=selection, n_boot=args.n_boot, rng=rng,
-                                source=source, patch_arcsec=args.patch_arcsec)
+                                source=source, **resampling_arguments(args))
                   for column, n in args.bins]
     # With PSF-sign variants b_sm moves only the PSF-induced part c_psf: show that one.
     c = "c_psf" if result.method == "psf_difference" else "c"
