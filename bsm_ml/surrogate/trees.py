@@ -12,18 +12,25 @@ A model file is untrusted input, so ``check_tree`` verifies everything evaluatio
 numbers, feature indices within the model's features) before a tree is evaluated: a bad file
 is a clear error, never a crash, a hang or a read past an array.
 
-Evaluation (``TreeEnsemble.predict``) is numpy only. A tree with m internal nodes is a lookup
-table: the m comparisons ``x[feature] <= threshold`` of a row form an m-bit code, and the table
-(built once, by walking the tree for every code) gives the leaf value. Rows are processed in
-chunks that stay in the CPU cache, with preallocated buffers. Trees with more than
-``MAX_TABLE_BITS`` internal nodes are walked level by level instead. The sum runs baseline
-first, then tree by tree, so a fitted and a reloaded ensemble give bit-identical b (and the
-same b as scikit-learn's HistGradientBoostingRegressor for the same trees).
+Evaluation (``TreeEnsemble.predict``) is one compiled loop (numba, imported and compiled on the
+first prediction; the machine code is cached on disk). A tree with m <= ``MAX_TABLE_BITS``
+internal nodes is a lookup table: the m comparisons ``x[feature] <= threshold`` of a row form an
+m-bit code, and the table (built once, by walking the tree for every code) gives the leaf value;
+the comparisons are independent of each other, so the loop runs them for a block of rows at a
+time in SIMD registers. A larger tree is walked, ``node = child[2 node + (not x[feature] <=
+threshold)]`` for a fixed number of steps (its depth; a leaf is its own child). The kernel only
+ever sees the ensemble's own read-only copies of arrays that ``check_tree`` validated when the
+ensemble was built, and a row array of the checked shape: every index it follows is in range
+and every walk ends. The sum runs baseline first, then tree by tree, in float64, so b is
+bit-identical to a per-row walk in Python, to the earlier numpy evaluator (commit 2e7bb3a), and
+between a fitted and a reloaded ensemble (and equal to scikit-learn's HistGradientBoostingRegressor
+for the same trees). One thread.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -31,7 +38,10 @@ __all__ = ["Tree", "TreeEnsemble", "check_tree", "MAX_TABLE_BITS"]
 
 #: Largest number of internal nodes of a tree evaluated through a lookup table (2**10 entries).
 MAX_TABLE_BITS = 10
-_CHUNK = 16384
+#: Rows evaluated together, tree by tree (their comparisons fill SIMD registers; the block's
+#: columns of X stay in the L1 cache).
+_BLOCK = 256
+
 _FIELDS = ("feature", "threshold", "left", "right", "value")
 
 
@@ -148,18 +158,128 @@ def _lookup_table(tree: Tree):
     return tree.feature[internal], tree.threshold[internal], tree.value[node]
 
 
+@dataclasses.dataclass(frozen=True)
+class _Packed:
+    """All trees of an ensemble in flat read-only arrays, the kernel's only input besides X.
+
+    Per tree k: ``bits[k]`` = m >= 0 (a table tree: its comparisons are ``cmp_feature``,
+    ``cmp_threshold`` [cmp_start[k] : + m], its leaves ``table`` [table_start[k] : + 2**m]) or -1
+    (a walked tree: node 0 at ``root[k]`` of ``feature``, ``threshold``, ``child`` (two entries
+    per node, left and right; a leaf's are itself) and ``value``, ``depth[k]`` steps).
+    """
+
+    bits: np.ndarray
+    cmp_start: np.ndarray
+    table_start: np.ndarray
+    root: np.ndarray
+    depth: np.ndarray
+    cmp_feature: np.ndarray
+    cmp_threshold: np.ndarray
+    table: np.ndarray
+    feature: np.ndarray
+    threshold: np.ndarray
+    child: np.ndarray
+    value: np.ndarray
+
+
+def _pack(trees) -> _Packed:
+    n = len(trees)
+    per_tree = {k: np.full(n, -1 if k == "bits" else 0, np.int64)
+                for k in ("bits", "cmp_start", "table_start", "root", "depth")}
+    cmp_f, cmp_t, tables, feature, threshold, child, value = [], [], [], [], [], [], []
+    n_cmp = n_table = n_nodes = 0
+    for k, t in enumerate(trees):
+        internal = t.feature >= 0
+        if np.sum(internal) <= MAX_TABLE_BITS:
+            f, thr, table = _lookup_table(t)
+            per_tree["bits"][k], per_tree["cmp_start"][k] = len(f), n_cmp
+            per_tree["table_start"][k] = n_table
+            cmp_f.append(f)
+            cmp_t.append(thr)
+            tables.append(table)
+            n_cmp, n_table = n_cmp + len(f), n_table + len(table)
+            continue
+        nodes = n_nodes + np.arange(len(t.feature))
+        per_tree["root"][k], per_tree["depth"][k] = n_nodes, _depth(t)
+        # a leaf compares x[0] with 0 and is its own child on both sides: the walk of a fixed
+        # number of steps stays there
+        feature.append(np.where(internal, t.feature, 0))
+        threshold.append(np.where(internal, t.threshold, 0.0))
+        child.append(np.column_stack([np.where(internal, n_nodes + t.left, nodes),
+                                      np.where(internal, n_nodes + t.right, nodes)]).ravel())
+        value.append(t.value)
+        n_nodes += len(t.feature)
+
+    def flat(parts, dtype):
+        a = np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+        a.flags.writeable = False
+        return a
+
+    for a in per_tree.values():
+        a.flags.writeable = False
+    return _Packed(**per_tree, cmp_feature=flat(cmp_f, np.int64),
+                   cmp_threshold=flat(cmp_t, np.float64), table=flat(tables, np.float64),
+                   feature=flat(feature, np.int64), threshold=flat(threshold, np.float64),
+                   child=flat(child, np.int64), value=flat(value, np.float64))
+
+
+@functools.cache
+def _kernel():
+    """The compiled evaluation loop (module docstring); numba is imported here, on the first
+    prediction, so that importing bsm_ml (and ``bsm-ml --help``) does not pay for it."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def evaluate(Xt, baseline, bits, cmp_start, table_start, root, depth, cmp_feature,
+                 cmp_threshold, table, feature, threshold, child, value, out):
+        n = Xt.shape[1]
+        code = np.empty(_BLOCK, np.int32)
+        acc = np.empty(_BLOCK)
+        for a in range(0, n, _BLOCK):
+            m = min(_BLOCK, n - a)
+            for i in range(m):
+                acc[i] = baseline
+            for k in range(bits.shape[0]):
+                if bits[k] >= 0:
+                    for i in range(m):
+                        code[i] = 0
+                    for j in range(bits[k]):
+                        t = cmp_threshold[cmp_start[k] + j]
+                        x = Xt[cmp_feature[cmp_start[k] + j], a:a + m]
+                        w = np.int32(1) << j
+                        # a sum of selected powers of two, not a conditional store: the loop
+                        # then compiles to SIMD compares and adds
+                        for i in range(m):
+                            code[i] += w if x[i] <= t else np.int32(0)
+                    s = table_start[k]
+                    for i in range(m):
+                        acc[i] += table[s + code[i]]
+                else:
+                    for i in range(m):
+                        node = root[k]
+                        for _ in range(depth[k]):
+                            node = child[2 * node + (not Xt[feature[node], a + i]
+                                                     <= threshold[node])]
+                        acc[i] += value[node]
+            for i in range(m):
+                out[a + i] = acc[i]
+
+    return evaluate
+
+
 class TreeEnsemble:
     """``b(x) = baseline + sum_k tree_k(x)``: validated trees and their evaluation (module
-    docstring). ``trees``: a list of ``Tree`` (from ``check_tree``)."""
+    docstring). ``trees``: a list of ``Tree``; each is checked again here (``check_tree``),
+    whoever built it, and the evaluator works on the ensemble's own read-only copies."""
 
     def __init__(self, baseline: float, trees, n_features: int):
         if not np.isfinite(baseline):
             raise ValueError(f"tree ensemble baseline {baseline} is not finite")
         self.baseline = float(baseline)
-        self.trees = list(trees)
         self.n_features = int(n_features)
-        self._tables = [(_lookup_table(t) if np.sum(t.feature >= 0) <= MAX_TABLE_BITS
-                         else (t, _depth(t))) for t in self.trees]
+        self.trees = [check_tree({f: getattr(t, f) for f in _FIELDS}, self.n_features)
+                      for t in trees]
+        self._packed = _pack(self.trees)
 
     def value_range(self):
         """(lowest, highest) b any row can get: the baseline plus each tree's extreme leaves."""
@@ -168,43 +288,14 @@ class TreeEnsemble:
         return lo, hi
 
     def predict(self, X) -> np.ndarray:
-        """b for every row of X (n, n_features), finite float64 values expected."""
+        """b for every row of X (n, n_features), float64; a NaN feature compares as false (the
+        row goes right), as ``x <= threshold`` does."""
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise ValueError(f"X must have shape (n, {self.n_features}), got {X.shape}")
-        Xt = np.ascontiguousarray(X.T)
-        out = np.empty(X.shape[0])
-        size = min(_CHUNK, max(X.shape[0], 1))
-        bits, cmp_, shifted = (np.empty(size, np.intp), np.empty(size, bool),
-                               np.empty(size, np.intp))
-        for a in range(0, X.shape[0], _CHUNK):
-            xs = Xt[:, a:a + _CHUNK]
-            c = xs.shape[1]
-            b = np.full(c, self.baseline)
-            for entry in self._tables:
-                if isinstance(entry[0], Tree):
-                    b += _walk(entry[0], entry[1], xs)
-                    continue
-                feats, thresholds, table = entry
-                code = bits[:c]
-                code[:] = 0
-                for i in range(len(feats)):
-                    np.less_equal(xs[feats[i]], thresholds[i], out=cmp_[:c])
-                    np.left_shift(cmp_[:c], i, out=shifted[:c], dtype=np.intp)
-                    np.bitwise_or(code, shifted[:c], out=code)
-                b += table[code]
-            out[a:a + c] = b
+        out = np.full(X.shape[0], self.baseline)
+        if self.trees and X.shape[0]:
+            p = self._packed
+            _kernel()(np.ascontiguousarray(X.T), self.baseline,
+                      *(getattr(p, f.name) for f in dataclasses.fields(p)), out)
         return out
-
-
-def _walk(tree: Tree, depth: int, xs) -> np.ndarray:
-    """Leaf values of the rows (columns of ``xs``, shape (n_features, c)), level by level."""
-    c = xs.shape[1]
-    node = np.zeros(c, np.int64)
-    cols = np.arange(c)
-    feature = np.maximum(tree.feature, 0)
-    for _ in range(depth):
-        inner = tree.feature[node] >= 0
-        go_left = xs[feature[node], cols] <= tree.threshold[node]
-        node = np.where(inner, np.where(go_left, tree.left[node], tree.right[node]), node)
-    return tree.value[node]
