@@ -62,7 +62,7 @@ def cells_time(exp, core, buffer, op, rng):
     ncell = int(np.ceil(N / core)) ** 2
     size = core + 2 * buffer
     cell = Exposure(image=exp.image[:size, :size], psf_image=exp.psf_image,
-                    psf_pixel_scale=PSF_SCALE, pixel_scale=PIX, variance=exp.variance)
+                    psf_pixel_scale=PSF_SCALE, pixel_scale=PIX, zero_point=30.0, variance=exp.variance)
     metacalibrate(cell, rng=rng, operator=op)          # kernels for this cell shape
     t, _ = best(lambda: metacalibrate(cell, rng=rng, operator=op), 2)
     return t * ncell, ncell, size
@@ -103,7 +103,7 @@ def main():
     print(f"plain GalSim (10 drawImage calls, whole image): {t_gs:.3f} s")
     noise_only = Exposure(image=np.random.default_rng(3).normal(0, exp.noise_sigma, (N, N)),
                           psf_image=exp.psf_image, psf_pixel_scale=PSF_SCALE, pixel_scale=PIX,
-                          variance=exp.variance)
+                          zero_point=30.0, variance=exp.variance)
     noise_res = metacalibrate(noise_only, rng=rng, operator=op)
     print("noise rms of pure-noise metacal images / input sigma (docs/method.md 10):")
     for t in MCAL_TYPES:

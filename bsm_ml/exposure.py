@@ -36,7 +36,7 @@ from bsm_ml.psfmodel import ConstantPSF, PSFExModel, PSFModel, PSFModelError
 
 __all__ = ["Exposure", "ExposureError", "read_exposure", "write_exposure", "psf_centroid_offset",
            "psf_fwhm_arcsec", "header_number", "PSF_FWHM_RANGE_PIX", "hdu_array", "open_fits",
-           "variance_from_maps", "read_header_wcs", "one_line"]
+           "variance_from_maps", "read_header_wcs", "one_line", "SKY_LEVEL_WARN_SIGMA"]
 
 # Header keys of the primary HDU and the metadata names they map to.
 _HEADER_KEYS = {
@@ -62,6 +62,12 @@ PSF_CENTRE_TOLERANCE_PIX = 0.05
 #: one pixel, so a smaller value means a wrong PSF pixel scale; more than 25 pixels is no
 #: survey's sampling (a PSF taken at the image scale when it is 5x oversampled gives 5x).
 PSF_FWHM_RANGE_PIX = (0.9, 25.0)
+
+#: An observed image whose unmasked median exceeds this many noise sigma (|median|) is not
+#: sky-subtracted: MetaDetection warns (the image is never assumed sky-subtracted silently;
+#: ``bsm_ml.survey.subtract_background``, ``--background``). Sky-subtracted images with
+#: galaxies have a median of a few hundredths of sigma; an unsubtracted sky is many sigma.
+SKY_LEVEL_WARN_SIGMA = 1.0
 
 
 class ExposureError(ValueError):
@@ -136,7 +142,8 @@ class Exposure:
     variance : float or (ny, nx) array
         Per-pixel noise variance (counts^2). A scalar means uniform noise.
     zero_point : float
-        Magnitude zero point: flux = 10**(-0.4 (m - zero_point)).
+        Magnitude zero point: flux = 10**(-0.4 (m - zero_point)). Required: a survey image has
+        its own, and the magnitude cut on a wrong one selects the wrong galaxies.
     mask : (ny, nx) int array, optional
         0 = good pixel; any other value excludes the pixel.
     meta : dict
@@ -158,7 +165,7 @@ class Exposure:
     psf_pixel_scale: float
     pixel_scale: float
     variance: Any
-    zero_point: float = 30.0
+    zero_point: float
     mask: np.ndarray | None = None
     meta: dict = dataclasses.field(default_factory=dict)
     truth: pd.DataFrame | None = None
@@ -198,6 +205,15 @@ class Exposure:
             return float(np.sqrt(self.variance))
         good = self.good_pixels()
         return float(np.sqrt(np.median(self.variance[good]))) if good.any() else float("nan")
+
+    def sky_level_sigma(self) -> float:
+        """Median of the unmasked pixels in units of ``noise_sigma``: about 0 for a
+        sky-subtracted image (galaxies raise it by a few hundredths), about sky / sigma >> 1
+        for one that is not (:data:`SKY_LEVEL_WARN_SIGMA`)."""
+        good = self.good_pixels()
+        if not good.any():
+            return float("nan")
+        return float(np.median(self.image[good]) / self.noise_sigma)
 
     @property
     def centre(self) -> tuple[float, float]:
@@ -266,6 +282,11 @@ class Exposure:
                 fail("VARIANCE must be positive and finite on every unmasked pixel")
         if not good.any():
             fail("no usable pixels (every pixel is masked or has no positive finite variance)")
+        if isinstance(self.zero_point, (bool, np.bool_)) or \
+                not isinstance(self.zero_point, (int, float, np.number)) or \
+                not np.isfinite(self.zero_point):
+            fail(f"zero point (ZP) must be a finite number of magnitudes, got "
+                 f"{self.zero_point!r}; it has no default")
         if not (np.isfinite(self.pixel_scale) and self.pixel_scale > 0):
             fail(f"PIXSCALE must be positive, got {self.pixel_scale}")
         if not (np.isfinite(self.psf_pixel_scale) and self.psf_pixel_scale > 0):

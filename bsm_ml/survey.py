@@ -41,7 +41,7 @@ from bsm_ml.psfmodel import PSFExModel, read_psf_model
 
 __all__ = ["SurveyInputs", "parse_fits_spec", "read_survey_exposure", "bad_pixel_mask",
            "subtract_background", "write_survey_products", "survey_product_paths",
-           "INFORMATIONAL_MASK_PLANES"]
+           "INFORMATIONAL_MASK_PLANES", "read_manifest", "MANIFEST_COLUMNS", "ManifestError"]
 
 #: Mask planes that mark information, not bad data, when a MASK header names its planes
 #: (the LSST/HSC convention ``MP_<NAME> = <bit index>``): ignored unless --bad-bits names them.
@@ -76,6 +76,135 @@ class SurveyInputs:
     pixel_scale: float | None = None
     exposure_id: str | None = None
     field_id: str | None = None
+
+
+#: Columns of an exposure manifest (:func:`read_manifest`): the per-exposure fields of
+#: :class:`SurveyInputs` (``bad_bits`` is a setting of the whole run, ``--bad-bits``).
+MANIFEST_COLUMNS = ("image", "weight", "variance", "mask", "psf", "zero_point", "zp_key",
+                    "psf_pixel_scale", "pixel_scale", "exposure_id", "field_id")
+_MANIFEST_PATHS = ("image", "weight", "variance", "mask", "psf")
+_MANIFEST_NUMBERS = ("zero_point", "psf_pixel_scale", "pixel_scale")
+
+
+class ManifestError(ValueError):
+    """A manifest that cannot be used as it is (names the file, the row and the column)."""
+
+
+def read_manifest(path, defaults: dict | None = None,
+                  bad_bits: int | None = None) -> list[SurveyInputs]:
+    """The exposures listed in a manifest file, one :class:`SurveyInputs` per row.
+
+    ``path``: a CSV file (a header line of column names, then one line per exposure; lines
+    starting with ``#`` are comments) or a YAML file (``.yaml``/``.yml``: a list of mappings,
+    or a mapping with the key ``exposures`` holding that list). The columns are
+    ``MANIFEST_COLUMNS``; only ``image`` is required in every row, an empty cell (or a missing
+    key) means not given. File columns take ``FILE`` or ``FILE[HDU]``; a relative path is
+    relative to the manifest's directory. ``defaults``: values for the scalar columns
+    (zero_point, zp_key, psf_pixel_scale, pixel_scale) of every row that leaves them empty
+    (the command's ``--zp-key`` etc.); a row may not give one that ``defaults`` gives too.
+    ``bad_bits`` (``--bad-bits``) applies to every row.
+    Whether a row's inputs are complete (one of weight/variance, one of zero_point/zp_key, a
+    psf) is checked when it is read (:func:`read_survey_exposure`), so a bad row fails alone.
+
+    Errors (ManifestError, nothing read yet): an unreadable file, an unknown column, a row
+    without an image, a number column that is not a positive number (zero_point: finite), a
+    row that repeats a default, two rows with the same exposure id (default: the image
+    file's stem).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ManifestError(f"{path}: no such manifest file")
+    rows = _manifest_rows(path)
+    if not rows:
+        raise ManifestError(f"{path}: the manifest lists no exposures")
+    defaults = {k: v for k, v in (defaults or {}).items() if v is not None}
+    unknown = set(defaults) - (set(MANIFEST_COLUMNS) - set(_MANIFEST_PATHS) - {"exposure_id",
+                                                                               "field_id"})
+    if unknown:
+        raise ManifestError(f"{path}: {sorted(unknown)} cannot apply to every exposure")
+    out, seen = [], {}
+    for where, row in rows:
+        unknown = sorted(set(row) - set(MANIFEST_COLUMNS))
+        if unknown:
+            raise ManifestError(f"{path} {where}: unknown column(s) {unknown} (known: "
+                                f"{', '.join(MANIFEST_COLUMNS)})")
+        row = {k: v for k, v in row.items() if v is not None and str(v).strip() != ""}
+        if "image" not in row:
+            raise ManifestError(f"{path} {where}: no image")
+        twice = sorted(set(row) & set(defaults))
+        if twice:
+            raise ManifestError(f"{path} {where}: column {twice[0]} is also given for every "
+                                f"exposure (--{twice[0].replace('_', '-')}); give it in one "
+                                f"place")
+        fields = {**defaults, **row}
+        for key in _MANIFEST_PATHS:
+            if key in fields:
+                # Absolute: the workers of a Dask cluster need not share this directory.
+                fields[key] = str(path.resolve().parent / str(fields[key]).strip())
+        for key in _MANIFEST_NUMBERS:
+            if key in fields:
+                fields[key] = _manifest_number(fields[key], key, f"{path} {where}")
+        for key in ("zp_key", "exposure_id", "field_id"):
+            if key in fields:
+                fields[key] = str(fields[key]).strip()
+        inputs = SurveyInputs(**fields, bad_bits=bad_bits)
+        eid = inputs.exposure_id or Path(parse_fits_spec(inputs.image)[0]).stem
+        if eid in seen:
+            raise ManifestError(f"{path} {where}: exposure id {eid!r} repeats {seen[eid]} (each "
+                                f"exposure writes one catalogue part; give exposure_id)")
+        seen[eid] = where
+        out.append(dataclasses.replace(inputs, exposure_id=eid))
+    return out
+
+
+def _manifest_rows(path: Path) -> list[tuple[str, dict]]:
+    """(where, mapping) per exposure of a CSV or YAML manifest; ``where`` names the row."""
+    import csv
+
+    import yaml
+
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ManifestError(f"{path}: cannot be read ({err})") from None
+    if path.suffix.lower() in (".yaml", ".yml"):
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ManifestError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from None
+        if isinstance(data, dict) and set(data) == {"exposures"}:
+            data = data["exposures"]
+        if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+            raise ManifestError(f"{path}: a YAML manifest is a list of mappings (one per "
+                                f"exposure), or a mapping with the key 'exposures' holding one")
+        return [(f"entry {i + 1}", r) for i, r in enumerate(data)]
+    lines = [(n, line) for n, line in enumerate(text.splitlines(), start=1)
+             if line.strip() and not line.lstrip().startswith("#")]
+    if not lines:
+        return []
+    reader = csv.reader([line for _, line in lines], skipinitialspace=True)
+    table = list(reader)
+    header = [h.strip() for h in table[0]]
+    rows = []
+    for (n, _), cells in zip(lines[1:], table[1:]):
+        if len(cells) > len(header):
+            raise ManifestError(f"{path} line {n}: {len(cells)} cells, the header names "
+                                f"{len(header)} columns")
+        rows.append((f"line {n}", dict(zip(header, cells))))
+    return rows
+
+
+def _manifest_number(value, key: str, where: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ManifestError(f"{where}: column {key} must be a number, got {value!r}") from None
+    ok = np.isfinite(number) and (key == "zero_point" or number > 0)
+    if isinstance(value, bool) or not ok:
+        raise ManifestError(f"{where}: column {key} must be a "
+                            f"{'finite' if key == 'zero_point' else 'positive'} number, got "
+                            f"{value!r}")
+    return number
 
 
 def parse_fits_spec(spec: str) -> tuple[Path, int | str | None]:

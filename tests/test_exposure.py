@@ -102,10 +102,10 @@ def test_cutout_is_a_view_with_the_same_psf_and_noise():
     psf = np.zeros((5, 5))
     psf[2, 2] = 1.0
     exp = Exposure(image=image, psf_image=psf, psf_pixel_scale=0.1, pixel_scale=0.1,
-                   variance=variance, mask=mask, meta={"field_id": "f"})
+                   zero_point=30.0, variance=variance, mask=mask, meta={"field_id": "f"})
     cut = exp.cutout(10, 30, 15, 40)
     fresh = Exposure(image=image[10:30, 15:40], psf_image=psf, psf_pixel_scale=0.1,
-                     pixel_scale=0.1, variance=variance[10:30, 15:40], mask=mask[10:30, 15:40],
+                     pixel_scale=0.1, zero_point=30.0, variance=variance[10:30, 15:40], mask=mask[10:30, 15:40],
                      meta={"field_id": "f"})
     for name in ("image", "variance", "mask", "psf_image"):
         np.testing.assert_array_equal(getattr(cut, name), getattr(fresh, name))

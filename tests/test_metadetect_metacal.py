@@ -28,7 +28,7 @@ def _psf_image(profile, scale, n):
 
 def _exposure(image, psf, psf_scale, variance=1.0, mask=None):
     return Exposure(image=image, psf_image=psf, psf_pixel_scale=psf_scale, pixel_scale=PIX,
-                    variance=variance, mask=mask)
+                    zero_point=30.0, variance=variance, mask=mask)
 
 
 # Well-sampled anisotropic PSF (Gaussian FWHM 0.5" x pixel) and a sheared exponential galaxy.

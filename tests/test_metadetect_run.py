@@ -41,7 +41,7 @@ def test_noise_free_ring_test_m_below_1e3():
         n = 64
         img = _draw([(gal, (n - 1) / 2, (n - 1) / 2)], (n, n), psf)
         exp = Exposure(image=img, psf_image=_psf_image(psf), psf_pixel_scale=SCALE / 5,
-                       pixel_scale=SCALE, variance=1e-12)
+                       pixel_scale=SCALE, zero_point=30.0, variance=1e-12)
         mc = metacalibrate(exp, fixnoise=False)
         stamps = np.stack([mc.images[t] for t in MCAL_TYPES])
         shapes = measure_stamps(stamps, pixel_scale=SCALE, sigma_w_arcsec=0.2)
@@ -70,7 +70,7 @@ def test_detection_on_cell_boundary_is_kept_exactly_once():
     img, psf = _field(rng, positions=positions)
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "b", "sigma_w_arcsec": 0.2})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "b", "sigma_w_arcsec": 0.2})
     for cells_mode in ("tiles", "objects"):
         cat = run(exp, config={"cells": cells_mode, "cell_size": 100, "cell_buffer": 40},
                   rng=np.random.default_rng(1))
@@ -84,7 +84,7 @@ def test_close_pair_each_kept_once_in_object_cells():
     img, psf = _field(rng, n=200, positions=positions)
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "pair", "sigma_w_arcsec": 0.2})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "pair", "sigma_w_arcsec": 0.2})
     _assert_each_found_once(run(exp, rng=np.random.default_rng(1)), positions)
 
 
@@ -98,7 +98,7 @@ def test_object_cell_ownership_is_the_nearest_seed_of_all():
     img, psf = _field(rng, n=250, positions=positions)
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "dense", "sigma_w_arcsec": 0.2})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "dense", "sigma_w_arcsec": 0.2})
     layout = cell_layout(exp, MetadetectConfig(), 0.2)
     seeds = np.array([cell.owns.args[0][cell.owns.args[1]] for cell in layout])
     assert len(seeds) > 20
@@ -131,7 +131,7 @@ def test_empty_image_gives_empty_catalogue_with_full_schema():
     img = rng.normal(0, 1e-3, (120, 120)) * 0
     psf = _psf_image(galsim.Gaussian(fwhm=0.2))
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "empty"})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "empty", "sigma_w_arcsec": 0.2})
     cat = run(exp, rng=np.random.default_rng(1), config={"fixnoise": False})
     assert len(cat) == 0
     assert set(COLUMNS) | set(TRUTH_COLUMNS) <= set(cat.columns)
@@ -146,7 +146,7 @@ def test_masked_nan_pixels_flag_nearby_objects_and_keep_others():
     img[58:62, 63:66] = np.nan
     mask[58:62, 63:66] = 1
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, mask=mask, meta={"exposure_id": "m"})
+                   zero_point=30.0, variance=1.0, mask=mask, meta={"exposure_id": "m", "sigma_w_arcsec": 0.2})
     cat = run(exp, rng=np.random.default_rng(1))
     ns = cat[cat.mcal_type == "noshear"]
     near = np.hypot(ns.x - 60, ns.y - 60) < 3
@@ -161,7 +161,7 @@ def test_scalar_and_model_boost_agree_and_correction_is_applied():
     img, psf = _field(rng, n=200, n_gal=8)
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "k"})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "k", "sigma_w_arcsec": 0.2})
 
     class Constant:
         def predict(self, cat):
@@ -198,7 +198,7 @@ def test_fixed_weight_snr_uses_the_variance_at_the_galaxy():
     variance = np.where(np.arange(300)[None, :] < 150, 1.0, 4.0) * np.ones((300, 1))
     img += rng.normal(0, 1.0, img.shape) * np.sqrt(variance)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=variance, meta={"exposure_id": "v", "sigma_w_arcsec": 0.2})
+                   zero_point=30.0, variance=variance, meta={"exposure_id": "v", "sigma_w_arcsec": 0.2})
     cat = run(exp, rng=np.random.default_rng(1))
     op = metacal_operator(exp, MetadetectConfig())
     s_pix = 0.2 / SCALE
@@ -269,7 +269,7 @@ def test_unflagged_rows_of_a_run_are_usable():
     img, psf = _field(rng, n=200, n_gal=8)
     img += rng.normal(0, 1.0, img.shape)
     exp = Exposure(image=img, psf_image=psf, psf_pixel_scale=SCALE / 5, pixel_scale=SCALE,
-                   variance=1.0, meta={"exposure_id": "q"})
+                   zero_point=30.0, variance=1.0, meta={"exposure_id": "q", "sigma_w_arcsec": 0.2})
     cat = run(exp, rng=np.random.default_rng(1))
     good = cat[cat["flags"] == 0]
     assert len(good) and (good.snr > 0).all() and (good.r_half_arcsec > 0).all()
@@ -315,7 +315,7 @@ def _varying_exposure(model, psf_at, positions, noise=0.3, seed=3):
     rng = np.random.default_rng(seed)
     centre = model.image_at((VN - 1) / 2, (VN - 1) / 2)
     return Exposure(image=img.array + rng.normal(0, noise, (VN, VN)), psf_image=centre,
-                    psf_pixel_scale=VSCALE, pixel_scale=VSCALE, variance=noise**2,
+                    psf_pixel_scale=VSCALE, pixel_scale=VSCALE, zero_point=30.0, variance=noise**2,
                     meta={"exposure_id": "v", "sigma_w_arcsec": 0.4}, psf_model=model)
 
 

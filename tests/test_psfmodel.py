@@ -139,7 +139,7 @@ def test_constant_psf_everywhere_and_exposure_default():
     img = _gauss(25, 2.0)
     img /= img.sum()
     exp = Exposure(image=np.zeros((40, 50)), psf_image=img, psf_pixel_scale=0.02,
-                   pixel_scale=0.1, variance=1.0)
+                   pixel_scale=0.1, zero_point=30.0, variance=1.0)
     assert isinstance(exp.psf_model, ConstantPSF) and exp.psf_model.is_constant
     np.testing.assert_array_equal(exp.psf_model.image_at(-1e6, 3e7), img)
     assert exp.psf_model.pixel_scale == 0.02
@@ -150,7 +150,7 @@ def test_exposure_file_carries_a_psfex_model(tmp_path):
     model = PSFExModel(psfex_hdu(_basis(), poly_zero=(300.5, 300.5), poly_scale=(599.0, 599.0),
                                  psf_samp=1.0, degree=1), image_pixel_scale=0.2)
     exp = Exposure(image=np.zeros((N_IMAGE, N_IMAGE)), psf_image=model.image_at(299.5, 299.5),
-                   psf_pixel_scale=0.2, pixel_scale=0.2, variance=1.0, psf_model=model)
+                   psf_pixel_scale=0.2, pixel_scale=0.2, zero_point=30.0, variance=1.0, psf_model=model)
     exp.write(tmp_path / "e.fits")
     back = read_exposure(tmp_path / "e.fits")
     assert isinstance(back.psf_model, PSFExModel)

@@ -257,7 +257,7 @@ def test_background_is_subtracted():
     sky = 50.0 + 0.02 * x                       # a smooth sky with a gradient
     psf = np.exp(-(np.mgrid[0:25, 0:25] - 12.0) ** 2 / 8.0).prod(axis=0)
     e = Exposure(image=sky + rng.normal(0, 1.0, sky.shape), psf_image=psf / psf.sum(),
-                 psf_pixel_scale=0.1, pixel_scale=0.1, variance=1.0,
+                 psf_pixel_scale=0.1, pixel_scale=0.1, zero_point=30.0, variance=1.0,
                  meta={"exposure_id": "bkg"})
     out, note = subtract_background(e, box_size=32)
     assert "background subtracted" in note

@@ -78,7 +78,7 @@ def _masked_exposure(mask, positions, seed=3):
     img = _galaxies(shape, positions) + rng.normal(0, 1.0, shape)
     img[mask != 0] = np.nan
     return Exposure(image=img, psf_image=_psf_image(), psf_pixel_scale=SCALE / 5,
-                    pixel_scale=SCALE, variance=1.0, mask=mask,
+                    pixel_scale=SCALE, zero_point=30.0, variance=1.0, mask=mask,
                     meta={"exposure_id": "m", "sigma_w_arcsec": 0.2})
 
 
@@ -125,7 +125,7 @@ def test_polarisations_beyond_one_are_flagged():
     rng = np.random.default_rng(8)
     img = rng.normal(0, 1.0, (100, 100))
     exp = Exposure(image=img, psf_image=_psf_image(), psf_pixel_scale=SCALE / 5,
-                   pixel_scale=SCALE, variance=1.0, meta={"exposure_id": "n"})
+                   pixel_scale=SCALE, zero_point=30.0, variance=1.0, meta={"exposure_id": "n", "sigma_w_arcsec": 0.2})
     cat = run(exp, rng=np.random.default_rng(1), config={"detect": {"thresh": 0.8}, "cells": "tiles", "cell_size": 50})
     wild = (np.hypot(cat.chi1, cat.chi2) > 1) | (np.hypot(cat.chi_corr1, cat.chi_corr2) > 1)
     assert wild.sum() > 0

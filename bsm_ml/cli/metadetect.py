@@ -7,7 +7,9 @@ Two kinds of input:
   as files or directories;
 - survey products (docs/survey.md): ``--image FILE[HDU]`` with ``--weight`` or ``--variance``,
   optionally ``--mask`` / ``--bad-bits``, a zero point (``--zero-point`` or ``--zp-key``) and
-  ``--psf``. They are read directly (``bsm_ml.survey.read_survey_exposure``) rather than by a
+  ``--psf``; or ``--manifest FILE`` listing several exposures' files, one row each
+  (``bsm_ml.survey.read_manifest``), processed with ``--jobs`` like a directory. They are read
+  directly (``bsm_ml.survey.read_survey_exposure``) rather than by a
   separate ingest step that copies them into the project layout: a survey image is large, its
   PSF model is a file of its own, and one command leaves nothing half-converted behind.
 
@@ -42,6 +44,7 @@ from bsm_ml.metadetect.catalogues import (
     part_path,
     prepare_output,
     process_exposure_file,
+    process_survey_inputs,
 )
 from bsm_ml.metadetect.pipeline import MetadetectConfig
 from bsm_ml.parallel import map_units
@@ -76,6 +79,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--background-box", type=int, default=64, metavar="PIX",
                    help="sep background mesh size in pixels (default 64)")
     s = p.add_argument_group("survey products (docs/survey.md); FILE or FILE[HDU]")
+    s.add_argument("--manifest", type=Path, default=None,
+                   help="CSV or YAML file listing several exposures, one row each (columns "
+                        "image, weight/variance, mask, psf, zero_point/zp_key, psf_pixel_scale, "
+                        "pixel_scale, exposure_id, field_id); instead of --image")
     s.add_argument("--image", default=None, help="science image (its header: WCS, PIXSCALE)")
     s.add_argument("--weight", default=None, help="inverse-variance map (0 = no data)")
     s.add_argument("--variance", default=None, help="variance map (instead of --weight)")
@@ -129,6 +136,59 @@ def run_settings(args, config: dict) -> dict:
             **_options(args), "bad_bits": args.bad_bits}
 
 
+#: Survey options that are per exposure files: in a manifest's rows, never for every row.
+_PER_FILE_OPTIONS = ("weight", "variance", "mask", "psf", "exposure_id", "field_id")
+
+
+def _manifest_run(args, config, out: Path) -> int:
+    from bsm_ml.survey import read_manifest
+
+    given = [f"--{k.replace('_', '-')}" for k in _PER_FILE_OPTIONS if getattr(args, k) is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)}: give them per exposure in the manifest's columns, "
+                         f"not for every row")
+    defaults = {k: getattr(args, k) for k in ("zero_point", "zp_key", "psf_pixel_scale",
+                                              "pixel_scale")}
+    rows = read_manifest(args.manifest, defaults, bad_bits=args.bad_bits)
+    prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
+    todo = [r for r in rows if not part_path(out, Path(r.exposure_id)).exists()]
+    if len(todo) < len(rows):
+        print(f"{len(rows) - len(todo)} of {len(rows)} exposures already done in {out}; "
+              f"skipping them", file=sys.stderr)
+    model = None if args.boost_model is None else args.boost_model.resolve()
+    units = [(r, str(out.resolve()), args.boost, model, config, args.seed, _options(args))
+             for r in todo]
+    return _run_units(process_survey_inputs, units, args, out)
+
+
+def _run_units(worker, units: list, args, out: Path) -> int:
+    """Run ``worker`` over ``units`` (``map_units``: --jobs, --backend); print the notes, the
+    rows written and, at the end, the exposures that failed (exit status 1 then)."""
+    from tqdm import tqdm
+
+    n_rows, failed, n_done = 0, [], 0
+    with tqdm(total=len(units), desc="metadetect", unit="exp",
+              disable=True if args.no_progress else None) as bar:
+        for _, (_, n, notes) in map_units(worker, units, jobs=args.jobs,
+                                             backend=args.backend, scheduler=args.scheduler):
+            if n is None:
+                failed.append(notes[0])
+            else:
+                n_rows += n
+                n_done += 1
+                for note in notes:
+                    tqdm.write(note, file=sys.stderr)
+            bar.update(1)
+    print(f"wrote {n_done} exposure catalogue(s), {n_rows} rows, to {out}")
+    if failed:
+        print(f"bsm-ml metadetect: {len(failed)} of {len(units)} exposure(s) failed (no "
+              f"catalogue written for them; a re-run retries them):", file=sys.stderr)
+        for msg in failed:
+            print(f"  {msg}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _survey_run(args, config, out: Path) -> int:
     from bsm_ml.survey import SurveyInputs, read_survey_exposure
 
@@ -153,8 +213,6 @@ def _options(args) -> dict:
 
 
 def run_command(args) -> int:
-    from tqdm import tqdm
-
     config = {}
     if args.config is not None:
         try:
@@ -167,6 +225,10 @@ def run_command(args) -> int:
     out = args.output
     survey_given = [f"--{k.replace('_', '-')}" for k in _SURVEY_OPTIONS
                     if getattr(args, k) is not None]
+    if args.manifest is not None:
+        if args.inputs or args.image is not None:
+            raise ValueError("give one of: exposure files/directories, --image, --manifest")
+        return _manifest_run(args, config, out)
     if args.image is not None:
         if args.inputs:
             raise ValueError("give exposure files/directories or --image, not both")
@@ -185,27 +247,7 @@ def run_command(args) -> int:
     model = None if args.boost_model is None else args.boost_model.resolve()
     units = [(str(f.resolve()), str(out.resolve()), args.boost, model, config, args.seed,
               _options(args)) for f in todo]
-    n_rows, failed, n_done = 0, [], 0
-    with tqdm(total=len(units), desc="metadetect", unit="exp",
-              disable=True if args.no_progress else None) as bar:
-        for _, (_, n, notes) in map_units(process_exposure_file, units, jobs=args.jobs,
-                                             backend=args.backend, scheduler=args.scheduler):
-            if n is None:
-                failed.append(notes[0])
-            else:
-                n_rows += n
-                n_done += 1
-                for note in notes:
-                    tqdm.write(note, file=sys.stderr)
-            bar.update(1)
-    print(f"wrote {n_done} exposure catalogue(s), {n_rows} rows, to {out}")
-    if failed:
-        print(f"bsm-ml metadetect: {len(failed)} of {len(units)} exposure(s) failed (no "
-              f"catalogue written for them; a re-run retries them):", file=sys.stderr)
-        for msg in failed:
-            print(f"  {msg}", file=sys.stderr)
-        return 1
-    return 0
+    return _run_units(process_exposure_file, units, args, out)
 
 
 run = run_command  # the CLI entry point (bsm_ml.cli calls module.run(args))

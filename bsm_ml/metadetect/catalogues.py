@@ -3,7 +3,8 @@ library side of ``bsm-ml metadetect``, whose options are in ``bsm_ml.cli.metadet
 
 ``find_exposures`` lists the inputs, ``prepare_output`` records (or checks) the settings beside
 the parts, ``process_exposure_file`` / ``measure_exposure`` measure one exposure into
-``part_path(out, exposure)``, written atomically; ``resolve_sigma_w`` is the weight-width rule.
+``part_path(out, exposure)``, written atomically (``process_survey_inputs`` the same for one
+exposure of survey files, a manifest row); ``resolve_sigma_w`` is the weight-width rule.
 """
 
 from __future__ import annotations
@@ -16,47 +17,37 @@ import yaml
 
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.catalog import write_catalogue
-from bsm_ml.exposure import ExposureError, psf_fwhm_arcsec, read_exposure
-from bsm_ml.metadetect.pipeline import MetadetectConfig, exposure_rng, flag_radius_pix
+from bsm_ml.exposure import read_exposure
+from bsm_ml.metadetect.pipeline import (
+    SIGMA_W_AUTO_RULE,
+    MetadetectConfig,
+    exposure_rng,
+    flag_radius_pix,
+    weight_width,
+)
 from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 
 __all__ = ["part_path", "find_exposures", "prepare_output", "file_sha256", "SETTINGS_FILE",
-           "resolve_sigma_w", "SIGMA_W_AUTO_RULE", "measure_exposure", "process_exposure_file"]
-
-#: ``--sigma-w auto``: sigma_w_arcsec = SIGMA_W_AUTO_FACTOR x the effective PSF's FWHM.
-#: About the project's set-ups (Euclid-like 0.2" on a 0.18" effective FWHM; ground 0.6" on
-#: 0.74"): wide enough for a responsivity well above zero, narrow enough for the noise.
-SIGMA_W_AUTO_FACTOR = 1.0
-SIGMA_W_AUTO_RULE = "sigma_w_arcsec = 1.0 x the effective PSF FWHM (--sigma-w auto)"
-
+           "resolve_sigma_w", "SIGMA_W_AUTO_RULE", "measure_exposure", "process_exposure_file",
+           "process_survey_inputs"]
 
 def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
     """The weight width (arcsec) for an exposure, and a note when a rule chose it.
 
     ``option`` (--sigma-w: a number or 'auto') first, then the config's ``sigma_w_arcsec``,
     then the exposure's ``meta['sigma_w_arcsec']`` (header BSM SIGMA_W_ARCSEC); none of them is
-    an ExposureError: there is no default for foreign data.
+    an ExposureError: there is no default for foreign data (the rule of
+    ``bsm_ml.metadetect.pipeline.weight_width``, which ``run()`` applies too).
     """
-    name = exposure.exposure_id or "exposure"
-    if option is not None and str(option).lower() == "auto":
-        fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
-        value = SIGMA_W_AUTO_FACTOR * fwhm
-        return value, f"{name}: sigma_w_arcsec = {value:.4g} ({SIGMA_W_AUTO_RULE})"
-    if option is not None:
+    if option is not None and str(option).lower() != "auto":
         try:
-            value = float(option)
+            option = float(option)
         except ValueError:
             raise ValueError(f"--sigma-w must be a number of arcsec or 'auto', got "
                              f"{option!r}") from None
-        if not value > 0:
+        if not option > 0:
             raise ValueError(f"--sigma-w must be positive, got {option!r}")
-        return value, None
-    if config_value is not None:
-        return float(config_value), None
-    if exposure.meta.get("sigma_w_arcsec") is not None:
-        return float(exposure.meta["sigma_w_arcsec"]), None
-    raise ExposureError(f"{name}: no weight width (the file has no BSM SIGMA_W_ARCSEC header); "
-                        f"give --sigma-w ARCSEC or --sigma-w auto")
+    return weight_width(exposure, option if option is not None else config_value)
 
 
 #: The file beside the parts that records the settings they were made with.
@@ -164,3 +155,19 @@ def process_exposure_file(unit) -> tuple[str, int | None, list[str]]:
         # others go on. Environment failures (OSError: disk full, read-only) stop the run.
         return str(path), None, [str(err)]
     return str(path), n, notes
+
+
+def process_survey_inputs(unit) -> tuple[str, int | None, list[str]]:
+    """One exposure of survey files (a ``bsm_ml.survey.SurveyInputs``, e.g. a manifest row,
+    with its ``exposure_id`` set); a bad exposure gives (its id, None, [its error]) instead of
+    raising, so the others go on."""
+    from bsm_ml.survey import read_survey_exposure
+
+    inputs, out_dir, boost, boost_model, config, seed, options = unit
+    try:
+        exposure, notes = read_survey_exposure(inputs)
+        n, more = measure_exposure(exposure, part_path(out_dir, Path(exposure.exposure_id)),
+                                   boost, boost_model, config, seed, options)
+    except ValueError as err:
+        return inputs.exposure_id, None, [f"{inputs.exposure_id}: {err}"]
+    return inputs.exposure_id, n, notes + more

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
+import warnings
 import zlib
 from typing import Callable, NamedTuple
 
@@ -36,7 +38,7 @@ from bsm_ml.catalog import (
     chi_out_of_range,
     empty_catalogue,
 )
-from bsm_ml.exposure import Exposure, ExposureError, psf_fwhm_arcsec
+from bsm_ml.exposure import SKY_LEVEL_WARN_SIGMA, Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detection import DetectConfig, cut_stamps, detect_arrays, stamp_size
@@ -47,7 +49,12 @@ from bsm_ml.parallel import single_threaded
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
            "quality_flags", "Cell", "CellPSF", "cell_psf", "PSF_COLUMNS", "PSF_EVALUATIONS",
            "check_weight_width", "flag_radius_pix", "WEIGHT_WIDTH_MIN_PIX",
-           "WEIGHT_WIDTH_MIN_PSF_FWHM"]
+           "WEIGHT_WIDTH_MIN_PSF_FWHM", "weight_width", "SIGMA_W_AUTO_FACTOR",
+           "SIGMA_W_AUTO_RULE", "check_sky_level"]
+
+#: Messages of the rules :func:`run` applies (the weight width's ``auto`` rule), at INFO
+#: level: the command prints its own notes; a library user enables this logger to see them.
+logger = logging.getLogger(__name__)
 
 
 #: Where a varying PSF model is evaluated (``MetadetectConfig.psf_evaluation``).
@@ -65,6 +72,14 @@ WEIGHT_WIDTH_MIN_PIX = 1.0
 #: measures the PSF, and the responsivity R collapses (0.1 for 0.2" on a 0.8" ground PSF).
 WEIGHT_WIDTH_MIN_PSF_FWHM = 0.5
 
+#: ``sigma_w_arcsec: auto`` (``--sigma-w auto``): sigma_w_arcsec = SIGMA_W_AUTO_FACTOR x the
+#: effective PSF's FWHM at the image centre. About the project's set-ups (Euclid-like 0.2" on
+#: a 0.18" effective FWHM; ground 0.6" on 0.74"): wide enough for a responsivity well above
+#: zero, narrow enough for the noise.
+SIGMA_W_AUTO_FACTOR = 1.0
+SIGMA_W_AUTO_RULE = ("sigma_w_arcsec = 1.0 x the effective PSF FWHM (sigma_w_arcsec: auto, "
+                     "--sigma-w auto)")
+
 
 @dataclasses.dataclass
 class MetadetectConfig:
@@ -75,8 +90,10 @@ class MetadetectConfig:
     step : MetaCalibration shear step gamma (Delta gamma = 2 step).
     target : reconvolution PSF, ``"dilate"`` (the paper's) or ``"gauss"`` (comparison only).
     fixnoise : apply the 90-degree-rotated correlated-noise fix (docs/method.md section 4.5).
-    sigma_w_arcsec : weight width; None takes the exposure's ``meta['sigma_w_arcsec']`` (set by
-        the simulation set-up), else 0.2 arcsec, the Euclid-like baseline.
+    sigma_w_arcsec : weight width in arcsec, or ``"auto"`` (``SIGMA_W_AUTO_RULE``, logged);
+        None takes the exposure's ``meta['sigma_w_arcsec']`` (what the simulation set-up
+        writes, header BSM SIGMA_W_ARCSEC), and an exposure without one is an error: there is
+        no default for foreign data (:func:`weight_width`).
     cells : ``"objects"`` (default) or ``"tiles"``. MetaCalibration shears a cell about its
         centre, and the rotated noise-fix image moves against a galaxy by 4 step |x| between 1p
         and 1m, x being the galaxy's offset from the cell centre; that makes the per-galaxy
@@ -115,7 +132,7 @@ class MetadetectConfig:
     step: float = 0.01
     target: str = "dilate"
     fixnoise: bool = True
-    sigma_w_arcsec: float | None = None
+    sigma_w_arcsec: float | str | None = None
     cells: str = "objects"
     seed_snr_min: float = 5.0
     object_cell_buffer: int = 20
@@ -145,6 +162,10 @@ class MetadetectConfig:
         if cfg.psf_evaluation not in PSF_EVALUATIONS:
             raise ValueError(f"metadetect config: psf_evaluation must be one of "
                              f"{PSF_EVALUATIONS}, got {cfg.psf_evaluation!r}")
+        sw = cfg.sigma_w_arcsec
+        if sw is not None and not (sw.lower() == "auto" if isinstance(sw, str) else sw > 0):
+            raise ValueError(f"metadetect config: sigma_w_arcsec must be a positive number of "
+                             f"arcsec or 'auto', got {cfg.sigma_w_arcsec!r}")
         if not (cfg.mask_flag_nsigma >= 0 and (cfg.mask_flag_radius_pix is None
                                                or cfg.mask_flag_radius_pix >= 0)):
             raise ValueError("metadetect config: mask_flag_nsigma and mask_flag_radius_pix must "
@@ -618,6 +639,42 @@ def quality_flags(cat: pd.DataFrame, duplicate_dist_pix: float) -> np.ndarray:
     return out
 
 
+def weight_width(exposure: Exposure, sigma_w_arcsec=None) -> tuple[float, str | None]:
+    """The weight width (arcsec) for an exposure, and a note when a rule chose it.
+
+    ``sigma_w_arcsec``: a positive number (used as is), ``"auto"`` (``SIGMA_W_AUTO_RULE``: the
+    note says so), or None: the exposure's ``meta['sigma_w_arcsec']`` (header BSM
+    SIGMA_W_ARCSEC of the project's files). None without that is an ExposureError: a survey
+    image states no weight width, and none is assumed (docs/survey.md).
+    """
+    name = exposure.exposure_id or "exposure"
+    if isinstance(sigma_w_arcsec, str) and sigma_w_arcsec.lower() == "auto":
+        value = SIGMA_W_AUTO_FACTOR * psf_fwhm_arcsec(exposure.psf_image,
+                                                      exposure.psf_pixel_scale)
+        return value, f"{name}: sigma_w_arcsec = {value:.4g} ({SIGMA_W_AUTO_RULE})"
+    if sigma_w_arcsec is not None:
+        return float(sigma_w_arcsec), None
+    if exposure.meta.get("sigma_w_arcsec") is not None:
+        return float(exposure.meta["sigma_w_arcsec"]), None
+    raise ExposureError(f"{name}: no weight width (the exposure has no meta['sigma_w_arcsec'], "
+                        f"header BSM SIGMA_W_ARCSEC, and none was given); give sigma_w_arcsec "
+                        f"in arcsec or 'auto' (--sigma-w ARCSEC or --sigma-w auto)")
+
+
+def check_sky_level(exposure: Exposure) -> None:
+    """Warn when an observed exposure (no truth) looks not sky-subtracted: its unmasked median
+    above ``SKY_LEVEL_WARN_SIGMA`` noise sigma. MetaDetection never subtracts a background by
+    itself (``bsm_ml.survey.subtract_background`` does, on request)."""
+    if exposure.truth is not None:
+        return      # a simulation: sky-free by construction
+    level = exposure.sky_level_sigma()
+    if abs(level) > SKY_LEVEL_WARN_SIGMA:
+        warnings.warn(f"{exposure.exposure_id or 'exposure'}: the median of the unmasked pixels "
+                      f"is {level:.3g} noise sigma, so the image does not look sky-subtracted; "
+                      f"subtract a background first (--background, "
+                      f"bsm_ml.survey.subtract_background)", UserWarning, stacklevel=3)
+
+
 def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     """ExposureError unless the weight width is plausible for the exposure's pixels and PSF
     (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``)."""
@@ -685,15 +742,17 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     rng : np.random.Generator for the correlated-noise fix (and the fresh noise of masked
         pixels); default ``exposure_rng(exposure)``.
 
-    The weight width is ``config.sigma_w_arcsec``, else the exposure's
-    ``meta['sigma_w_arcsec']``, else 0.2 arcsec (the project's Euclid-like simulations; the
-    ``bsm-ml metadetect`` command never uses this fallback for a file that does not state it),
-    and must pass :func:`check_weight_width`. Masked pixels: ``MetadetectConfig.interpolate_masked``
+    The weight width is ``config.sigma_w_arcsec`` (arcsec, or ``"auto"``: the rule is logged),
+    else the exposure's ``meta['sigma_w_arcsec']``, else an ExposureError (:func:`weight_width`:
+    no default), and must pass :func:`check_weight_width`. Masked pixels: ``MetadetectConfig.interpolate_masked``
     and ``masks.py``. Rows with |chi| > 1 or |chi_corr| > 1 are flagged CHI_OUT_OF_RANGE.
     """
     cfg = config if isinstance(config, MetadetectConfig) else MetadetectConfig.from_dict(config)
     rng = exposure_rng(exposure) if rng is None else rng
-    sigma_w = cfg.sigma_w_arcsec or float(exposure.meta.get("sigma_w_arcsec", 0.2))
+    sigma_w, note = weight_width(exposure, cfg.sigma_w_arcsec)
+    if note:
+        logger.info(note)
+    check_sky_level(exposure)
     check_weight_width(sigma_w, exposure)
     layout = cell_layout(exposure, cfg, sigma_w)
     # One noise-fix field for the whole exposure: a pixel gets the same noise in every cell
