@@ -119,6 +119,9 @@ class PSFModel:
     #: True when ``image_at`` returns the same image everywhere (MetaDetection then builds one
     #: MetaCalibration operator per exposure).
     is_constant: bool = False
+    #: The sum of a user's PSF image before :func:`read_psf_model` rescaled it to 1 (None when
+    #: nothing was rescaled), so that the rescaling can be reported.
+    input_sum: float | None = None
     _CACHE_SIZE = 256
 
     def image_at(self, x: float, y: float) -> np.ndarray:
@@ -650,4 +653,7 @@ def read_psf_model(spec, *, image_pixel_scale: float, psf_pixel_scale: float | N
     if not (abs(dx) < PSF_CENTRE_TOLERANCE_PIX and abs(dy) < PSF_CENTRE_TOLERANCE_PIX):
         raise PSFModelError(f"{where}: PSF image is off-centre by (dx, dy) = ({dx:.3f}, "
                             f"{dy:.3f}) PSF pixels (docs/method.md section 10)")
-    return ConstantPSF(image, float(scale), source=where)
+    model = ConstantPSF(image, float(scale), source=where)
+    total = float(data.sum())
+    model.input_sum = total if abs(total - 1.0) >= _UNIT_SUM_TOLERANCE else None
+    return model

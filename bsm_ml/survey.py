@@ -331,6 +331,9 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
             abs(model.pixel_scale / inputs.psf_pixel_scale - 1) > 1e-6:
         raise ExposureError(f"{inputs.psf}: the file gives {model.pixel_scale:g} arcsec per PSF "
                             f"pixel, --psf-pixel-scale {inputs.psf_pixel_scale:g}")
+    if model.input_sum is not None:
+        notes.append(f"{inputs.psf}: PSF image rescaled to unit sum (its sum was "
+                     f"{model.input_sum:.6g})")
     ny, nx = image.shape
     psf_image = np.array(model.image_at((nx - 1) / 2.0, (ny - 1) / 2.0))
     notes.append(f"{inputs.psf}: {type(model).__name__} at {model.pixel_scale:g} arcsec per "

@@ -97,6 +97,7 @@ def test_reads_and_states_every_rule(tmp_path):
     assert abs(e.psf_image.sum() - 1) < 1e-12 and e.exposure_id == "sci"
     text = " ".join(notes)
     assert "ConstantPSF at 0.02 arcsec" in text and "from header PIXSCALE" in text
+    assert "rescaled to unit sum (its sum was 56.5" in text      # 2 pi 3^2 of the peak-1 PSF
 
 
 def test_psf_as_psfex_file_or_table(tmp_path):
