@@ -129,11 +129,11 @@ def test_resume_skips_reduced_fields_and_checks_their_code_and_settings(tiny, tm
 
 
 def test_reduced_field_tables_are_small(tiny):
-    """A few kB per field: 10,000 fields of the round-Airy grid (2 shear classes, so half the
-    rows of this field with 4) must stay under ~20 MB."""
+    """10,000 fields of the round-Airy grid must stay under ~20 MB, i.e. 2 kB per field; this
+    field has 4 variant classes (+-g, +-eps_PSF), twice the sums of a round-Airy grid field."""
     _, run, _ = tiny
     sizes = [f.stat().st_size for f in run.reduced["all"]]
-    assert max(sizes) < 3000, sizes
+    assert max(sizes) < 2000, sizes
 
 
 def test_scan_with_a_reference_gives_paired_changes_and_tolerances(tmp_path):

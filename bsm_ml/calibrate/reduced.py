@@ -6,8 +6,9 @@ the PSF ellipticity) and mcal_type, the selection-weighted sums of the rows' chi
 P^sm p, true shear and weights. A reduced table stores it; reading the tables of many fields
 back gives the sums of their whole catalogue bit for bit (sums of disjoint fields are only
 stacked, never added), so ``bsm-ml bias`` and ``bsm-ml boost`` give identical numbers from
-either. The file format (schema ``bsm-reduced``, version :data:`SCHEMA_VERSION`) is documented in
-docs/formats.md section 6.
+either. The file format (schema ``bsm-reduced``, version :data:`SCHEMA_VERSION`; the readers
+also read the versions before it, :data:`READ_VERSIONS`) is documented in docs/formats.md
+section 6.
 
 A table can be written for any set of fields; an experiment writes one per field, so that a
 run can be committed field by field and continued on another machine.
@@ -26,37 +27,38 @@ from bsm_ml.calibrate.response import QUANTITIES, CatalogueSums
 from bsm_ml.calibrate.selection import Selection
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "METADATA_KEY", "write_reduced", "read_reduced",
-           "read_reduced_metadata", "reduced_files", "is_reduced", "stack_sums"]
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "READ_VERSIONS", "METADATA_KEY", "write_reduced",
+           "read_reduced", "read_reduced_metadata", "reduced_files", "is_reduced", "stack_sums"]
 
 SCHEMA = "bsm-reduced"
-#: Version of the file layout; a reader refuses other versions.
-SCHEMA_VERSION = 1
+#: Version of the file layout that :func:`write_reduced` writes.
+SCHEMA_VERSION = 2
+#: Versions a reader reads (others are refused): 1, one row per (field, class, mcal_type,
+#: bin), written by bsm_ml until 2026-12-17 (the round-Airy grid's tables in results/); 2, one
+#: row per field, 40% smaller (docs/formats.md 6).
+READ_VERSIONS = (1, 2)
 #: Key of the Parquet key-value metadata that holds the table's JSON metadata.
 METADATA_KEY = "bsm_ml.reduced"
 _CLASS_COLUMNS = ("g1_sign", "g2_sign", "psf_sign")
 
 
 def _table(sums: CatalogueSums):
-    """The sums as an Arrow table: one row per (field, class, mcal_type, bin)."""
+    """The sums as an Arrow table: one row per field, its sums as one list in the C order of
+    ``sums.data`` (variant class, mcal_type, bin, quantity). Two columns: every Parquet column
+    costs ~200 bytes of page header and footer, more than a field's 10 rows of labels."""
     import pyarrow as pa
 
-    n_fields, n_classes, n_types, n_bins, n_q = sums.data.shape
-    field, cls, typ, bin_ = np.meshgrid(np.arange(n_fields), np.arange(n_classes),
-                                        np.arange(n_types), np.arange(n_bins), indexing="ij")
-    columns = {"field_id": pa.array(np.asarray(sums.fields, dtype=str)[field.ravel()])}
-    for name in _CLASS_COLUMNS:
-        columns[name] = pa.array(sums.classes[name].to_numpy(np.int8)[cls.ravel()])
-    columns["mcal_type"] = pa.array(np.asarray(MCAL_TYPES)[typ.ravel()])
-    columns["bin"] = pa.array(bin_.ravel().astype(np.int16))
-    # One list column for the nine sums: a Parquet column costs ~150 bytes of footer.
-    columns["sums"] = pa.FixedSizeListArray.from_arrays(
-        pa.array(sums.data.reshape(-1, n_q).ravel()), n_q)
-    return pa.table(columns)
+    n_fields = sums.data.shape[0]
+    per_field = int(np.prod(sums.data.shape[1:]))
+    offsets = pa.array(np.arange(n_fields + 1) * per_field, pa.int32())
+    return pa.table({
+        "field_id": pa.array(np.asarray(sums.fields, dtype=str), pa.string()),
+        "sums": pa.ListArray.from_arrays(offsets, pa.array(sums.data.ravel(), pa.float64()))})
 
 
 def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) -> None:
-    """Write ``sums`` as a reduced table at ``path`` (Parquet), atomically.
+    """Write ``sums`` as a reduced table at ``path`` (Parquet, schema version
+    :data:`SCHEMA_VERSION`), atomically.
 
     ``provenance``: JSON-serialisable facts to keep with the table (e.g. the code version and
     settings an experiment made it with); read back by :func:`read_reduced_metadata`.
@@ -65,21 +67,26 @@ def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) 
 
     if sums.selection is None:
         raise ValueError("write_reduced: the sums do not record their selection")
-    # The version fixes the layout and the quantities (QUANTITIES) of the sums.
-    meta = {"schema": SCHEMA, "version": SCHEMA_VERSION, "step": sums.step, "n_exposures": int(sums.n_exposures), "n_bins": sums.n_bins,
+    # The version fixes the layout, the quantities (QUANTITIES) and the mcal_type order
+    # (MCAL_TYPES); the variant classes label the second axis.
+    meta = {"schema": SCHEMA, "version": SCHEMA_VERSION, "step": sums.step,
+            "n_exposures": int(sums.n_exposures), "n_bins": sums.n_bins,
+            "classes": sums.classes[list(_CLASS_COLUMNS)].to_numpy(int).tolist(),
             "selection": sums.selection.to_dict(), "boost": sums.boost,
             "provenance": provenance or {}}
     table = _table(sums)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        # No statistics and no copy of the Arrow schema (which would repeat the metadata):
-        # together they would double the size of a one-field table.
-        # Uncompressed: the sums do not compress, and compression costs bytes per column.
-        with pq.ParquetWriter(tmp, table.schema, compression="none", write_statistics=False,
-                              store_schema=False) as writer:
+        # No statistics, no dictionary pages and no copy of the Arrow schema (which would
+        # repeat the metadata): each costs bytes per column that a one-field table does not
+        # repay. Brotli: lossless, and a third smaller than the raw float64 sums (equal values
+        # recur: chi2 = chi_corr2 without PSF anisotropy, true_g2 = 0 on the g1 axis).
+        with pq.ParquetWriter(tmp, table.schema, compression="brotli", use_dictionary=False,
+                              write_statistics=False, store_schema=False) as writer:
             writer.write_table(table)
-            writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta)})
+            writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta,
+                                                                    separators=(",", ":"))})
 
 
 def _open(path):
@@ -97,11 +104,16 @@ def read_reduced_metadata(path, parquet_file=None) -> dict:
     raw = (pf.metadata.metadata or {}).get(METADATA_KEY.encode())
     if raw is None:
         raise CatalogueError(f"{path}: not a reduced table (no {METADATA_KEY!r} metadata)")
-    meta = json.loads(raw)
-    if meta.get("schema") != SCHEMA or meta.get("version") != SCHEMA_VERSION:
-        raise CatalogueError(f"{path}: reduced-table schema {meta.get('schema')!r} version "
-                             f"{meta.get('version')!r}; this bsm_ml reads {SCHEMA!r} version "
-                             f"{SCHEMA_VERSION}")
+    try:
+        meta = json.loads(raw)
+    except ValueError as err:
+        raise CatalogueError(f"{path}: {METADATA_KEY!r} metadata is not JSON ({err})") from err
+    if (not isinstance(meta, dict) or meta.get("schema") != SCHEMA
+            or meta.get("version") not in READ_VERSIONS):
+        got = meta if not isinstance(meta, dict) else (meta.get("schema"), meta.get("version"))
+        raise CatalogueError(f"{path}: reduced-table schema and version {got!r}; this bsm_ml "
+                             f"reads {SCHEMA!r} versions "
+                             f"{', '.join(str(v) for v in READ_VERSIONS)}")
     return meta
 
 
@@ -129,16 +141,21 @@ def is_reduced(path) -> bool:
     return True
 
 
-def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
-    pf = _open(path)
-    meta = read_reduced_metadata(path, pf)
-    t = pf.read()
-    n_q, n_bins = len(QUANTITIES), int(meta["n_bins"])
-    values = np.asarray(t.column("sums").combine_chunks().flatten(), dtype=float)
-    if values.size != n_q * t.num_rows:
+def _columns(path, table, names) -> dict:
+    missing = [n for n in names if n not in table.column_names]
+    if missing:
+        raise CatalogueError(f"{path}: reduced table without column(s) {missing}")
+    return {n: table.column(n).combine_chunks() for n in names}
+
+
+def _cells_v1(path, table, n_bins: int):
+    """Version 1: one row per (field, class, mcal_type, bin) with the nine sums as a list."""
+    n_q = len(QUANTITIES)
+    col = _columns(path, table, ("field_id", "mcal_type", "bin", "sums") + _CLASS_COLUMNS)
+    values = np.asarray(col.pop("sums").flatten(), dtype=float)
+    if values.size != n_q * table.num_rows:
         raise CatalogueError(f"{path}: column 'sums' must hold {n_q} values per row")
-    column = {name: t.column(name).to_numpy() for name in ("field_id", "mcal_type", "bin")
-              + _CLASS_COLUMNS}
+    column = {name: c.to_numpy(zero_copy_only=False) for name, c in col.items()}
     fields, field_code = np.unique(column["field_id"].astype(str), return_inverse=True)
     labels = np.stack([column[c].astype(int) for c in _CLASS_COLUMNS], axis=1).reshape(-1, 3)
     classes, class_code = np.unique(labels, axis=0, return_inverse=True)
@@ -154,9 +171,42 @@ def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
         raise CatalogueError(f"{path}: needs exactly one row per (field, class, mcal_type, bin)")
     data = np.empty((int(np.prod(shape)), n_q))
     data[cell] = values.reshape(-1, n_q)
+    return data.reshape(shape + (n_q,)), fields, classes
+
+
+def _cells_v2(path, table, n_bins: int, meta: dict):
+    """Version 2: one row per field, its sums as one list (class, mcal_type, bin, quantity)."""
+    try:
+        classes = np.asarray(meta["classes"], dtype=int).reshape(-1, len(_CLASS_COLUMNS))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CatalogueError(f"{path}: metadata 'classes' must be a list of "
+                             f"[{', '.join(_CLASS_COLUMNS)}] triples ({err})") from err
+    shape = (len(classes), len(MCAL_TYPES), n_bins, len(QUANTITIES))
+    col = _columns(path, table, ("field_id", "sums"))
+    sums = col["sums"]
+    lengths = sums.value_lengths().to_numpy(zero_copy_only=False)
+    if sums.null_count or (lengths != np.prod(shape)).any():
+        raise CatalogueError(f"{path}: column 'sums' must hold {int(np.prod(shape))} values per "
+                             f"field ({len(classes)} classes x {len(MCAL_TYPES)} mcal types x "
+                             f"{n_bins} bins x {len(QUANTITIES)} quantities)")
+    fields = col["field_id"].to_numpy(zero_copy_only=False).astype(str)
+    if len(np.unique(fields)) != len(fields):
+        raise CatalogueError(f"{path}: needs exactly one row per field")
+    data = np.asarray(sums.flatten(), dtype=float).reshape((len(fields),) + shape)
+    return data, fields, classes
+
+
+def _read_one(path: Path) -> tuple[CatalogueSums, dict]:
+    pf = _open(path)
+    meta = read_reduced_metadata(path, pf)
+    table, n_bins = pf.read(), int(meta["n_bins"])
+    if meta["version"] == 1:
+        data, fields, classes = _cells_v1(path, table, n_bins)
+    else:
+        data, fields, classes = _cells_v2(path, table, n_bins, meta)
     # An empty table is a field that keeps no row: no sums, as in the whole reduction.
     sums = CatalogueSums(
-        data=data.reshape(shape + (n_q,)), fields=fields.astype(object),
+        data=data, fields=fields.astype(object),
         classes=pd.DataFrame(classes.astype(int), columns=list(_CLASS_COLUMNS)),
         step=float(meta["step"]), n_exposures=int(meta["n_exposures"]),
         selection=Selection.from_dict(meta["selection"]), boost=meta["boost"])
