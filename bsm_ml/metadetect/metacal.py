@@ -28,11 +28,14 @@ Two implementations of the same continuous model:
     image DFT times the lanczos15 transform (exactly GalSim's model). Q_t is band-limited by the
     lanczos kernel (|k| < ~1.07 pi / pixel plus ripples), so it is computed on a 2x oversampled
     grid and evaluated at the sheared positions S^-1 x with a quintic (or cubic) B-spline
-    whose prefilter is applied in k-space (the same FFT); noshear needs no resampling. The
-    error of a quintic spline at 2x oversampling is <= (w / (2 pi - w))^6 for a mode at w: 1e-5
-    at half the image Nyquist frequency, 1.4e-3 at the Nyquist frequency, where the signal is
-    weak. The PSF's k-values at sheared arguments are interpolated (cubic spline) from an exact
-    DFT table 16x oversampled (error ~1e-6). Measured: max |image - analytic truth| / peak =
+    whose prefilter is applied in k-space (the same FFT); noshear needs no resampling (its
+    pixels are the even nodes of the fine grid: the spectrum folded onto the image's own grid
+    gives them with a quarter-size FFT), and the sheared types transform only the fine-grid
+    rows the spline reads. The error of a quintic spline at 2x oversampling is
+    <= (w / (2 pi - w))^6 for a mode at w: 1e-5 at half the image Nyquist frequency, 1.4e-3
+    at the Nyquist frequency, where the signal is weak. The PSF's k-values at sheared
+    arguments are interpolated (cubic spline) from an exact DFT table 16x oversampled
+    (error ~1e-6). Measured: max |image - analytic truth| / peak =
     4.7e-5 (GalSim reference: 5.2e-5; the two agree to 1e-5). On white noise they differ near
     the Nyquist frequency: GalSim's InterpolatedImage truncates k at its computed maxk ~ pi /
     pixel, dropping the lanczos band just beyond it, which this implementation keeps.
