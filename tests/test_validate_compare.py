@@ -30,8 +30,11 @@ from bsm_ml.surrogate.features import feature_table, psf_frame, training_rows
 from bsm_ml.testing import boost_catalogue, observed_catalogue, size_term
 from bsm_ml.validate import compare, compare_models
 from bsm_ml.validate.comparison import (
+    SmoothBasis,
+    projection_estimate,
     ratio_estimate,
     simulated_or_tail,
+    smooth_test,
     studentised,
     studentised_null,
     tail_p,
@@ -163,6 +166,85 @@ def test_analytic_tail_reaches_small_p():
     exact = 1 - (1 - tail_p(T, 60.0)) ** 20
     assert p < 1e-12
     assert p == pytest.approx(exact, rel=0.01)
+
+
+def test_smooth_basis_is_legendre_of_the_data_rank():
+    """Column 0 is 1, then P_1(q), P_2(q) of each feature with q the mid-rank in [-1, 1]:
+    uniform on the data (mean 0, <q^2> = 1/3, <P_2> = 0) and +-1 beyond the data's extremes."""
+    F = np.random.default_rng(3).lognormal(size=(20_000, 2))
+    basis = SmoothBasis.of(F, 2)
+    X = basis.design(F)
+    assert X.shape == (20_000, 5) and np.all(X[:, 0] == 1)
+    np.testing.assert_allclose(X[:, 1:3].mean(axis=0), 0, atol=1e-3)
+    np.testing.assert_allclose((X[:, 1:3] ** 2).mean(axis=0), 1 / 3, atol=1e-3)
+    np.testing.assert_allclose(X[:, 3:5].mean(axis=0), 0, atol=1e-3)
+    out = basis.design(np.array([[-1.0, 1e9]]))
+    np.testing.assert_allclose(out[0], [1, -1, 1, 1, 1])
+
+
+def _regression_units(rng, n_units, n_per, beta, x_shift=0.0):
+    """Rows in units with a unit-level noise term (clustered): e = s (X beta) + noise."""
+    unit = np.repeat(np.arange(n_units), n_per)
+    x = rng.uniform(0, 1, unit.size) + x_shift
+    s = rng.gamma(3.0, 0.02, unit.size)
+    noise = rng.normal(0, 0.3, unit.size) + rng.normal(0, 0.1, n_units)[unit]
+    e = s * (beta[0] + beta[1] * (x - 0.5)) + noise
+    return x[:, None], e, s, unit
+
+
+def test_projection_estimate_is_weighted_least_squares_with_clustered_errors():
+    """beta equals the least-squares fit of e on s X (an independent lstsq), and the
+    clustered covariance sum psi psi^T, averaged over 600 draws of 30 units, equals the
+    scatter of beta over the draws (within 15%: 6% is the comparison's one-sigma error)."""
+    rng = np.random.default_rng(4)
+    betas, covs = [], []
+    for k in range(600):
+        x, e, s, unit = _regression_units(rng, 30, 40, (0.1, 0.4))
+        X = np.column_stack([np.ones(len(x)), x[:, 0] - 0.5])
+        beta, psi = projection_estimate(X, e, s, unit, 30)
+        if k == 0:
+            ref = np.linalg.lstsq(X * s[:, None], e, rcond=None)[0]
+            np.testing.assert_allclose(beta, ref, rtol=1e-10)
+        betas.append(beta)
+        covs.append(psi.T @ psi)
+    np.testing.assert_allclose(np.mean(covs, axis=0).diagonal(), np.cov(np.array(betas).T)
+                               .diagonal(), rtol=0.15)
+
+
+def test_smooth_test_null_is_uniform_and_sees_a_trend_as_expected():
+    """Two catalogues of 25 and 40 units with the same b (beta) and differently distributed
+    x (the simulation's shifted by 0.2: the same function, other rows): the p-values of the
+    smooth test are uniform (KS p > 0.01), reject 5% at 0.05 within 2.5 binomial sigma. With
+    a linear difference in the data, W is K + lambda within 4 of its sigma sqrt(2K + 4
+    lambda), lambda = A^2 / var(the difference's slope) from the draws' own covariance."""
+    rng = np.random.default_rng(6)
+    p = []
+    for _ in range(150):
+        data = _regression_units(rng, 25, 60, (0.1, 0.4))
+        sim = _regression_units(rng, 40, 60, (0.1, 0.4), x_shift=0.2)
+        p.append(smooth_test(*data[:3], data[3], 25, sim[:3] + (sim[3], 40), degree=1,
+                             n_mc=300, rng=rng)["p"])
+    p = np.array(p)
+    print("smooth test, rejection at 0.05", np.mean(p < 0.05), "KS",
+          stats.kstest(p, "uniform").pvalue)
+    assert stats.kstest(p, "uniform").pvalue > 0.01
+    assert abs(np.mean(p < 0.05) - 0.05) < 2.5 * np.sqrt(0.05 * 0.95 / p.size)
+    A = 1.2
+    data = _regression_units(rng, 100, 200, (0.1, 0.4 + A))
+    sim = _regression_units(rng, 100, 200, (0.1, 0.4))
+    out = smooth_test(*data[:3], data[3], 100, sim[:3] + (sim[3], 100), degree=1, n_mc=300,
+                      rng=rng)
+    # the slope in x: the rank basis of uniform x is q = 2 (x - 0.5), so the slope in the
+    # orthonormal basis is recovered by refitting on x directly, an independent route
+    X = np.column_stack([np.ones(len(data[0])), data[0][:, 0] - 0.5])
+    Xs = np.column_stack([np.ones(len(sim[0])), sim[0][:, 0] - 0.5])
+    bd, pd_ = projection_estimate(X, data[1], data[2], data[3], 100)
+    bs, ps_ = projection_estimate(Xs, sim[1], sim[2], sim[3], 100)
+    lam = A**2 / (pd_.T @ pd_ + ps_.T @ ps_)[1, 1]
+    K = out["K"]
+    print("W", out["W"], "expected", K + lam, "+-", np.sqrt(2 * K + 4 * lam))
+    assert K == 2 and abs(out["W"] - (K + lam)) < 4 * np.sqrt(2 * K + 4 * lam)
+    assert out["p"] < 1e-6
 
 
 # -- end to end on small catalogues -----------------------------------------------------------

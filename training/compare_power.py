@@ -1,12 +1,24 @@
 """Calibration and power of ``bsm_ml.validate.compare`` on synthetic catalogues with a known
 b(x) (``bsm_ml.testing``; docs/compare.md, "Calibration and power").
 
+    python training/compare_power.py --part select [--select-pairs 40] [--n 10000]
     python training/compare_power.py --part null [--pairs 100] [--n 10000]
     python training/compare_power.py --part power [--power-pairs 20] [--n 10000]
     python training/compare_power.py --part headline     # the 3e5-row case
 
 Plan and criteria (fixed before the runs):
 
+- select (run first; it decides the overall statistic, then null, power and headline are run
+  once with it): the candidates of ``CANDIDATES`` (max-T over the bins; the smooth test of
+  degree 1 and 2; the Bonferroni combination of max-T with each) on the same pairs, 40 per
+  case, seeds 50000 + i / 60000 + i (none of the other studies'), ``--n`` rows, the quick trees
+  below. Cases: null; shifted null (the data's sizes x1.2, b the same function: the
+  distributions differ, the b(x) do not); size (extra 1.5 (r_half - 0.3")); population
+  (sizes x1.2 and extra ``bsm_ml.testing.size_term``, amplitude 0.3: not linear); detector
+  (c = 1e-2 along the PSF). Criteria: a candidate qualifies if its rejection at 0.05 in both
+  null cases is 5% within 2 binomial sigma (3.4% for 40 pairs); the chosen one has the
+  largest mean rejection at 0.01 over the three alternatives; within 1/40 of it, the simpler
+  (one test before a combination, lower degree).
 - null: ``--pairs`` independent (data, simulation) pairs from the same generator (data seed
   10000 + i, simulation seed 20000 + i), ``--n`` rows each. The rejection rate of p_value and
   of p_global at 0.05 must be 5% within 2 binomial sigma (sqrt(0.05 0.95 / pairs)), and the
@@ -23,7 +35,7 @@ Plan and criteria (fixed before the runs):
 Models: trees on the features b_true depends on (mag_w, r_half_arcsec, psf_r2_arcsec2,
 abs_chi_perp), 30 iterations, so that a pair costs about a CPU-second (the comparison's
 statistics do not depend on the model class).
-Writes null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
+Writes select.csv + select.json, null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
 """
 
 from __future__ import annotations
@@ -42,7 +54,8 @@ from threadpoolctl import threadpool_limits
 from bsm_ml.surrogate import GBTBoost
 from bsm_ml.surrogate.features import null_target, training_rows
 from bsm_ml.testing import boost_catalogue, observed_catalogue
-from bsm_ml.validate import compare
+from bsm_ml.testing import size_term as testing_size_term
+from bsm_ml.validate import compare, compare_models
 
 ROOT = Path(__file__).resolve().parents[1]
 AMPLITUDES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
@@ -82,7 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=100, help="null pairs")
     ap.add_argument("--power-pairs", type=int, default=20, help="pairs per amplitude")
     ap.add_argument("--n", type=int, default=10_000, help="rows per catalogue")
-    ap.add_argument("--part", choices=("null", "power", "headline"), required=True,
+    ap.add_argument("--select-pairs", type=int, default=40, help="pairs per selection case")
+    ap.add_argument("--part", choices=("select", "null", "power", "headline"), required=True,
                     help="which study (module docstring); each writes its own files")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "compare_power")
     args = ap.parse_args(argv)
@@ -97,7 +111,9 @@ def main(argv=None) -> int:
             rep = pair(0, 300_000, amplitude, GBTBoost(mode="data"), r_half_range=(0.1, 0.7))
             r = rep.table[rep.table["feature"] == "r_half_arcsec"]
             out[str(amplitude)] = {
-                "p_value": rep.p_value, "p_global": rep.p_global, "T": rep.statistic,
+                "p_value": rep.p_value, "p_global": rep.p_global, "p_bins": rep.p_bins,
+                "p_smooth": rep.p_smooth, "W": rep.smooth_chi2, "K": rep.smooth_dof,
+                "T": rep.statistic,
                 "features_driving": rep.features_driving,
                 "r_half_bins": r[["mean", "delta", "delta_err", "significance"]].round(4)
                 .to_dict(orient="list"),
@@ -108,9 +124,73 @@ def main(argv=None) -> int:
         (args.out / "headline.json").write_text(json.dumps({**summary, **out}, indent=1))
         return 0
 
+    if args.part == "select":
+        return select_study(args, summary)
     if args.part == "null":
         return null_study(args, summary)
     return power_study(args, summary)
+
+
+#: The selection study's cases (module docstring): name -> observed-catalogue keywords.
+SELECT_CASES = {
+    "null": {},
+    "shifted null": {"size_scale": 1.2},
+    "size": {"extra_b": size_term(1.5)},
+    "population": {"size_scale": 1.2, "extra_b": lambda r: testing_size_term(r, 0.3)},
+    "detector": {"c_detector": 1e-2},
+}
+
+#: The candidate overall p-values of the selection study, from (p_bins, p_smooth1, p_smooth2).
+CANDIDATES = {
+    "max-T (bins)": lambda b, s1, s2: b,
+    "smooth, degree 1": lambda b, s1, s2: s1,
+    "smooth, degree 2": lambda b, s1, s2: s2,
+    "2 min(max-T, smooth 1)": lambda b, s1, s2: min(1.0, 2 * min(b, s1)),
+    "2 min(max-T, smooth 2)": lambda b, s1, s2: min(1.0, 2 * min(b, s2)),
+}
+
+
+def select_study(args, summary) -> int:
+    """Every candidate statistic on the same pairs, seeds 50000 + i (data) and 60000 + i
+    (simulations), apart from the other studies' (module docstring)."""
+    t0 = time.process_time()
+    rows = []
+    for case, kw in SELECT_CASES.items():
+        for i in range(args.select_pairs):
+            data = observed_catalogue(np.random.default_rng(50_000 + i), args.n, **kw)
+            data = data[data["mcal_type"] == "noshear"]
+            sim = boost_catalogue(np.random.default_rng(60_000 + i), args.n)[0]
+            rep = compare(data, sim, model=quick_gbt(), seed=i, alpha=0.01, smooth_degree=1)
+            rep2 = compare_models(rep.model_data, rep.model_sim, data, sim_catalogue=sim, seed=i,
+                                  alpha=0.01, smooth_degree=2)
+            p = (rep.p_bins, rep.p_smooth, rep2.p_smooth)
+            rows.append({"case": case, "pair": i, "p_bins": p[0], "p_smooth1": p[1],
+                         "p_smooth2": p[2], **{k: f(*p) for k, f in CANDIDATES.items()}})
+        print(case, flush=True)
+    sel = pd.DataFrame(rows)
+    sel.to_csv(args.out / "select.csv", index=False)
+    table = []
+    for name in CANDIDATES:
+        r = {"statistic": name}
+        for case in SELECT_CASES:
+            ps = sel.loc[sel["case"] == case, name]
+            level = 0.05 if "null" in case else 0.01
+            r[f"{case} ({level})"] = float(np.mean(ps < level))
+        r["mean power"] = float(np.mean([r[f"{c} (0.01)"] for c in SELECT_CASES
+                                         if "null" not in c]))
+        table.append(r)
+    table = pd.DataFrame(table)
+    summary["select"] = {"pairs_per_case": args.select_pairs, "n": args.n,
+                         "cpu_s": round(time.process_time() - t0, 1),
+                         "binomial_sigma_at_0.05": float(np.sqrt(0.05 * 0.95 / args.select_pairs)),
+                         "table": table.round(4).to_dict(orient="records")}
+    print(table.to_string(index=False), flush=True)
+    (args.out / "select.json").write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+#: The p-values whose calibration the null study reports.
+NULL_P = ("p_value", "p_global", "p_bins", "p_smooth")
 
 
 def null_study(args, summary) -> int:
@@ -119,7 +199,8 @@ def null_study(args, summary) -> int:
     for i in range(args.pairs):
         rep = pair(i, args.n, 0.0, quick_gbt())
         rows.append({"pair": i, "p_value": rep.p_value, "p_global": rep.p_global,
-                     "T": rep.statistic})
+                     "p_bins": rep.p_bins, "p_smooth": rep.p_smooth, "T": rep.statistic,
+                     "W": rep.smooth_chi2, "K": rep.smooth_dof})
     null = pd.DataFrame(rows)
     null.to_csv(args.out / "null.csv", index=False)
     cpu_null = time.process_time() - t0
@@ -127,10 +208,9 @@ def null_study(args, summary) -> int:
     summary["null"] = {
         "pairs": args.pairs, "n": args.n, "cpu_s": round(cpu_null, 1),
         "binomial_sigma_at_0.05": sigma,
-        **{f"rejection_{k}_0.05": float(np.mean(null[k] < 0.05)) for k in ("p_value", "p_global")},
-        **{f"rejection_{k}_0.01": float(np.mean(null[k] < 0.01)) for k in ("p_value", "p_global")},
-        **{f"ks_{k}": float(stats.kstest(null[k], "uniform").pvalue) for k in ("p_value",
-                                                                               "p_global")}}
+        **{f"rejection_{k}_0.05": float(np.mean(null[k] < 0.05)) for k in NULL_P},
+        **{f"rejection_{k}_0.01": float(np.mean(null[k] < 0.01)) for k in NULL_P},
+        **{f"ks_{k}": float(stats.kstest(null[k], "uniform").pvalue) for k in NULL_P}}
     print(json.dumps(summary["null"], indent=1), flush=True)
     (args.out / "null.json").write_text(json.dumps(summary, indent=1))
     return 0
@@ -143,13 +223,16 @@ def power_study(args, summary) -> int:
         for i in range(args.power_pairs):
             rep = pair(1000 + i, args.n, amplitude, quick_gbt())
             rows.append({"amplitude": amplitude, "pair": i, "p_value": rep.p_value,
-                         "p_global": rep.p_global, "T": rep.statistic})
+                         "p_global": rep.p_global, "p_bins": rep.p_bins,
+                         "p_smooth": rep.p_smooth, "T": rep.statistic})
         print(amplitude, flush=True)
     power = pd.DataFrame(rows)
     power.to_csv(args.out / "power.csv", index=False)
     table = power.groupby("amplitude").agg(
         power=("p_value", lambda p: float(np.mean(p < 0.01))),
         power_global=("p_global", lambda p: float(np.mean(p < 0.01))),
+        power_bins=("p_bins", lambda p: float(np.mean(p < 0.01))),
+        power_smooth=("p_smooth", lambda p: float(np.mean(p < 0.01))),
         median_p=("p_value", "median")).reset_index()
     z = np.array([oracle_z(args.n, a) for a in table["amplitude"]])
     zc = stats.norm.ppf(1 - 0.01 / 2)
@@ -171,6 +254,8 @@ def power_study(args, summary) -> int:
     frac = k / m
     ax.errorbar(table["amplitude"], frac, [frac - np.nan_to_num(lo), np.nan_to_num(hi, nan=1) - frac],
                 fmt="o-", capsize=3, label="compare, overall p < 0.01")
+    ax.plot(table["amplitude"], table["power_bins"], "^--", ms=4, label="max-T over the bins "
+            "alone (the former overall p)")
     ax.plot(table["amplitude"], table["power_global"], "s--", ms=4, label="p_global < 0.01")
     ax.plot(table["amplitude"], table["oracle_power"], "k:", label="oracle (shape known)")
     ax.axhline(0.01, color="0.6", lw=0.8)

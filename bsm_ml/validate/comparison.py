@@ -55,7 +55,7 @@ model's mean, the model's own error is not included, and the report says so
 
 The p-values
 ------------
-The statistic is the largest studentised delta, ``T = max_j |delta_j| / delta_err_j`` over the
+The bins' statistic is the largest studentised delta, ``T = max_j |delta_j| / delta_err_j`` over the
 stacked vector (the entries overlap: a galaxy is in one bin of every feature). Its null
 distribution is simulated (``studentised_null``): every field of both catalogues gets two
 independent Gaussian weights z, z', delta* = sum z u has the entries' covariance and
@@ -71,6 +71,39 @@ family-wise adjusted p-values ``p_adj`` and per-feature ones (the smallest over 
 bins). ``features_driving`` are the features with adjusted p < ``alpha``, most significant
 first. ``p_global`` is the same for the global entry alone: the pre-specified test of an
 offset the same everywhere (a detector-like bias), which the maximum over ~40 entries dilutes.
+
+The smooth test
+---------------
+The maximum over ~40 bins pays for not knowing where a difference is; a difference of b that
+varies smoothly with the features (a size dependence the simulations lack) spreads over many
+bins, each seeing it weakly. The smooth test projects the difference onto a few smooth basis
+functions instead: the constant and the Legendre polynomials P_1 .. P_degree of each binned
+feature's rank among the data rows, q in [-1, 1] (``SmoothBasis``; ranks make the basis bounded
+whatever the feature's distribution, and the data's ranks are used for the simulation rows
+too). On each side, the residual per unit s of the simulation model, e / s with e = t - b_s s,
+is fitted by weighted least squares with weights s^2 (``projection_estimate``: sum s x (e - s
+x^T beta) = 0, the null condition with a b linear in the basis; s^2 is the weight of the
+matched filter for t = b s + noise, where the bins' ratios sum t / sum s weight every galaxy
+alike). The statistic is W = (beta_data - beta_sim)^T V^-1 (beta_data - beta_sim), V the sum
+of the two sides' clustered covariances (each field's linearised influence psi_f on beta, the
+same error model as the bins'); the basis is orthonormalised on the data first, dropping
+directions the rows do not constrain, so K, the number of components, may be below
+1 + degree x n_features. Its null distribution is simulated like the max-T's (``wald_null``:
+Gaussian field weights for the difference, independent Gamma(3/2) ones for the covariance, so
+the noise of a covariance estimated from the fields is included); beyond the simulation's
+resolution, Hotelling's T^2 tail with the Satterthwaite degrees of freedom of the covariance
+along the observed difference (``wald_tail``). Without the simulation catalogue the data's
+projection alone is tested (as b_sim is then the model's mean). Where the data's and the
+simulations' feature distributions differ, a part of the model's smoothing bias outside the
+basis projects differently on the two sides; the bins' marginal means share this (a bin of one
+feature averages over the others' distribution), and the shifted-null study of
+docs/compare.md is the check.
+
+The overall ``p_value`` is the smooth test's with degree 1 (``SMOOTH_DEGREE``), chosen on
+separate synthetic pairs among the max-T, the smooth test of degree 1 and 2 and their
+Bonferroni combinations (docs/compare.md): at the same calibration it had 2x the max-T's
+power on a linear size term, 6x on a tanh one and 1.2x on an offset. ``p_bins`` (max-T) stays beside it and gives the per-bin
+adjusted p-values and ``features_driving``: a difference confined to one bin is its domain.
 
 Power: the minimum detectable difference of an entry, at 80% power, is
 ``mde = (z_{1 - alpha / (2 G)} + z_0.8) delta_err`` for the family-wise test over G entries
@@ -300,6 +333,139 @@ def simulated_or_tail(t, null, analytic):
 _MIN_EXCEED = 10
 
 
+# -- the smooth test --------------------------------------------------------------------------
+#: Degree of the smooth test's polynomials (chosen on separate synthetic pairs, docs/compare.md).
+SMOOTH_DEGREE = 1
+
+
+@dataclasses.dataclass
+class SmoothBasis:
+    """Low-order polynomials of every feature's rank among the data rows: the basis of the
+    smooth test (module docstring).
+
+    The rank q in [-1, 1] (mid-rank of the value among the data's, so q is uniform on the data
+    and values beyond the data's extremes go to +-1) makes the polynomials bounded whatever the
+    feature's distribution; column 0 is the constant, then the Legendre polynomial P_d(q) of
+    every feature for d = 1 .. ``degree``.
+    """
+
+    sorted_values: list   # per feature, the data rows' sorted values
+    degree: int
+
+    @classmethod
+    def of(cls, F: np.ndarray, degree: int) -> "SmoothBasis":
+        return cls(sorted_values=[np.sort(F[:, j]) for j in range(F.shape[1])], degree=degree)
+
+    def ranks(self, F: np.ndarray) -> np.ndarray:
+        out = np.empty(F.shape)
+        for j, v in enumerate(self.sorted_values):
+            lo = np.searchsorted(v, F[:, j], side="left")
+            hi = np.searchsorted(v, F[:, j], side="right")
+            out[:, j] = (lo + hi) / v.size - 1.0
+        return out
+
+    def design(self, F: np.ndarray) -> np.ndarray:
+        """(n, 1 + degree x n_features): the basis functions at the rows of ``F``."""
+        q = self.ranks(F)
+        cols = [np.ones((len(F), 1))]
+        for d in range(1, self.degree + 1):
+            cols.append(np.polynomial.legendre.legval(q, [0.0] * d + [1.0]))
+        return np.hstack(cols)
+
+
+def projection_estimate(X: np.ndarray, e: np.ndarray, s: np.ndarray, unit: np.ndarray,
+                        n_units: int):
+    """(beta, psi): the weighted least-squares projection of the residual per unit s, e / s,
+    onto the basis ``X`` with weights s^2 (sum s X (e - s X beta) = 0: the null condition
+    with a b that is linear in the basis), and every unit's linearised influence on beta,
+    psi_f = H^-1 sum_{i in f} s_i X_i (e_i - s_i X_i beta), H = sum s^2 X X^T, scaled so that
+    sum_f psi_f psi_f^T is the clustered covariance of beta (n / (n - 1) correction), shape
+    (n_units, K)."""
+    H = (X * (s * s)[:, None]).T @ X
+    beta = np.linalg.solve(H, X.T @ (s * e))
+    r = s * (e - s * (X @ beta))
+    score = np.column_stack([np.bincount(unit, weights=X[:, k] * r, minlength=n_units)
+                             for k in range(X.shape[1])])
+    psi = np.linalg.solve(H, score.T).T
+    return beta, psi * np.sqrt(n_units / max(n_units - 1, 1))
+
+
+def wald(diff: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """diff^T V^-1 diff for a batch of vectors (..., K) and matrices (..., K, K)."""
+    x = np.linalg.solve(V, diff[..., None])[..., 0]
+    return np.sum(diff * x, axis=-1)
+
+
+def wald_null(influences, n_mc: int, rng: np.random.Generator, batch: int = 500) -> np.ndarray:
+    """Null draws (n_mc,) of the Wald statistic of the smooth test, with the same error model
+    as ``studentised_null``: per unit a Gaussian weight z for the difference (sum z psi) and
+    an independent Gamma(3/2) weight g of mean 1 and variance 2/3 for its covariance
+    (sum g psi psi^T), so the noise of a covariance estimated from the fields is included."""
+    K = influences[0].shape[1]
+    out = []
+    for start in range(0, n_mc, batch):
+        m = min(batch, n_mc - start)
+        diff, V = np.zeros((m, K)), np.zeros((m, K, K))
+        for u in influences:
+            if len(u) > _WILD_MAX_UNITS:
+                vals, vecs = np.linalg.eigh(u.T @ u)
+                diff += rng.standard_normal((m, K)) @ (vecs * np.sqrt(np.clip(vals, 0, None))).T
+                V += u.T @ u
+                continue
+            diff += rng.standard_normal((m, len(u))) @ u
+            V += np.einsum("mf,fk,fl->mkl", rng.gamma(1.5, 1 / 1.5, (m, len(u))), u, u)
+        out.append(wald(diff, V))
+    return np.concatenate(out)
+
+
+def wald_tail(W: float, K: int, nu: float) -> float:
+    """P(W' >= W) for Hotelling's T^2 with ``K`` dimensions and a covariance of ``nu`` degrees
+    of freedom, W' ~ nu K / (nu - K + 1) F(K, nu - K + 1) (chi^2_K for large nu); 1 where
+    nu <= K (the tail is then left to the simulation)."""
+    if nu <= K:
+        return 1.0
+    d2 = nu - K + 1
+    return float(stats.f.sf(W * d2 / (nu * K), K, d2))
+
+
+def smooth_test(F, e, s, unit, n_units, sim=None, *, degree: int, n_mc: int,
+                rng: np.random.Generator) -> dict:
+    """The smooth test (module docstring): the difference of the two sides' projections of
+    the residual per unit s onto ``SmoothBasis.of(F, degree)``, and its Wald statistic.
+
+    ``F, e, s, unit, n_units``: the data rows' features (the binned ones), residuals
+    e = t - b_sim s of the simulation model, s, and error units; ``sim``: the same tuple for
+    the simulation rows, or None (data only: the projection of the data's residual alone).
+    The basis is orthonormalised on the data rows (weights s^2), and directions the rows do
+    not constrain (a constant feature, collinear ranks) are dropped, so K, the number of
+    directions kept, may be below 1 + degree x n_features. Returns W, K, nu (Satterthwaite
+    degrees of freedom of the covariance along the observed difference), p (simulated, or the
+    Hotelling tail beyond the simulation's resolution), beta (data - simulation, in the
+    orthonormal basis) and its covariance V.
+    """
+    basis = SmoothBasis.of(F, degree)
+    X = basis.design(F)
+    _, sv, vt = np.linalg.svd(X * s[:, None], full_matrices=False)
+    keep = sv > 1e-8 * sv[0]
+    T = vt[keep].T / sv[keep]
+    beta, psi = projection_estimate(X @ T, e, s, unit, n_units)
+    influences = [psi]
+    if sim is not None:
+        s_F, s_e, s_s, s_unit, s_units = sim
+        beta_s, psi_s = projection_estimate(basis.design(s_F) @ T, s_e, s_s, s_unit, s_units)
+        beta = beta - beta_s
+        influences.append(psi_s)
+    V = sum(u.T @ u for u in influences)
+    K = int(keep.sum())
+    W = float(wald(beta, V))
+    a = np.linalg.solve(V, beta)
+    u = np.concatenate([x @ a for x in influences])
+    nu = float(3 * np.sum(u**2) ** 2 / np.sum(u**4)) if np.any(u) else np.inf
+    null = wald_null(influences, n_mc, rng)
+    p = float(simulated_or_tail(W, null, wald_tail(W, K, nu))[0])
+    return {"W": W, "K": K, "nu": nu, "p": p, "beta": beta, "V": V}
+
+
 # -- additive bias ----------------------------------------------------------------------------
 def additive_bias(cat: pd.DataFrame, b_rows: dict, *, selection: Selection = Selection(),
                   n_boot: int = 200, seed: int = 0) -> pd.DataFrame:
@@ -341,7 +507,11 @@ class CompareReport:
 
     Attributes
     ----------
-    p_value : overall p-value of "the simulation-trained b(x) is right for the data" (max-T).
+    p_value : overall p-value of "the simulation-trained b(x) is right for the data": the
+        smooth test's (module docstring).
+    p_bins : p-value of the max-T test over the bins.
+    p_smooth, smooth_chi2, smooth_dof, smooth_degree : the smooth test's p-value, Wald
+        statistic W, number of components K and polynomial degree.
     p_global : p-value of the global entry alone (the pre-specified test of an offset, more
         powerful than the overall test against a difference that is the same everywhere).
     statistic : T, the largest |delta| / delta_err (the "all" row included).
@@ -365,6 +535,11 @@ class CompareReport:
     """
 
     p_value: float
+    p_bins: float
+    p_smooth: float
+    smooth_chi2: float
+    smooth_dof: int
+    smooth_degree: int
     p_global: float
     statistic: float
     table: pd.DataFrame
@@ -407,8 +582,10 @@ def _summary_lines(rep: CompareReport) -> list:
     bins = rep.table.iloc[1:]
     n_pos = int(np.sum(bins["delta"] > 0))
     md = rep.min_detectable
-    lines = [f"overall: p = {rep.p_value:.3g} (max |delta|/sigma = {rep.statistic:.2f} over "
-             f"{len(rep.table)} entries; {rep.n_mc} null draws, analytic tail beyond), errors: "
+    lines = [f"overall: p = {rep.p_value:.3g}, the smooth test (W = {rep.smooth_chi2:.1f} "
+             f"for K = {rep.smooth_dof} components: constant and degree-{rep.smooth_degree} "
+             f"polynomials of the features' ranks); the bins' max-T: p = {rep.p_bins:.3g} (max |delta|/sigma = {rep.statistic:.2f} over "
+             f"{len(rep.table)} entries); {rep.n_mc} null draws, analytic tails beyond; errors: "
              f"{rep.error_method}, {rep.n_eval} data rows"
              + (f", {rep.n_sim} simulation rows" if rep.n_sim else ""),
              f"global: b_data = {g['b_data']:.4f}, b_sim = {g['b_sim']:.4f}, delta = "
@@ -424,7 +601,7 @@ def _summary_lines(rep: CompareReport) -> list:
     if rep.p_value < rep.alpha:
         drive = ", ".join(f"{f} (p_adj {rep.feature_p[f]:.2g})" for f in rep.features_driving)
         lines.append(f"verdict: the two b(x) DIFFER at alpha = {rep.alpha}; features driving "
-                     f"it: {drive or 'none singly (the global offset)'}")
+                     f"it: {drive or 'no bin singly significant (a trend spread over the bins)'}")
         sig = rep.table[rep.table["significant"]]
         # after the overall test rejects (gatekeeping), the pre-specified global entry is
         # judged on its own
@@ -495,7 +672,7 @@ def _prototype(model, seed) -> BoostModel:
 def compare(data_catalogue: pd.DataFrame, sim_catalogue: pd.DataFrame, *, model="gbt",
             seed: int = 0, n_bins: int = 5, selection: Selection = Selection(),
             alpha: float = 0.01, n_mc: int = 5000, delta_b: float | None = None,
-            n_boot: int = 200) -> CompareReport:
+            n_boot: int = 200, smooth_degree: int = SMOOTH_DEGREE) -> CompareReport:
     """Train b(x) on data and on simulations and compare them on the data (module docstring).
 
     Parameters
@@ -524,7 +701,8 @@ def compare(data_catalogue: pd.DataFrame, sim_catalogue: pd.DataFrame, *, model=
     model_d, model_s = train_d.fit(proto), train_s.fit(proto)
     return compare_models(model_d, model_s, data_catalogue, sim_catalogue=sim_catalogue,
                           seed=seed, n_bins=n_bins, selection=selection, alpha=alpha,
-                          n_mc=n_mc, delta_b=delta_b, n_boot=n_boot)
+                          n_mc=n_mc, delta_b=delta_b, n_boot=n_boot,
+                          smooth_degree=smooth_degree)
 
 
 def _rows(cat: pd.DataFrame, names, selection: Selection, source: str):
@@ -550,7 +728,7 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
                    catalogue: pd.DataFrame, *, sim_catalogue: pd.DataFrame | None = None,
                    seed: int = 0, n_bins: int = 5, selection: Selection = Selection(),
                    alpha: float = 0.01, n_mc: int = 5000, delta_b: float | None = None,
-                   n_boot: int = 200) -> CompareReport:
+                   n_boot: int = 200, smooth_degree: int = SMOOTH_DEGREE) -> CompareReport:
     """Compare the observed ``catalogue``'s b(x) with a fitted simulation model (module
     docstring).
 
@@ -568,6 +746,8 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
         raise ValueError(f"compare: delta_b must be > 0, got {delta_b}")
     if n_boot < 2:
         raise ValueError(f"compare: n_boot (additive-bias resamples) must be >= 2, got {n_boot}")
+    if not (isinstance(smooth_degree, (int, np.integer)) and smooth_degree >= 1):
+        raise ValueError(f"compare: smooth_degree must be an integer >= 1, got {smooth_degree!r}")
     rng = np.random.default_rng(seed)
     notes = []
     data = catalogue.drop(columns=[c for c in TRUTH_COLUMNS if c in catalogue.columns])
@@ -656,7 +836,13 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
     def bonferroni(x):
         return np.sum(tail_p(np.asarray(x, float)[:, None], dof[None, defined]), axis=1)
 
-    p_value = float(simulated_or_tail(statistic, null, bonferroni([statistic]))[0])
+    p_bins = float(simulated_or_tail(statistic, null, bonferroni([statistic]))[0])
+    # The smooth test, with its own stream of the seed (the max-T draws above stay the same).
+    sim_rows = ((s_F, s_t - b_s_sim * s_s, s_s, s_unit, s_units)
+                if sim_catalogue is not None else None)
+    smooth = smooth_test(F, t - b_s * s, s, unit, n_units, sim_rows, degree=smooth_degree,
+                         n_mc=n_mc, rng=np.random.default_rng([seed, 1]))
+    p_value = smooth["p"]  # the overall test (docs/compare.md: why this one)
     p_global = float(simulated_or_tail(t_obs[0], null_t[:, 0], tail_p(t_obs[0], dof[0]))[0])
     p_adj = simulated_or_tail(t_obs, null, bonferroni(t_obs))
     p_adj = np.where(defined, p_adj, np.nan)
@@ -701,7 +887,10 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
         bias = None
         notes.append(f"additive bias not computed: the data catalogue lacks mcal type(s) "
                      f"{sorted(set(MCAL_TYPES) - types)}")
-    return CompareReport(p_value=p_value, p_global=p_global, statistic=statistic, table=table,
+    return CompareReport(p_value=p_value, p_bins=p_bins, p_smooth=smooth["p"],
+                         smooth_chi2=smooth["W"], smooth_dof=smooth["K"],
+                         smooth_degree=smooth_degree, p_global=p_global, statistic=statistic,
+                         table=table,
                          features_driving=driving, feature_p=feature_p,
                          min_detectable=min_detectable, additive_bias=bias,
                          error_method=error_method, n_mc=n_mc, alpha=alpha, n_eval=len(F),
