@@ -372,16 +372,17 @@ def test_bad_input():
 @pytest.mark.slow
 def test_null_rejection_rate_over_100_pairs():
     """100 null pairs of 1e4 rows (training/compare_power.py's design): rejection at 0.05 is
-    5% within 2.5 binomial sigma, for p_value and p_global, and both are uniform (KS)."""
+    5% within 2.5 binomial sigma, for p_value (the smooth test), p_global and p_bins (max-T),
+    and all are uniform (KS)."""
     ps = []
     for i in range(100):
         data, sim = scenario("null", 3000 + 2 * i, 10_000)
         data = data[data["mcal_type"] == "noshear"]
         rep = compare(data, sim, model=quick_gbt(), seed=i, n_mc=2000)
-        ps.append((rep.p_value, rep.p_global))
+        ps.append((rep.p_value, rep.p_global, rep.p_bins))
     ps = np.array(ps)
     sigma = np.sqrt(0.05 * 0.95 / len(ps))
-    for k, name in enumerate(("overall", "global")):
+    for k, name in enumerate(("overall", "global", "bins")):
         rate = np.mean(ps[:, k] < 0.05)
         print(name, "rejection at 0.05", rate, "KS p", stats.kstest(ps[:, k], "uniform").pvalue)
         assert abs(rate - 0.05) < 2.5 * sigma
@@ -406,4 +407,4 @@ def test_issue_size_mismatch_at_3e5():
     assert np.all(np.abs(t["delta"].to_numpy() - expected) < 4 * t["delta_err"].to_numpy())
     detectable = np.abs(expected) > t["mde"].to_numpy()
     if detectable.any():
-        assert rep.p_value < 1e-6 and t["significant"].to_numpy()[detectable].all()
+        assert rep.p_bins < 1e-6 and t["significant"].to_numpy()[detectable].all()

@@ -164,8 +164,10 @@ def compare_markdown(rep: CompareReport) -> str:
                 "of the data catalogue only (no simulation catalogue given): the simulation "
                 "model's own error is NOT included, the p-value is too small unless the "
                 "simulations are far larger than the data")
-             + "; the overall p-value is the single-step max-|t| test with a simulated null "
-             "and an analytic tail (bsm_ml/validate/comparison.py).", "",
+             + "; the overall p-value is the smooth test (the difference projected onto the "
+             "constant and low-order polynomials of the features' ranks, a Wald test), the "
+             "bins' one the single-step max-|t| test, both with a simulated null and an "
+             "analytic tail (bsm_ml/validate/comparison.py).", "",
              "![b of both models against each feature](compare_b.png)", "",
              "![delta / sigma per feature bin](compare_significance.png)", ""]
     if rep.additive_bias is not None:
