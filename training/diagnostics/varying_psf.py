@@ -4,6 +4,7 @@ field").
 
     python -m training.diagnostics.varying_psf [--quick] [--run-dir runs/varying_psf]
         [--out docs/figures/varying_psf] [--experiment training/experiments/varying_psf.yaml]
+        [--fields SETUP=N ...] [--errors bootstrap|jackknife]
 
 The experiment YAML (``bsm-ml experiment varying_psf`` runs its ``local`` half alone) defines
 the fields; here every field is simulated once and run through MetaDetection (b = 1) with
@@ -13,11 +14,20 @@ re-run skips finished fields). The analysis gives, per set-up and evaluation, in
 per grid column; the local PSF ellipticity, which depends on x alone, with them): c_psf1 at b = 0, 1 and
 at the constant-PSF b_sm of the set-up (``CONSTANT_PSF_BSM``), the bin's own b_sm, and the bin's
 PSF e1 from the simulated pattern.
+
+``--fields ground=40`` runs that many fields of a set-up instead of the YAML's ``n_fields``
+(the first fields are the same ones: field seeds depend on the index only). ``--errors``:
+``bootstrap`` (the library's bootstrap over fields, ``n_boot`` of the YAML) or ``jackknife``
+(delete-one over fields: sigma^2 = (N - 1) / N sum_i (t_i - t_bar)^2 for the estimate t_i
+without field i; every field keeps its matched variants together). The bootstrap of a ratio
+over few fields is biased low in its spread; the jackknife is the standard error estimate for a
+smooth statistic at N of tens of fields.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -84,7 +94,45 @@ def _fixed_b_in_bins(cat, column, edges, b, selection, n_boot, seed):
     return np.array(out)
 
 
-def analyse(exp, dirs, quick: bool, seed: int = 0):
+#: The per-bin estimates of :func:`_bin_estimates`, each with an ``_err`` column.
+ESTIMATES = ("c_psf1_b0", "c_psf1_b1", "c_psf1_bconst", "b_sm")
+
+
+def _bin_estimates(cat, column, edges, b_const, selection, n_boot, seed) -> pd.DataFrame:
+    """The bin table of ``boost_in_bins`` with c_psf1 at ``b_const`` added (bootstrap errors,
+    ``n_boot`` resamples; n_boot = 0 for the estimates alone)."""
+    t = boost_in_bins(cat, column, edges, selection=selection, n_boot=n_boot,
+                      rng=np.random.default_rng(seed))
+    fixed = _fixed_b_in_bins(cat, column, edges, b_const, selection, n_boot, seed)
+    return t.assign(c_psf1_bconst=fixed[:, 0], c_psf1_bconst_err=fixed[:, 1])
+
+
+def _bin_estimate_arrays(cat, *, column, edges, b_const, selection, seed) -> dict:
+    """The :data:`ESTIMATES` of :func:`_bin_estimates` without errors, as arrays."""
+    t = _bin_estimates(cat, column, edges, b_const, selection, 0, seed)
+    return {k: t[k].to_numpy(float) for k in ESTIMATES}
+
+
+def jackknife_errors(cat, estimate) -> dict:
+    """Delete-one-field jackknife errors of ``estimate(cat) -> {name: array}``.
+
+    sigma^2 = (N - 1) / N sum_i (t_i - mean_i t_i)^2 over the N fields (``field_id``), t_i the
+    estimate without field i (its matched variants leave with it). NaN with fewer than 3 fields.
+    """
+    fields = pd.unique(cat["field_id"].astype(str))
+    ids = cat["field_id"].astype(str).to_numpy()
+    if len(fields) < 3:
+        return {k: np.full(np.shape(v), np.nan) for k, v in estimate(cat).items()}
+    reps = [estimate(cat[ids != f]) for f in fields]
+    n = len(fields)
+    out = {}
+    for k in reps[0]:
+        t = np.array([r[k] for r in reps], dtype=float)
+        out[k] = np.sqrt((n - 1) / n * ((t - t.mean(axis=0)) ** 2).sum(axis=0))
+    return out
+
+
+def analyse(exp, dirs, quick: bool, seed: int = 0, errors: str = "bootstrap"):
     selection = Selection.from_dict(exp.selection)
     rows, wholes = [], []
     for (evaluation, label, setup), d in dirs.items():
@@ -100,9 +148,14 @@ def analyse(exp, dirs, quick: bool, seed: int = 0):
         column = "x"
         edges = column_edges(n, setup, sim.get("grid_spacing_arcsec", 9.0))
         if True:
-            t = boost_in_bins(cat, column, edges, selection=selection, n_boot=exp.n_boot,
-                              rng=np.random.default_rng(seed))
-            fixed = _fixed_b_in_bins(cat, column, edges, b_const, selection, exp.n_boot, seed)
+            t = _bin_estimates(cat, column, edges, b_const, selection, exp.n_boot, seed)
+            if errors == "jackknife":
+                jk = jackknife_errors(cat, functools.partial(
+                    _bin_estimate_arrays, column=column, edges=edges, b_const=b_const,
+                    selection=selection, seed=seed))
+                for k in ESTIMATES:
+                    t[k + "_bootstrap_err"] = t[k + "_err"]
+                    t[k + "_err"] = jk[k]
             # The bin's PSF e1 from the simulated pattern at the bin's mean x, and the rows'
             # own PSF polarisation (of the +eps variant: psf_sign x psf_chi1; the centre-only
             # analysis has the centre's everywhere). The pattern depends on x alone, so bins
@@ -119,9 +172,12 @@ def analyse(exp, dirs, quick: bool, seed: int = 0):
                 "leakage_expected": LEAKAGE_PER_E1[setup] * e1,
                 "c_psf1_b0": t["c_psf1_b0"], "c_psf1_b0_err": t["c_psf1_b0_err"],
                 "c_psf1_b1": t["c_psf1_b1"], "c_psf1_b1_err": t["c_psf1_b1_err"],
-                "c_psf1_bconst": fixed[:, 0], "c_psf1_bconst_err": fixed[:, 1],
+                "c_psf1_bconst": t["c_psf1_bconst"], "c_psf1_bconst_err": t["c_psf1_bconst_err"],
                 "b_const": b_const, "b_const_err": b_const_err,
-                "b_sm": t["b_sm"], "b_sm_err": t["b_sm_err"]}))
+                "b_sm": t["b_sm"], "b_sm_err": t["b_sm_err"], "n_fields": cat["field_id"].nunique(),
+                "errors": errors,
+                **{k + "_bootstrap_err": t[k + "_bootstrap_err"] for k in ESTIMATES
+                   if k + "_bootstrap_err" in t}}))
     return pd.concat(rows, ignore_index=True), pd.DataFrame(wholes)
 
 
@@ -194,13 +250,26 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--run-dir", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=Path("docs") / "figures" / "varying_psf")
+    ap.add_argument("--fields", action="append", default=[], metavar="SETUP=N",
+                    help="run N fields of SETUP instead of the experiment's n_fields")
+    ap.add_argument("--errors", choices=("bootstrap", "jackknife"), default="bootstrap")
     args = ap.parse_args(argv)
     exp = load_experiment(args.experiment)
+    n_fields = {}
+    for item in args.fields:
+        setup, _, n = item.partition("=")
+        if setup not in CONSTANT_PSF_BSM or not n.isdigit() or int(n) < 1:
+            ap.error(f"--fields {item!r}: expected SETUP=N with SETUP one of "
+                     f"{sorted(CONSTANT_PSF_BSM)} and N a positive integer")
+        n_fields[setup] = int(n)
     stem = exp.name + ("_quick" if args.quick else "")
     run_dir = args.run_dir or Path("runs") / stem
     dirs, cpu = {}, 0.0
-    for label, sim in exp.sim_configs(args.quick).items():
+    sims = exp.sim_configs(args.quick)
+    for label, sim in sims.items():
         setup = sim["setup"]
+        if setup in n_fields:
+            sim["n_fields"] = n_fields[setup]
         for evaluation in EVALUATIONS:
             d = run_dir / evaluation / label.replace("=", "_")
             d.mkdir(parents=True, exist_ok=True)
@@ -213,13 +282,15 @@ def main(argv=None) -> int:
             cpu += _run_field(field_id, seed, field_cfg.to_dict(), exp.metadetect, paths)
             print(f"{label} {field_id}: {cpu:.0f} CPU-s so far", flush=True)
     recorded = sum(float(p.read_text()) for d in dirs.values() for p in d.glob("part-*.cpu"))
-    table, whole = analyse(exp, dirs, args.quick)
+    table, whole = analyse(exp, dirs, args.quick, errors=args.errors)
     result = verdicts(table)
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / f"{stem}.csv", index=False)
     meta = {"experiment": exp.name, "quick": args.quick,
             "command": "python -m training.diagnostics.varying_psf"
-                       + (" --quick" if args.quick else ""),
+                       + (" --quick" if args.quick else "")
+                       + "".join(f" --fields {f}" for f in args.fields)
+                       + f" --errors {args.errors}",
             "cpu_seconds_fields": round(recorded, 1),
             "whole_field_b_sm": json.loads(whole.to_json(orient="records")),
             "verdicts": result, "bins": json.loads(table.to_json(orient="records"))}
