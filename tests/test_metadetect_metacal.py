@@ -294,3 +294,54 @@ def test_pruned_transforms_equal_the_full_fine_grid(shape):
                                                mode="grid-wrap", prefilter=False)
         np.testing.assert_allclose(op.apply(image, t), expected, rtol=0,
                                    atol=1e-12 * np.abs(expected).max())
+
+
+def test_psf_dft_mapped_equals_the_plain_sum_for_any_matrix():
+    """The factored sum (with the Taylor series for the A10 term) against the plain sum over
+    every pixel of P_m exp(-i (A q) . x_m), for a diagonal, a g2-shear and a general matrix."""
+    from bsm_ml.metadetect.metacal import psf_dft_mapped
+
+    psf = _psf_image(OPTICS, PIX / 5, 41)
+    ps = PIX / 5
+    ys = (np.arange(41) - 20) * ps
+    qx = np.linspace(0, 1.5 * np.pi / PIX, 9)
+    qy = np.linspace(-1.5 * np.pi / PIX, 1.5 * np.pi / PIX, 11)
+    mats = [np.diag([1.02, 0.99]), 1.02 * np.array([[1, -0.01], [-0.01, 1]]),
+            np.array([[1.01, 0.03], [-0.02, 0.97]])]
+    got = psf_dft_mapped(psf, ps, mats, qx, qy)
+    yy, xx = np.meshgrid(ys, ys, indexing="ij")
+    for a, d in zip(mats, got):
+        for j, ky in enumerate(qy):
+            for i, kx in enumerate(qx):
+                wx, wy = a @ np.array([kx, ky])
+                want = np.sum(psf * np.exp(-1j * (wx * xx + wy * yy)))
+                assert abs(d[j, i] - want) < 1e-10
+
+
+def test_direct_psf_transform_gives_the_table_operator():
+    """Kernels without the PSF k-table and noise gains on the cell-shaped kernels: the images
+    and gains of the operator built with the table, for an anisotropic 5x oversampled PSF."""
+    psf = _psf_image(OPTICS, PIX / 5, 101)
+    table = MetacalOperator(psf, PIX / 5, PIX, step=STEP, pad=8)
+    direct = MetacalOperator(psf, PIX / 5, PIX, step=STEP, pad=8, psf_transform="direct",
+                             gain_shape=(61, 61))
+    image = np.random.default_rng(7).standard_normal((61, 61))
+    a, b = table.apply_all([image])[0], direct.apply_all([image])[0]
+    for t in MCAL_TYPES:
+        # The table's cubic interpolation is accurate to ~1e-6 (MetacalOperator); measured 8e-7.
+        np.testing.assert_allclose(b[t], a[t], rtol=0, atol=2e-6 * np.abs(a[t]).max())
+    # Gains: the band-edge ringing of the response sums over the FFT period of the image the
+    # unit pixel is in: the cell's here, a 133-pixel image (sheared types) or a 33-pixel one
+    # (noshear) by default. Measured for this well-sampled PSF: 1.3-1.4e-4 (sheared) and
+    # 1.4e-3 (noshear; the sums converge towards the cell's value as the image grows); for the
+    # 5x oversampled Euclid-like Airy <= 8e-6. What matters for selection, the ratio of the
+    # gains of the types of a pair (1p / 1m, 2p / 2m), agrees to 1e-5.
+    g_table = {t: table.noise_gain(t) for t in MCAL_TYPES}
+    g_direct = {t: direct.noise_gain(t) for t in MCAL_TYPES}
+    for t in MCAL_TYPES:
+        assert g_direct[t] == pytest.approx(g_table[t], rel=2e-3 if t == "noshear" else 3e-4)
+    for plus, minus in (("1p", "1m"), ("2p", "2m")):
+        assert g_direct[plus] / g_direct[minus] == pytest.approx(
+            g_table[plus] / g_table[minus], rel=1e-5)
+    with pytest.raises(MetacalError, match="psf_transform"):
+        MetacalOperator(psf, PIX / 5, PIX, psf_transform="fft")

@@ -373,3 +373,34 @@ def test_rows_outside_the_psf_validity_are_flagged():
 def test_psf_evaluation_is_validated():
     with pytest.raises(ValueError, match="psf_evaluation must be one of"):
         MetadetectConfig.from_dict({"psf_evaluation": "everywhere"})
+
+
+def test_local_psf_operators_give_the_catalogue_of_table_built_operators(monkeypatch):
+    """The cells' operators without a PSF k-table (and with the cell's noise gains) give the
+    rows of operators built as the exposure's is: same detections and flags, polarisations to
+    1e-6, centroids to 5e-4 pixel, S/N to 1e-3 relative (the images differ by the k-table's
+    interpolation error, ~1e-6 of their peak; the noise gains, summed over the cell's FFT
+    period, by up to 1.5e-3 for this well-sampled PSF: measured S/N 8e-5)."""
+    import bsm_ml.metadetect.pipeline as pipeline
+
+    model, psf_at = _varying_gaussian_model()
+    exp = _varying_exposure(model, psf_at, _V_POSITIONS)
+    pipeline._local_cell_psf.cache_clear()
+    fast = run(exp, config=_V_CONFIG, rng=np.random.default_rng(1))
+
+    class TableOperator(pipeline.MetacalOperator):
+        def __init__(self, *args, psf_transform="table", gain_shape=None, **kwargs):
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "MetacalOperator", TableOperator)
+    pipeline._local_cell_psf.cache_clear()
+    table = run(exp, config=_V_CONFIG, rng=np.random.default_rng(1))
+    pipeline._local_cell_psf.cache_clear()
+    assert len(fast) == len(table) > 0
+    np.testing.assert_array_equal(fast.mcal_type, table.mcal_type)
+    np.testing.assert_array_equal(np.asarray(fast.flags), np.asarray(table.flags))
+    for key in ("x", "y"):                 # sep's centroids (pixels); measured 4e-5
+        np.testing.assert_allclose(fast[key], table[key], rtol=0, atol=5e-4, err_msg=key)
+    for key in ("chi1", "chi2", "chi_corr1", "chi_corr2", "psm11", "p1", "psf_chi1"):
+        np.testing.assert_allclose(fast[key], table[key], rtol=0, atol=1e-6, err_msg=key)
+    np.testing.assert_allclose(fast.snr_w, table.snr_w, rtol=1e-3)

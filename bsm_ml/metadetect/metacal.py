@@ -206,6 +206,71 @@ def _pruned_resampler(shape, padded, s: int, sinv: tuple, order: int):
     return rows, matrix
 
 
+#: Relative bound on the truncation error of the series in :func:`psf_dft_mapped` (the
+#: k-table's cubic interpolation, the other way, is accurate to ~1e-6 of P^(0)).
+PSF_DFT_SERIES_TOL = 1e-10
+
+
+def psf_dft_mapped(psf_image: np.ndarray, psf_pixel_scale: float, matrices,
+                   qx: np.ndarray, qy: np.ndarray, tol: float = PSF_DFT_SERIES_TOL) -> list:
+    """The PSF image's DFT at the mapped frequencies A q of a tensor grid, without a k-table.
+
+    Returns, for each 2 x 2 matrix A (x, y order; e.g. the dilation times a type's inverse
+    shear) of ``matrices``, D[j, i] = sum_m P_m exp(-i (A q_ij) . x_m) for q_ij = (qx[i], qy[j])
+    (arcsec^-1), x_m the pixel centres about the image centre (arcsec). With
+    (A q) . x = qx (A00 x + A10 y) + qy (A01 x + A11 y), three of the four terms factor: the
+    sum over rows y at A11 qy, a phase in (qy, x) and the sum over columns x at A00 qx, each a
+    matrix product. The fourth, exp(-i A10 qx y), is summed as its Taylor series in A10 qx y:
+    exact for a diagonal A (noshear, 1p, 1m); for the g2 types truncated after the first order
+    n whose remainder bound sum_m |P_m| |A10 qx_max y_m|^(n+1) / (n+1)! is below ``tol``
+    sum_m |P_m| (n ~ 11 at A10 = 0.01 for a 5" PSF stamp at the Euclid-like k_cut). Matrices
+    with the same A11 and |A10| (the 2p and 2m types) share the sum over rows.
+    """
+    p = np.asarray(psf_image, dtype=np.float64)
+    my, mx = p.shape
+    ys = (np.arange(my) - (my - 1) / 2) * psf_pixel_scale
+    xs = (np.arange(mx) - (mx - 1) / 2) * psf_pixel_scale
+    qx = np.asarray(qx, dtype=np.float64)
+    row_weight = np.abs(p).sum(axis=1)
+    rows = {}                          # (A11, |A10|) -> the row sums of P y^k, (j, n, x)
+    out = []
+    for a in matrices:
+        a = np.asarray(a, dtype=np.float64)
+        key = (float(a[1, 1]), abs(float(a[1, 0])))
+        if key not in rows:
+            z = abs(a[1, 0]) * np.abs(qx).max() * np.abs(ys)     # |A10 qx y| bound per row
+            n, term = 0, row_weight * z
+            while a[1, 0] != 0 and term.sum() > tol * row_weight.sum():
+                n += 1
+                term = term * z / (n + 1)
+            powers = ys[:, None] ** np.arange(n + 1)[None, :]                 # (y, n)
+            stack = (powers[:, :, None] * p[:, None, :]).reshape(my, -1)      # (y, n * x)
+            phase = a[1, 1] * np.outer(qy, ys)        # real products: half a complex one's cost
+            rows[key] = (np.cos(phase) @ stack - 1j * (np.sin(phase) @ stack)).reshape(
+                len(qy), n + 1, mx)
+        g = rows[key] * np.exp(-1j * a[0, 1] * np.outer(qy, xs))[:, None, :]
+        h = g @ np.exp(-1j * a[0, 0] * np.outer(xs, qx))                      # (j, n, i)
+        coef = -1j * a[1, 0] * qx
+        d = h[:, -1]
+        for k in range(h.shape[1] - 2, -1, -1):          # Horner: sum_k h_k coef^k / k!
+            d = h[:, k] + d * coef / (k + 1)
+        out.append(d)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _gain_resampler(shape, padded, s: int, sinv: tuple, order: int, offset: tuple):
+    """Resampling matrix of the pixels around a unit pixel at the centre of ``shape`` that the
+    shear has moved by (S^-1 - 1) ``offset`` (x, y; see :meth:`MetacalOperator.noise_gain`)."""
+    sinv = np.reshape(sinv, (2, 2))
+    cy, cx = shape[0] // 2, shape[1] // 2
+    jj, ii = np.indices(shape)
+    d = np.stack([ii.ravel() - cx, jj.ravel() - cy]).astype(np.float64)    # (x, y) offsets
+    u = sinv @ d + ((sinv - np.eye(2)) @ np.asarray(offset, dtype=np.float64))[:, None]
+    coords = s * np.stack([cy + u[1], cx + u[0]])
+    return spline_resampler(coords, (s * padded[0], s * padded[1]), order)
+
+
 class MetacalOperator:
     """The five MetaCalibration maps for one PSF, reusable over many images (cells).
 
@@ -239,6 +304,21 @@ class MetacalOperator:
     mask_threshold : float
         A masked input pixel marks every output pixel where the impulse response exceeds
         ``mask_threshold`` times its peak (:attr:`mask_radius`).
+    psf_transform : {"table", "direct"}
+        How the dilated target's transform at the sheared frequencies is evaluated: cubic
+        interpolation in a 16x oversampled k-table of the PSF (built at construction, ~0.3 s
+        for a 255^2 PSF image), or :func:`psf_dft_mapped` on each kernel's grid (no table,
+        several times cheaper; the two agree to the table's ~1e-6 of P^(0)). "direct" applies to the "dilate"
+        target; the "gauss" target's sigma still builds the table.
+    gain_shape : (ny, nx), optional
+        Measure :meth:`noise_gain` on the kernels of images of this shape (the cells), with the
+        unit pixel at the centre and the sheared output positions moved as they are in the
+        larger image of the default; None: the default, an image large enough for the moves.
+        The band-edge ringing of the response sums over the FFT period of the shape, so the
+        gains differ from the default's by up to ~1.5e-4 (sheared types) and 1.5e-3 (noshear,
+        whose default image is 4 pad + 1 pixels wide) for a well-sampled PSF, <= 8e-6 for the
+        5x oversampled Euclid-like Airy, and their ratios within a pair (1p / 1m, 2p / 2m) by
+        < 1e-5 (tests/test_metadetect_metacal.py).
 
     The operator caches its k-space kernels per padded image shape: process cells of one shape.
     """
@@ -246,8 +326,13 @@ class MetacalOperator:
     def __init__(self, psf_image, psf_pixel_scale: float, pixel_scale: float, *,
                  step: float = 0.01, target: str = "dilate", pad: int = 32,
                  k_cut: float = 1.5, psf_kmin: float = 1e-5, mask_threshold: float = 1e-2,
-                 spline_order: int = 5):
+                 spline_order: int = 5, psf_transform: str = "table", gain_shape=None):
         self.psf_image = _check_psf(psf_image, psf_pixel_scale, pixel_scale)
+        if psf_transform not in ("table", "direct"):
+            raise MetacalError(f"psf_transform must be 'table' or 'direct', got "
+                               f"{psf_transform!r}")
+        self.psf_transform = psf_transform
+        self.gain_shape = None if gain_shape is None else tuple(int(n) for n in gain_shape)
         if target not in ("dilate", "gauss"):
             raise MetacalError(f"target must be 'dilate' or 'gauss', got {target!r}")
         if not (np.isfinite(step) and 0 < step < 0.1):
@@ -270,7 +355,8 @@ class MetacalOperator:
         self.dilation = 1.0 + 2.0 * abs(self.step)
         self._inverse_shears = {t: np.linalg.inv(shear_matrix(*g)) for t, g in self.shears.items()}
         self._table = None
-        self._build_psf_table()
+        if psf_transform == "table":
+            self._build_psf_table()
         self.gauss_sigma = self._gauss_sigma() if target == "gauss" else None
         self._kernels = {}
         self._impulse = {}
@@ -306,14 +392,14 @@ class MetacalOperator:
 
     def psf_k(self, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
         """FT of the lanczos15-interpolated PSF at arbitrary (qx, qy), arcsec^-1 (interpolated)."""
+        if self._table is None:
+            self._build_psf_table()
         cy = qy / self._dq + self._nq
         cx = qx / self._dq + self._nq
         if np.any(np.abs(qx) > self._dq * (self._nq - 2)) or np.any(
                 np.abs(qy) > self._dq * (self._nq - 2)):
             raise AssertionError("PSF k-table too small")  # internal invariant
         coords = np.stack([cy.ravel(), cx.ravel()])
-        if self._table is None:
-            self._build_psf_table()
         table_re, table_im = self._table
         re = ndimage.map_coordinates(table_re, coords, order=3, prefilter=False)
         im = ndimage.map_coordinates(table_im, coords, order=3, prefilter=False)
@@ -391,7 +477,19 @@ class MetacalOperator:
                 * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
         den = self._kernels[den_key]
         sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
-        num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY, sinv[1, 0] * QX + sinv[1, 1] * QY)
+        if self.psf_transform == "direct" and self.target == "dilate":
+            num_key = ("num", padded)       # all five types at once (2p and 2m share work)
+            if num_key not in self._kernels:
+                a = [self.dilation * self._inverse_shears[t] for t in MCAL_TYPES]
+                ps = self.psf_pixel_scale
+                self._kernels[num_key] = dict(zip(MCAL_TYPES, (
+                    d * _lanczos_k((m[0, 0] * QX + m[0, 1] * QY) * ps)
+                    * _lanczos_k((m[1, 0] * QX + m[1, 1] * QY) * ps)
+                    for m, d in zip(a, psf_dft_mapped(self.psf_image, ps, a, qx, qy)))))
+            num = self._kernels[num_key].pop(mcal_type)
+        else:
+            num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY,
+                                sinv[1, 0] * QX + sinv[1, 1] * QY)
         # Regularised division: exact where |P^| >> psf_kmin, smoothly zero where the PSF
         # carries no signal (a sharp cut there would ring in real space).
         kern = lk * num * np.conj(den) / (np.abs(den) ** 2 + self.psf_kmin ** 2)
@@ -532,14 +630,45 @@ class MetacalOperator:
                 (0.0, 0.25), (0.125, 0.5), (0.25, 0.0), (0.375, 0.375), (0.5, 0.125)]
             offsets = [(int(round(fx / self.step)), int(round(fy / self.step)))
                        for fx, fy in fracs]
-            n = 2 * (max(max(o) for o in offsets) + 2 * self.pad) + 1
-            gains = []
-            for ox, oy in offsets:
-                delta = np.zeros((n, n))
-                delta[n // 2 + oy, n // 2 + ox] = 1.0
-                gains.append(np.sum(self.apply(delta, mcal_type) ** 2))
+            if self.gain_shape is not None and mcal_type == "noshear":
+                delta = np.zeros(self.gain_shape)
+                delta[self.gain_shape[0] // 2, self.gain_shape[1] // 2] = 1.0
+                gains = [np.sum(self.apply(delta, mcal_type) ** 2)]
+            elif self.gain_shape is not None:
+                gains = self._gains_in(self.gain_shape, mcal_type, offsets)
+            else:
+                n = 2 * (max(max(o) for o in offsets) + 2 * self.pad) + 1
+                gains = []
+                for ox, oy in offsets:
+                    delta = np.zeros((n, n))
+                    delta[n // 2 + oy, n // 2 + ox] = 1.0
+                    gains.append(np.sum(self.apply(delta, mcal_type) ** 2))
             self._impulse[key] = float(np.mean(gains))
         return self._impulse[key]
+
+    def _gains_in(self, shape, mcal_type: str, offsets) -> list:
+        """The sums of squares of :meth:`noise_gain` from a unit pixel at the centre of an
+        image of ``shape``: its fine-grid response, resampled where the pixels around the unit
+        pixel at ``offset`` (x, y) of the large image land (the output positions relative to
+        that pixel are S^-1 d + (S^-1 - 1) offset for integer d). Equal to the large image's
+        sums where the response has decayed within ``shape`` (it is the same continuous map)."""
+        delta = np.zeros(shape)
+        delta[shape[0] // 2, shape[1] // 2] = 1.0
+        padded = self._padded_shape(shape)
+        modes = self._kept_modes(sfft.rfft2(delta[None], s=padded), padded)
+        kern, ky_max, _ = self._kernel(padded, mcal_type)
+        spec = modes[0] * kern
+        s = self.oversample
+        fy, fx = s * padded[0], s * padded[1]
+        # The B-spline coefficients on the whole fine grid (the response's tails included).
+        z = np.zeros((fy, fx // 2 + 1), dtype=np.complex128)
+        z[:ky_max + 1, :kern.shape[1]] = spec[:ky_max + 1]
+        z[fy - ky_max:, :kern.shape[1]] = spec[ky_max + 1:]
+        coeffs = sfft.irfft2(z, s=(fy, fx)).ravel()
+        sinv = tuple(self.inverse_shear(mcal_type).ravel())
+        return [float(np.sum((_gain_resampler(tuple(shape), padded, self.oversample, sinv,
+                                              self.spline_order, tuple(o)) @ coeffs) ** 2))
+                for o in offsets]
 
     @functools.cached_property
     def mask_radius(self) -> float:

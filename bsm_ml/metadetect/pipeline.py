@@ -317,7 +317,7 @@ def _exposure_cell_psf(operator: MetacalOperator, pixel_scale: float, sigma_w: f
 
 #: Local-PSF operators kept per process: the cells of a few exposures (matched variants and
 #: the fields of a grid share cell positions, hence PSFs). Each holds its kernels for the cell
-#: and noise-gain shapes (~4 MB); the PSF k-table is released once they are built.
+#: shape (~2 MB), which give its noise gains too.
 _LOCAL_OPERATORS = 256
 
 
@@ -325,9 +325,13 @@ _LOCAL_OPERATORS = 256
 def _local_cell_psf(psf_bytes: bytes, psf_shape, psf_pixel_scale, pixel_scale, step, target,
                     sigma_w, cell_shape) -> CellPSF:
     psf = np.frombuffer(psf_bytes, dtype=np.float64).reshape(psf_shape)
+    # No PSF k-table (the target's transform at the sheared frequencies is summed directly on
+    # the cell's kernel grid), and the noise gains from the cell-shaped kernels: about a fifth
+    # of the cost of an operator built the exposure's way (benchmarks/bench_psf_local.py).
     operator = MetacalOperator(psf, psf_pixel_scale, pixel_scale, step=step, target=target,
-                               pad=8)
-    # Build every kernel this cell shape needs, then free the PSF's k-table (tens of MB).
+                               pad=8, psf_transform="direct", gain_shape=cell_shape)
+    # Build every kernel this cell shape needs (a gauss target's sigma builds a PSF k-table,
+    # tens of MB: freed once they are built).
     operator.apply_all([np.zeros(cell_shape)])
     for t in MCAL_TYPES:
         operator.noise_gain(t)

@@ -4,7 +4,7 @@ field").
 
     python -m training.diagnostics.varying_psf [--quick] [--run-dir runs/varying_psf]
         [--out docs/figures/varying_psf] [--experiment training/experiments/varying_psf.yaml]
-        [--fields SETUP=N ...] [--errors bootstrap|jackknife]
+        [--fields SETUP=N ...] [--errors bootstrap|jackknife] [--shard I/N | --analyse-only]
 
 The experiment YAML (``bsm-ml experiment varying_psf`` runs its ``local`` half alone) defines
 the fields; here every field is simulated once and run through MetaDetection (b = 1) with
@@ -21,7 +21,9 @@ PSF e1 from the simulated pattern.
 (delete-one over fields: sigma^2 = (N - 1) / N sum_i (t_i - t_bar)^2 for the estimate t_i
 without field i; every field keeps its matched variants together). The bootstrap of a ratio
 over few fields is biased low in its spread; the jackknife is the standard error estimate for a
-smooth statistic at N of tens of fields.
+smooth statistic at N of tens of fields. ``--shard I/N`` runs the fields whose index is I
+modulo N and stops before the analysis (several processes share a run); ``--analyse-only``
+analyses the fields finished so far.
 """
 
 from __future__ import annotations
@@ -253,7 +255,17 @@ def main(argv=None) -> int:
     ap.add_argument("--fields", action="append", default=[], metavar="SETUP=N",
                     help="run N fields of SETUP instead of the experiment's n_fields")
     ap.add_argument("--errors", choices=("bootstrap", "jackknife"), default="bootstrap")
+    ap.add_argument("--shard", default=None, metavar="I/N",
+                    help="run only the fields with index I modulo N; no analysis")
+    ap.add_argument("--analyse-only", action="store_true",
+                    help="analyse the fields finished so far; run none")
     args = ap.parse_args(argv)
+    shard = (0, 1)
+    if args.shard is not None:
+        i, _, n = args.shard.partition("/")
+        if not (i.isdigit() and n.isdigit() and 0 <= int(i) < int(n)):
+            ap.error(f"--shard {args.shard!r}: expected I/N with 0 <= I < N")
+        shard = (int(i), int(n))
     exp = load_experiment(args.experiment)
     n_fields = {}
     for item in args.fields:
@@ -274,13 +286,17 @@ def main(argv=None) -> int:
             d = run_dir / evaluation / label.replace("=", "_")
             d.mkdir(parents=True, exist_ok=True)
             dirs[(evaluation, label, setup)] = d
-        for field_id, seed, field_cfg in SimConfig.from_dict(sim).field_configs():
+        for index, (field_id, seed, field_cfg) in enumerate(
+                SimConfig.from_dict(sim).field_configs()):
             paths = {ev: dirs[(ev, label, setup)] / f"part-{field_id}.parquet"
                      for ev in EVALUATIONS}
-            if all(p.exists() for p in paths.values()):
+            if (args.analyse_only or index % shard[1] != shard[0]
+                    or all(p.exists() for p in paths.values())):
                 continue
             cpu += _run_field(field_id, seed, field_cfg.to_dict(), exp.metadetect, paths)
             print(f"{label} {field_id}: {cpu:.0f} CPU-s so far", flush=True)
+    if args.shard is not None:
+        return 0
     recorded = sum(float(p.read_text()) for d in dirs.values() for p in d.glob("part-*.cpu"))
     table, whole = analyse(exp, dirs, args.quick, errors=args.errors)
     result = verdicts(table)
