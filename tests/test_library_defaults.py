@@ -58,7 +58,7 @@ def test_auto_weight_width_is_logged_and_recorded(caplog):
         2 * np.sqrt(2 * np.log(2)) * PSF_SIGMA_PIX * SCALE, rel=0.02)
 
 
-@pytest.mark.parametrize("value", ["wide", 0, -0.2, float("nan"), True])
+@pytest.mark.parametrize("value", ["wide", 0, -0.2, float("nan"), float("inf"), True])
 def test_bad_config_weight_width_is_named(value):
     # Before: 0 (and NaN through `or`) fell back to 0.2" silently.
     with pytest.raises(ValueError, match="sigma_w_arcsec"):
@@ -84,3 +84,15 @@ def test_image_that_is_not_sky_subtracted_is_warned_about():
         run(exp, config={"cells": "tiles", "cell_size": 48, "cell_buffer": 0},
             rng=np.random.default_rng(0))
     assert abs(_exposure().sky_level_sigma()) < SKY_LEVEL_WARN_SIGMA / 2  # sky-subtracted
+
+
+def test_infinite_weight_width_is_an_error_not_a_traceback():
+    # Before: an infinite width from the exposure (or --sigma-w inf) passed every check and
+    # ended in an OverflowError inside the cell layout.
+    from bsm_ml.metadetect.catalogues import resolve_sigma_w
+
+    with pytest.raises(ExposureError, match="obs: weight width sigma_w inf .*not a finite"):
+        run(_exposure(meta={"sigma_w_arcsec": float("inf")}), rng=np.random.default_rng(0))
+    for option in ("inf", "nan", "-1"):
+        with pytest.raises(ValueError, match="--sigma-w must be a positive finite number"):
+            resolve_sigma_w(_exposure(), option, None)

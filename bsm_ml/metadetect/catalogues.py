@@ -45,8 +45,8 @@ def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
         except ValueError:
             raise ValueError(f"--sigma-w must be a number of arcsec or 'auto', got "
                              f"{option!r}") from None
-        if not option > 0:
-            raise ValueError(f"--sigma-w must be positive, got {option!r}")
+        if not 0 < option < float("inf"):
+            raise ValueError(f"--sigma-w must be a positive finite number, got {option!r}")
     return weight_width(exposure, option if option is not None else config_value)
 
 

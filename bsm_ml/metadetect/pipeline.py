@@ -163,9 +163,10 @@ class MetadetectConfig:
             raise ValueError(f"metadetect config: psf_evaluation must be one of "
                              f"{PSF_EVALUATIONS}, got {cfg.psf_evaluation!r}")
         sw = cfg.sigma_w_arcsec
-        if sw is not None and not (sw.lower() == "auto" if isinstance(sw, str) else sw > 0):
-            raise ValueError(f"metadetect config: sigma_w_arcsec must be a positive number of "
-                             f"arcsec or 'auto', got {cfg.sigma_w_arcsec!r}")
+        if sw is not None and not (sw.lower() == "auto" if isinstance(sw, str)
+                                   else 0 < sw < np.inf):
+            raise ValueError(f"metadetect config: sigma_w_arcsec must be a positive finite "
+                             f"number of arcsec or 'auto', got {cfg.sigma_w_arcsec!r}")
         if not (cfg.mask_flag_nsigma >= 0 and (cfg.mask_flag_radius_pix is None
                                                or cfg.mask_flag_radius_pix >= 0)):
             raise ValueError("metadetect config: mask_flag_nsigma and mask_flag_radius_pix must "
@@ -685,6 +686,9 @@ def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     s_pix = sigma_w_arcsec / exposure.pixel_scale
     fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
     name = exposure.exposure_id or "exposure"
+    if not np.isfinite(sigma_w_arcsec):
+        raise ExposureError(f"{name}: weight width sigma_w {sigma_w_arcsec!r} arcsec is not a "
+                            f"finite number; check sigma_w_arcsec")
     if not s_pix >= WEIGHT_WIDTH_MIN_PIX:
         raise ExposureError(f"{name}: weight width sigma_w {sigma_w_arcsec:g} arcsec is "
                             f"{s_pix:.3g} image pixels of {exposure.pixel_scale:g} arcsec, below "
