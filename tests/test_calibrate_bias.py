@@ -279,6 +279,9 @@ def test_automatic_patches_follow_the_field_extent():
     assert default_patch_arcsec(cat, 16) == pytest.approx(10.0)
     assert default_patch_arcsec(cat, 12) == pytest.approx(80.0 / 7)
     assert default_patch_arcsec(cat, 100) == MIN_PATCH_ARCSEC
+    # A flagged row whose centroid wandered off the image does not stretch the extent.
+    wandered = pd.concat([cat.assign(flags=0), cat.iloc[:1].assign(x=5000.0, flags=2)])
+    assert default_patch_arcsec(wandered, 16) == pytest.approx(10.0)
     one = resampling_for(cat, "auto")
     assert one.automatic and one.method == "jackknife" and one.patch_arcsec >= MIN_PATCH_ARCSEC
     two = resampling_for(cat.assign(field_id=["f1", "f2", "f2"]), "auto")

@@ -48,16 +48,20 @@ def default_patch_arcsec(cat: pd.DataFrame, n_patches: int = DEFAULT_N_PATCHES,
     """The side (arcsec) of square patches that cut the catalogue's extent into about
     ``n_patches``, and at least ``MIN_PATCH_ARCSEC``. X, Y: the extent of the rows' positions
     from pixel 0 (where the grid of :func:`patch_ids` starts) to half a pixel beyond the largest
-    centroid. With s0 = sqrt(X Y / n_patches) each axis gets k = max(1, round(X / s0)) patches,
+    centroid, over the unflagged rows if the catalogue has ``flags`` (a flagged centroid may
+    have wandered off the image). With s0 = sqrt(X Y / n_patches) each axis gets k = max(1, round(X / s0)) patches,
     and the side is the larger of X / k_x and Y / k_y, so that no axis ends in a sliver."""
     if int(n_patches) != n_patches or n_patches < 2:
         raise ValueError(f"number of patches must be an integer >= 2, got {n_patches!r}")
     require_columns(cat, ("x", "y", "pixel_scale"), source)
     scale = cat["pixel_scale"].to_numpy(float, na_value=np.nan)
+    good = (cat["flags"].to_numpy(np.int64) == 0) if "flags" in cat else np.ones(len(cat), bool)
+    if not good.any():
+        good[:] = True
     extent = []
     for axis in ("x", "y"):
         pos = cat[axis].to_numpy(float, na_value=np.nan)
-        ok = np.isfinite(pos) & np.isfinite(scale)
+        ok = np.isfinite(pos) & np.isfinite(scale) & good
         if not ok.any():
             raise ValueError(f"{source}: no finite position: patches cannot be made")
         extent.append(float(np.max((pos[ok] + 0.5) * scale[ok])))
