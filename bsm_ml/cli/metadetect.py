@@ -37,7 +37,6 @@ import yaml
 
 from bsm_ml.cli.options import add_parallel_arguments
 from bsm_ml.metadetect.catalogues import (
-    SIGMA_W_AUTO_RULE,
     file_sha256,
     find_exposures,
     measure_exposure,
@@ -46,7 +45,7 @@ from bsm_ml.metadetect.catalogues import (
     process_exposure_file,
     process_survey_inputs,
 )
-from bsm_ml.metadetect.pipeline import MetadetectConfig
+from bsm_ml.metadetect.pipeline import SIGMA_W_AUTO_FACTOR, MetadetectConfig
 from bsm_ml.parallel import map_units
 
 __all__ = ["add_arguments", "run_command", "run_settings"]
@@ -71,8 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "settings, instead of refusing to mix them")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--sigma-w", default=None, metavar="ARCSEC|auto",
-                   help="weight width in arcsec, or 'auto' (" + SIGMA_W_AUTO_RULE + "); "
-                        "required unless the config or the exposure file gives it")
+                   help=f"weight width in arcsec, or 'auto' ({SIGMA_W_AUTO_FACTOR:g} x the "
+                        f"effective PSF FWHM, printed); required unless the config or the "
+                        f"exposure file gives it")
     p.add_argument("--background", action="store_true",
                    help="subtract a sep background estimate first (off: the project's "
                         "simulations are sky-subtracted)")
@@ -92,10 +92,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "bit except informational planes named in the mask header)")
     s.add_argument("--zero-point", type=float, default=None, help="magnitude zero point")
     s.add_argument("--zp-key", default=None, help="image header key holding the zero point")
-    s.add_argument("--psf", default=None, help="PSF image FILE[HDU] (constant PSF)")
+    s.add_argument("--psf", default=None,
+                   help="PSF model: a PSFEx .psf file, a PSF table file (HDUs PSF and "
+                        "POSITIONS) or one PSF image FILE[HDU] (a constant PSF)")
     s.add_argument("--psf-pixel-scale", type=float, default=None, metavar="ARCSEC",
-                   help="arcsec per PSF pixel (default: the PSF header's PIXSCALE, required "
-                        "then)")
+                   help="arcsec per PSF pixel, for a PSF image or table without PIXSCALE "
+                        "(a PSFEx file gives PSF_SAMP x the image scale)")
     s.add_argument("--pixel-scale", type=float, default=None, metavar="ARCSEC",
                    help="arcsec per image pixel, if the image has no WCS and no PIXSCALE")
     s.add_argument("--exposure-id", default=None,

@@ -19,7 +19,6 @@ from bsm_ml.atomic import write_text_atomic
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.exposure import read_exposure
 from bsm_ml.metadetect.pipeline import (
-    SIGMA_W_AUTO_RULE,
     MetadetectConfig,
     exposure_rng,
     flag_radius_pix,
@@ -28,7 +27,7 @@ from bsm_ml.metadetect.pipeline import (
 from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 
 __all__ = ["part_path", "find_exposures", "prepare_output", "file_sha256", "SETTINGS_FILE",
-           "resolve_sigma_w", "SIGMA_W_AUTO_RULE", "measure_exposure", "process_exposure_file",
+           "resolve_sigma_w", "measure_exposure", "process_exposure_file",
            "process_survey_inputs"]
 
 def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:

@@ -77,8 +77,8 @@ WEIGHT_WIDTH_MIN_PSF_FWHM = 0.5
 #: a 0.18" effective FWHM; ground 0.6" on 0.74"): wide enough for a responsivity well above
 #: zero, narrow enough for the noise.
 SIGMA_W_AUTO_FACTOR = 1.0
-SIGMA_W_AUTO_RULE = ("sigma_w_arcsec = 1.0 x the effective PSF FWHM (sigma_w_arcsec: auto, "
-                     "--sigma-w auto)")
+SIGMA_W_AUTO_RULE = (f"sigma_w_arcsec = {SIGMA_W_AUTO_FACTOR} x the effective PSF FWHM "
+                     f"(sigma_w_arcsec: auto, --sigma-w auto)")
 
 
 @dataclasses.dataclass
