@@ -33,6 +33,7 @@ from bsm_ml.catalog import (
     STAR_N_SIGMA,
     STAR_SIZE_FLOOR,
     STAR_T_RATIO_MAX,
+    nearest_neighbour_arcsec,
     point_source,
     size_excess_sigma,
     star_candidate,
@@ -133,11 +134,17 @@ def main(argv=None) -> int:
               f"{np.std(zs):.3f}, median {np.median(zs):.3f}, percentiles 1/5/50/95/99 = "
               f"{np.round(np.percentile(zs, [1, 5, 50, 95, 99]), 2).tolist()}")
     snr = ns["snr_w"].to_numpy()
+    # Isolated stars (no other detection within 3") separate the noise from blends.
+    isolated = nearest_neighbour_arcsec(starry)[ns.index.to_numpy()] > 3.0
     for lo, hi in ((10, 30), (30, 100), (100, np.inf)):
-        zs = z[ns.is_star.to_numpy() & (snr > lo) & (snr <= hi)]
-        if len(zs) > 2:
-            print(f"  stars with {lo} < snr_w <= {hi}: n = {len(zs)}, mean {np.mean(zs):.3f}, "
-                  f"std {np.std(zs):.3f}, median {np.median(zs):.3f}")
+        for name, near in (("", np.ones(len(ns), bool)), (", isolated", isolated),
+                           (", neighbour within 3\"", ~isolated)):
+            zs = z[ns.is_star.to_numpy() & (snr > lo) & (snr <= hi) & near]
+            if len(zs) > 2:
+                p16, p50, p84 = np.percentile(zs, [15.865, 50, 84.135])
+                print(f"  stars with {lo} < snr_w <= {hi}{name}: n = {len(zs)}, mean "
+                      f"{np.mean(zs):.3f}, std {np.std(zs):.3f}, median {p50:.3f}, "
+                      f"(p84 - p16) / 2 {0.5 * (p84 - p16):.3f}")
     print(f"CPU time {time.process_time() - t0:.0f} s")
     return 0
 
