@@ -131,3 +131,8 @@ def test_predict_flags_corrected_chi_out_of_range(tmp_path, cat_path):
     flagged = (out["flags"].to_numpy() & bit) != 0
     np.testing.assert_array_equal(flagged, (corr > 1) | (raw > 1))
     assert flagged[wild].all() and not flagged[stale].any()
+    # The library gives a library user the same catalogue, flags included.
+    from bsm_ml.surrogate import apply_model
+    lib = apply_model(load(model_path), read_catalogue(in_path))
+    pd.testing.assert_frame_equal(lib.reset_index(drop=True), out.reset_index(drop=True),
+                                  check_dtype=False)

@@ -3,15 +3,16 @@
     bsm-ml predict MODEL CAT -o CAT2
 
 Applies a model to every row of CAT (all five mcal types) and writes CAT2 with ``b_sm_pred``,
-``b_sm`` set to it, and ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a``
-(section 3).
+``b_sm`` set to it, ``chi_corr1``, ``chi_corr2`` recomputed as ``chi_a - b_sm psm_aa p_a``
+(section 3) and the CHI_OUT_OF_RANGE flag recomputed for them: the library's
+``bsm_ml.surrogate.apply_model``.
 """
 
 from __future__ import annotations
 
 import sys
 
-__all__ = ["add_arguments", "run", "apply_model"]
+__all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser):
@@ -20,30 +21,11 @@ def add_arguments(parser):
     parser.add_argument("-o", "--output", required=True, help="corrected catalogue to write")
 
 
-def apply_model(model, cat):
-    """A copy of ``cat`` with b_sm_pred, b_sm and chi_corr1/2 from ``model``, and the
-    CHI_OUT_OF_RANGE flag recomputed for the new chi_corr (docs/formats.md, flags): a row the
-    model's b takes beyond |chi_corr| = 1 is flagged, and one it brings back (|chi| <= 1) is not."""
-    import numpy as np
-
-    from bsm_ml.calibrate.response import corrected_chi
-    from bsm_ml.catalog import FLAGS, chi_out_of_range
-    b = model.predict(cat)
-    out = cat.copy()
-    out["b_sm_pred"] = b
-    out["b_sm"] = b
-    out["chi_corr1"], out["chi_corr2"] = corrected_chi(cat, b)
-    bit = np.int64(FLAGS["CHI_OUT_OF_RANGE"])
-    out["flags"] = ((out["flags"].to_numpy(np.int64) & ~bit)
-                    | np.where(chi_out_of_range(out), bit, 0))
-    return out
-
-
 def run(args) -> int:
     import numpy as np
 
     from bsm_ml.catalog import read_catalogue, write_catalogue
-    from bsm_ml.surrogate import load
+    from bsm_ml.surrogate import apply_model, load
     from bsm_ml.surrogate.features import CHI_PAR_FEATURES
     model = load(args.model)
     cat = read_catalogue(args.catalogue)

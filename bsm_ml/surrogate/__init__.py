@@ -7,11 +7,13 @@ data-vs-simulation comparison) is the next stage, ``bsm_ml.validate``.
     X, y, w, groups = training_sample(catalogue)     # or the scikit-learn form:
     model = GBTBoost().fit(X, y, sample_weight=w)    # y = t / s, weight s
     b = model.predict(catalogue)                      # b per row, any mcal_type
+    corrected = apply_model(model, catalogue)         # b_sm, chi_corr, flags: bsm-ml predict
     save(model, "b_gbt.json"); model = load("b_gbt.json")
 
 NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
 """
 
+from .apply import apply_model
 from .base import training_sample
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
@@ -20,7 +22,7 @@ from .truth import psf_sign_truth
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
            "GBTBoost", "NNBoost", "save", "load", "ModelFormatError", "psf_sign_truth",
-           "training_sample"]
+           "training_sample", "apply_model"]
 
 
 def __getattr__(name):
