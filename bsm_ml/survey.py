@@ -164,7 +164,9 @@ def _manifest_rows(path: Path) -> list[tuple[str, dict]]:
     import yaml
 
     try:
-        text = path.read_text()
+        # utf-8-sig: a spreadsheet's CSV export often starts with a byte-order mark, which
+        # would otherwise become part of the first column's name.
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise ManifestError(f"{path}: cannot be read ({err})") from None
     if path.suffix.lower() in (".yaml", ".yml"):

@@ -108,6 +108,16 @@ def test_manifest_rows_resolve_paths_and_defaults(tmp_path):
     assert (a.exposure_id, b.exposure_id) == ("exp1", "exp2") and b.weight is None
 
 
+def test_manifest_from_a_spreadsheet_export_is_read(tmp_path):
+    # Before: the byte-order mark and CRLF line ends of a spreadsheet's CSV export made the
+    # first column "\ufeffimage", an unknown column.
+    path = tmp_path / "m.csv"
+    path.write_bytes(b"\xef\xbb\xbfimage,weight\r\nexp1.fits,exp1_wht.fits\r\n")
+    (row,) = read_manifest(path)
+    assert row.image == f"{tmp_path.resolve()}/exp1.fits"
+    assert row.weight == f"{tmp_path.resolve()}/exp1_wht.fits" and row.exposure_id == "exp1"
+
+
 def test_manifest_with_per_exposure_options_on_the_command_line_is_refused(sim, capsys):
     manifest = sim / "sim" / "night.csv"
     manifest.write_text(HEADER + "\n" + _row(EIDS[0]) + "\n")
