@@ -87,6 +87,15 @@ def test_selection_from_dict_and_yaml(tmp_path):
         Selection.from_dict({"mag_maxx": 24})
     with pytest.raises(ValueError, match="mag_min"):
         Selection(mag_min=25)
+    # Hand-typed YAML values of the wrong type are named, never taken as truthy strings.
+    for text, match in (("reject_stars: 'false'", "reject_stars must be a boolean"),
+                        ("star_n_sigma: three", "star_n_sigma must be a number"),
+                        ("snr_min: '10'", "snr_min must be a number"),
+                        ("mag_column: 3", "mag_column must be a string"),
+                        ("star_size_floor:", "star_size_floor must be a number")):
+        (tmp_path / "bad.yaml").write_text(text + "\n")
+        with pytest.raises(ValueError, match=f"bad.yaml: Selection: {match}"):
+            Selection.from_yaml(tmp_path / "bad.yaml")
 
 
 def test_corrected_chi_formula_and_stored_columns():

@@ -99,6 +99,20 @@ class Selection:
     star_size_floor: float = STAR_SIZE_FLOOR
 
     def __post_init__(self):
+        # A YAML selection is typed by hand: "false" (quoted) or "3" must not pass as a
+        # truthy string or fail later as an unnamed TypeError.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("mag_column", "snr_column", "star_cut"):
+                kind, ok = "string", isinstance(value, str)
+            elif f.name == "reject_stars":
+                kind, ok = "boolean (true or false)", isinstance(value, (bool, np.bool_))
+            else:
+                kind = "number"
+                ok = (isinstance(value, (int, float, np.integer, np.floating))
+                      and not isinstance(value, (bool, np.bool_)))
+            if not ok:
+                raise ValueError(f"Selection: {f.name} must be a {kind}, got {value!r}")
         if not self.mag_min < self.mag_max:
             raise ValueError(f"Selection: mag_min ({self.mag_min}) must be < mag_max "
                              f"({self.mag_max})")
