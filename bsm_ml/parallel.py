@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import functools
+import logging
 import multiprocessing
 import os
 import signal
@@ -31,7 +32,7 @@ from typing import Callable, Iterable, Iterator
 
 from threadpoolctl import threadpool_limits
 
-__all__ = ["map_units", "BACKENDS", "single_threaded"]
+__all__ = ["map_units", "BACKENDS", "single_threaded", "dask_setup"]
 
 
 def single_threaded(func: Callable) -> Callable:
@@ -123,17 +124,61 @@ def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = 
     pool.shutdown(wait=True)
 
 
-def _map_dask(func, units, *, jobs, scheduler, ordered):
-    from dask.distributed import Client, LocalCluster, as_completed
+def dask_setup(worker) -> None:
+    """Dask preload hook, run in each worker process of a ``local-dask`` cluster as it starts
+    (``LocalCluster(preload=["bsm_ml.parallel"])``): Ctrl-C is left to the parent, which stops
+    the workers itself, so the terminal shows no worker tracebacks. A worker exits when its
+    parent dies: Dask's nanny holds a pipe to it whose closing makes the worker leave at once."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    cluster = None
-    if scheduler == "local-dask":
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    else:
-        client = Client(scheduler)
+
+def _start_local_cluster(jobs):
+    """A LocalCluster of ``jobs`` single-threaded worker processes; returns (cluster, what to
+    pass to ``_release_signals``).
+
+    A Ctrl-C or SIGTERM while the cluster starts is recorded, not raised: raised inside Dask's
+    start it would leave workers Dask can no longer close cleanly (a traceback at exit).
+    ``_release_signals`` raises it once the cluster exists and can be closed.
+    """
+    from dask.distributed import LocalCluster
+    start = functools.partial(LocalCluster, n_workers=jobs, threads_per_worker=1,
+                              processes=True, dashboard_address=None,
+                              silence_logs=logging.CRITICAL, preload=["bsm_ml.parallel"])
+    if threading.current_thread() is not threading.main_thread():
+        return start(), None     # signal handlers belong to the main thread
+    received = []
+    handlers = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        cluster = start()
+    except BaseException:
+        _release_signals((handlers, received))
+        raise
+    return cluster, (handlers, received)
+
+
+def _release_signals(saved) -> None:
+    """Restore the handlers ``_start_local_cluster`` replaced, then deliver to them what it
+    recorded (so a Ctrl-C during the start is a KeyboardInterrupt here)."""
+    if saved is None:
+        return
+    handlers, received = saved
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+    for sig in dict.fromkeys(received):
+        signal.raise_signal(sig)
+
+
+def _map_dask(func, units, *, jobs, scheduler, ordered):
+    from dask.distributed import Client, as_completed
+
+    cluster = client = None
+    try:
+        if scheduler == "local-dask":
+            cluster, saved = _start_local_cluster(jobs)
+            _release_signals(saved)      # inside the try: the cluster is closed below
+        client = Client(cluster if cluster is not None else scheduler)
         futures = client.map(func, units, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         if ordered:
@@ -142,7 +187,16 @@ def _map_dask(func, units, *, jobs, scheduler, ordered):
         else:
             for fut in as_completed(futures):
                 yield index[fut.key], fut.result()
+    except BaseException:
+        if cluster is not None:
+            # An error, Ctrl-C or SIGTERM: end the local workers now rather than wait for the
+            # units they are running (Dask's own close waits seconds for them).
+            for child in multiprocessing.active_children():
+                if child.name.startswith("Dask Worker process"):
+                    child.terminate()
+        raise
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()

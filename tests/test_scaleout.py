@@ -280,3 +280,56 @@ def test_disk_full_is_one_line_and_leaves_no_temporary_file(exposures, tmp_path,
     (line,) = [ln for ln in err.splitlines() if "No space left on device" in ln]
     assert "part-f000000" in line and ".tmp" not in line
     assert not list(out.glob("part-*")) and not list(out.glob(".*.tmp"))
+
+
+def _descendants(pid):
+    out = []
+    for child in _children(pid):
+        out += [child] + _descendants(child)
+    return out
+
+
+@pytest.fixture(scope="module")
+def many_exposures(tmp_path_factory):
+    """40 small exposures: enough work that a run is still going well after its first unit."""
+    d = tmp_path_factory.mktemp("many")
+    for fid, seed, fcfg in SimConfig.from_dict({**SMALL, "n_fields": 20}).field_configs():
+        for exp in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
+            exp.write(d / f"{exp.exposure_id}.fits")
+    return d
+
+
+@pytest.mark.slow   # a LocalCluster takes 5-50 s to start on a busy 2-core machine
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM", "Ctrl-C"])
+def test_no_dask_worker_outlives_a_killed_parent(many_exposures, tmp_path, how):
+    """`metadetect --scheduler local-dask`: once its workers run units, killing the parent
+    (SIGKILL, SIGTERM, or Ctrl-C to the whole process group) leaves no process behind within a
+    few seconds, and SIGTERM and Ctrl-C stop with the one-line message, no traceback."""
+    pytest.importorskip("dask.distributed")
+    out = tmp_path / "cat.parquet"
+    proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect",
+                             str(many_exposures), "-o", str(out), "--jobs", "2", "--scheduler",
+                             "local-dask", "--no-progress"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 180
+    while not list(out.glob("part-*.parquet")):           # the workers are running units
+        assert proc.poll() is None and time.time() < deadline, "no unit finished"
+        time.sleep(0.05)
+    workers = _descendants(proc.pid)
+    assert len(workers) >= 2
+    t0 = time.time()
+    if how == "Ctrl-C":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(getattr(signal, how))
+    _, err = proc.communicate(timeout=60)
+    stop_s = time.time() - t0
+    deadline = time.time() + 10
+    while any(_alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers), "a worker survived its parent"
+    assert len(_parts(out)) < 40, "the run finished before it was killed: nothing was tested"
+    if how != "SIGKILL":
+        # About 2 s on a machine at load 15; the bound leaves room for a busier one.
+        assert proc.returncode == 130 and stop_s < 15, (proc.returncode, stop_s)
+        assert b"Traceback" not in err and b"interrupted" in err, err.decode()[-2000:]
