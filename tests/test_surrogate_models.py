@@ -256,3 +256,20 @@ def test_training_domain_is_recorded_and_checked(small):
     other = cat.assign(sigma_w_arcsec=0.3)
     with pytest.warns(UserWarning, match=r"100.0% of \d+ rows have sigma_w_arcsec \['0.3'\]"):
         m.predict(other)
+
+
+def test_nn_too_small_a_catalogue_is_the_scalar():
+    """With shape noise, the ~1950-row training split of 3000 rows is smaller than one region
+    resolving b to 0.1 (~2300 rows here): the network is the scalar b_sm of all rows,
+    untrained, and says why; with
+    per-galaxy truth (little noise) the same rows are enough and it trains."""
+    cat, _ = boost_catalogue(np.random.default_rng(12), 3000)
+    with pytest.warns(UserWarning, match="too small to learn"):
+        m = NNBoost().fit_catalogue(cat)
+    t, s, _ = null_target(cat[training_rows(cat)])
+    keep = s > 0
+    assert m.best_epoch_ == -1 and m.metrics_["scalar_fallback"]
+    assert m.baseline_ == pytest.approx(np.sum(t[keep]) / np.sum(s[keep]), rel=1e-6)
+    truth, _ = boost_catalogue(np.random.default_rng(12), 3000, truth_noise=0.01)
+    m2 = NNBoost(mode="simulation", max_epochs=2).fit_catalogue(truth)
+    assert m2.n_epochs_ >= 1

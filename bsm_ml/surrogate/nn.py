@@ -13,7 +13,9 @@ quadratic form in b). Groups must hold many galaxies (~1e3): the sum inside the 
 imposes the unweighted null condition; single-galaxy groups would give ordinary least squares.
 Early stopping monitors the same loss on a held-out split, with fixed groups: ``n_val_bins``
 quantile bins of each feature in turn (the binned null test of the acceptance criteria); the
-best epoch's weights are kept. Training is deterministic for a given ``random_state`` (seeded
+best epoch's weights are kept. A boost model whose training split is smaller than one region
+that resolves b to ``gbt.AUTO_DELTA_B`` (the trees' smallest leaf, from the noise of the target)
+is not trained: it is the scalar b_sm, with the reason in the fit's warning. Training is deterministic for a given ``random_state`` (seeded
 generators, ``deterministic=True``); it runs on the GPU when one is present
 (``accelerator="auto"``) and leaves no files behind.
 """
@@ -30,6 +32,7 @@ import numpy as np
 import torch
 
 from .base import BoostModel
+from .gbt import AUTO_DELTA_B, auto_min_samples_leaf
 from .loss import group_null_loss_torch, null_scalar
 
 __all__ = ["NNBoost"]
@@ -247,6 +250,9 @@ class NNBoost(BoostModel):
 
         tr, va = split
         t, s = y * w, w
+        n_region = auto_min_samples_leaf(t[tr], s[tr])
+        if self.schema_features_ and n_region > len(tr):     # boost models only
+            return self._scalar_only(F, t, s, tr, n_region)
         with _quiet_deterministic(self.n_threads):
             pl.seed_everything(self.random_state, verbose=False)
             net = BoostNet(F.shape[1], tuple(self.hidden))
@@ -289,6 +295,26 @@ class NNBoost(BoostModel):
         self.n_epochs_ = trainer.current_epoch
         return {"budget": int(self.max_epochs), "stopped_at": best.best_epoch + 1,
                 "run": int(trainer.current_epoch), "unit": "epochs"}
+
+    def _scalar_only(self, F, t, s, tr, n_region):
+        """The scalar b_sm of all rows, without training, for a training split smaller than one
+        region that resolves b to ``gbt.AUTO_DELTA_B`` (the trees' smallest leaf): in
+        cross-validation by fields the network did no better than the scalar there, and better
+        from the size where this rule lets it train (models/README.md, "Defaults"). A generic
+        regressor (unnamed features) always trains."""
+        net = BoostNet(F.shape[1], tuple(self.hidden))
+        std = F[tr].std(axis=0)
+        net.mean.copy_(torch.as_tensor(F[tr].mean(axis=0)))
+        net.std.copy_(torch.as_tensor(np.where(std > 0, std, 1.0)))
+        net.baseline.fill_(null_scalar(t, s))
+        self.net_ = net.eval()
+        self.baseline_ = float(net.baseline)
+        self.best_epoch_ = -1
+        self.n_epochs_ = 0
+        return {"budget": int(self.max_epochs), "stopped_at": 0, "run": 0, "unit": "epochs",
+                "reason": f"a region resolving b to {AUTO_DELTA_B:g} needs {n_region} rows and "
+                          f"the training split has {len(tr)}: the catalogue is too small to "
+                          "learn b(x) from"}
 
     def _predict_features(self, F):
         with torch.no_grad():
