@@ -114,7 +114,7 @@ def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
 
 
 def test_gbt_predict_equals_an_independent_walk(small):
-    """The numpy evaluator (lookup tables of the comparisons) equals a plain-Python walk of
+    """The tree evaluator (bsm_ml.surrogate.trees, compiled) equals a plain-Python walk of
     the stored node arrays, in the same summation order, bit for bit."""
     cat, _ = small
     m = GBTBoost(min_samples_leaf=1000).fit_catalogue(cat)

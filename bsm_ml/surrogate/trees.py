@@ -241,11 +241,18 @@ def _kernel():
                 acc[i] = baseline
             for k in range(bits.shape[0]):
                 if bits[k] >= 0:
-                    for i in range(m):
-                        code[i] = 0
-                    for j in range(bits[k]):
-                        t = cmp_threshold[cmp_start[k] + j]
-                        x = Xt[cmp_feature[cmp_start[k] + j], a:a + m]
+                    c = cmp_start[k]
+                    if bits[k] == 0:
+                        for i in range(m):
+                            code[i] = 0
+                    else:      # the first comparison sets the code (one pass less)
+                        t = cmp_threshold[c]
+                        x = Xt[cmp_feature[c], a:a + m]
+                        for i in range(m):
+                            code[i] = np.int32(1) if x[i] <= t else np.int32(0)
+                    for j in range(1, bits[k]):
+                        t = cmp_threshold[c + j]
+                        x = Xt[cmp_feature[c + j], a:a + m]
                         w = np.int32(1) << j
                         # a sum of selected powers of two, not a conditional store: the loop
                         # then compiles to SIMD compares and adds
