@@ -126,6 +126,11 @@ def _first_internal(h):
     (lambda h: h.__setitem__("baseline", "1.0"), "baseline"),
     (lambda h: h.__setitem__("features", ["mag_w"] * len(h["features"])), "repeats"),
     (lambda h: h.__setitem__("features", h["features"][:-1] + ["chi_par"]), "chi_par"),
+    # a training selection predict() cannot apply (a TypeError at predict time before)
+    (lambda h: h["domain"].__setitem__("selection", {"mag_minn": 20}), "domain: selection"),
+    (lambda h: h["domain"].__setitem__("selection", {"reject_stars": "yes"}),
+     "domain: selection: Selection: reject_stars must be a boolean"),
+    (lambda h: h["domain"].__setitem__("selection", [20, 24.5]), "selection must be a mapping"),
 ])
 def test_tampered_tree_files_are_refused(gbt_file, edit, message):
     _rewrite(gbt_file, header=edit)

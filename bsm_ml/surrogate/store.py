@@ -38,6 +38,7 @@ import numpy as np
 
 from bsm_ml.atomic import write_bytes_atomic
 
+from ..calibrate.selection import Selection
 from .base import B_ABS_MAX
 from .features import FEATURE_SCHEMA, FEATURES, check_features
 from .gbt import GBTBoost
@@ -157,6 +158,15 @@ def _check_header(header):
                 for v in ranges.values())):
             raise ValueError("domain: feature ranges must be [min, max] of finite numbers for "
                              "exactly the model's features")
+        selection = domain.get("selection") if isinstance(domain, dict) else None
+        if selection is not None:
+            # predict() applies it to judge the training range: a bad one must fail here
+            if not isinstance(selection, dict):
+                raise ValueError(f"domain: selection must be a mapping, got {selection!r}")
+            try:
+                Selection.from_dict(selection)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"domain: selection: {err}") from None
 
 
 def _build(cls, config):
