@@ -333,3 +333,51 @@ def test_no_dask_worker_outlives_a_killed_parent(many_exposures, tmp_path, how):
         # About 2 s on a machine at load 15; the bound leaves room for a busier one.
         assert proc.returncode == 130 and stop_s < 15, (proc.returncode, stop_s)
         assert b"Traceback" not in err and b"interrupted" in err, err.decode()[-2000:]
+
+
+@pytest.mark.slow   # starts a Dask cluster (5-30 s on a busy 2-core machine)
+def test_killed_client_of_an_external_scheduler_leaves_no_queued_work(many_exposures, tmp_path):
+    """`metadetect --scheduler tcp://...` (the multi-machine path): the workers belong to the
+    cluster and stay up when the command is killed, but the scheduler forgets the killed run's
+    units at once; only the unit already running finishes (and writes its part atomically)."""
+    import logging
+
+    dd = pytest.importorskip("dask.distributed")
+    cluster = dd.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                              dashboard_address=None, silence_logs=logging.CRITICAL)
+    client = dd.Client(cluster)
+    try:
+        out = tmp_path / "cat.parquet"
+        proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect",
+                                 str(many_exposures), "-o", str(out), "--scheduler",
+                                 cluster.scheduler_address, "--no-progress"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 180
+        while not list(out.glob("part-*.parquet")):
+            assert proc.poll() is None and time.time() < deadline, "no unit finished"
+            time.sleep(0.05)
+        workers = list(client.scheduler_info()["workers"])
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        n_killed = len(_parts(out))
+
+        def n_tasks():
+            return client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+
+        def n_running():
+            return sum(client.run(lambda dask_worker: len(dask_worker.state.executing)).values())
+
+        deadline = time.time() + 10
+        while n_tasks() and time.time() < deadline:
+            time.sleep(0.05)
+        assert n_tasks() == 0, "the scheduler kept the killed run's units"
+        deadline = time.time() + 120
+        while n_running() and time.time() < deadline:    # the unit in flight runs to its end
+            time.sleep(0.1)
+        n_done = len(_parts(out))
+        time.sleep(5)                                    # a queued unit would start and finish
+        assert len(_parts(out)) == n_done <= n_killed + 1 < 40
+        assert list(client.scheduler_info()["workers"]) == workers   # the cluster's, still up
+    finally:
+        client.close()
+        cluster.close()
