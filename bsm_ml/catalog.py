@@ -275,24 +275,29 @@ def star_candidate(cat: pd.DataFrame, source: str = "catalogue",
 def t_ratio_err(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
     """The pixel-noise error of T_ratio for a point source (docs/method.md 5.8):
 
-        sigma(T_ratio) = sqrt(2 s^4 - 2 T* s^2 + T*^2) / (snr_w T*),
+        sigma(T_ratio) = sqrt(F (2 s^4 - 2 T* s^2 + T*^2)) / (snr_w T*),
 
     with s = sigma_w_arcsec / pixel_scale and T* = psf_T_pix2 (pixel^2): the linear error of
-    T = S[W r^2 I] / S[W I] under white noise, whose pixel sums are replaced by their integrals.
+    T = S[W r^2 I] / S[W I] under white noise, whose pixel sums are replaced by their integrals,
+    times sqrt(F), F = ``T_noise_factor`` the cell's correlation factor of that error in the
+    MetaCalibration noise (``bsm_ml.metadetect.pipeline.size_noise_factor``; F = 1, the
+    white-noise error, for catalogues without the column, written before 2026-12-17).
     NaN where snr_w is not positive."""
     require_columns(cat, ("psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"), source)
     t_psf, snr, sigma_w, scale = (cat[c].to_numpy(float, na_value=np.nan) for c in (
         "psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"))
+    factor = (cat["T_noise_factor"].to_numpy(float, na_value=np.nan)
+              if "T_noise_factor" in cat.columns else 1.0)
     s2 = (sigma_w / scale) ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.sqrt(2 * s2**2 - 2 * t_psf * s2 + t_psf**2) / (snr * t_psf)
+        err = np.sqrt(factor * (2 * s2**2 - 2 * t_psf * s2 + t_psf**2)) / (snr * t_psf)
     return np.where(snr > 0, err, np.nan)
 
 
 def size_excess_sigma(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
     """(T_ratio - 1) / sigma(T_ratio): the size excess over the PSF at the row's position in
     units of its noise error (:func:`t_ratio_err`); mean 0 and variance 1 for a point source
-    in white noise to first order in 1 / snr_w (docs/method.md 5.8)."""
+    to first order in 1 / snr_w (docs/method.md 5.8)."""
     with np.errstate(invalid="ignore"):
         return (t_ratio(cat, source) - 1.0) / t_ratio_err(cat, source)
 

@@ -133,3 +133,57 @@ def test_t_ratio_error_needs_its_columns_and_is_undefined_without_signal():
     assert point_source(cat).tolist() == [True, False]
     with pytest.raises(CatalogueError, match="snr_w"):
         t_ratio_err(cat.drop(columns="snr_w"), "cat.parquet")
+    # The cell's correlation factor of the size's noise scales the variance: F = 1.44.
+    assert t_ratio_err(cat.assign(T_noise_factor=1.44))[0] == pytest.approx(
+        1.2 * np.sqrt(117.0) / 30.0, rel=1e-12)
+
+
+def test_size_excess_of_a_point_source_in_metacalibration_noise_is_unit_normal():
+    """Stars through the ground set-up's MetaCalibration (Moffat beta = 2, FWHM 0.7", 0.2"
+    pixels, sigma_w = 0.6"), the noshear image with its rotated noise-fix image, measured
+    against the reconvolution PSF: with the cell's ``T_noise_factor`` (docs/method.md 5.8)
+    (T_ratio - 1) / sigma(T_ratio) has standard deviation 1 within 4 of its error
+    (1/sqrt(2N)); the white-noise error (factor 1) is too small by sqrt(F) ~ 1.14."""
+    import galsim
+
+    from bsm_ml.catalog import size_excess_sigma
+    from bsm_ml.measure import measure_psf, measure_stamps
+    from bsm_ml.metadetect.metacal import MetacalOperator
+    from bsm_ml.metadetect.pipeline import fixed_weight_snr, size_noise_factor
+
+    scale, sigma_w, sp, nper, n_images = 0.2, 0.6, 40, 6, 50
+    optics = galsim.Moffat(beta=2.0, fwhm=0.7).shear(g1=0.03)
+    eff = galsim.Convolve(optics, galsim.Pixel(scale)).drawImage(
+        nx=41, ny=41, scale=scale, method="no_pixel").array
+    op = MetacalOperator(eff / eff.sum(), scale, scale, pad=8)
+    t_psf = measure_psf(op.psf_meta_image, psf_pixel_scale=scale, image_pixel_scale=scale,
+                        sigma_w_arcsec=sigma_w)["psf_T_pix2"]
+    factor = size_noise_factor(op, sigma_w / scale, t_psf)
+    rng = np.random.default_rng(21)
+    offsets = rng.uniform(-0.5, 0.5, (nper * nper, 2))
+    clean = np.zeros((sp * nper, sp * nper))
+    for k, (ox, oy) in enumerate(offsets):      # snr_w ~ 60 in the post-fix noise
+        i, j = divmod(k, nper)
+        clean[sp * i:sp * (i + 1), sp * j:sp * (j + 1)] = optics.withFlux(700.0).drawImage(
+            nx=sp, ny=sp, scale=scale, offset=(ox, oy)).array
+    star = op.apply(clean, "noshear")
+    stamps, pixel_var = [], []
+    for _ in range(n_images):
+        science, fix = rng.normal(0.0, 1.0, (2,) + clean.shape)
+        noise = op.apply(science, "noshear") + np.rot90(op.apply(np.rot90(fix), "noshear"), -1)
+        pixel_var.append(np.var(noise))
+        stamps.append((star + noise).reshape(nper, sp, nper, sp).transpose(0, 2, 1, 3)
+                      .reshape(-1, sp, sp))
+    centres = np.tile(offsets + sp // 2, (n_images, 1))
+    shapes = measure_stamps(np.concatenate(stamps), pixel_scale=scale, sigma_w_arcsec=sigma_w,
+                            centres=centres)
+    assert (shapes["flags"] == 0).all()
+    cat = shapes.assign(psf_T_pix2=t_psf, sigma_w_arcsec=sigma_w, pixel_scale=scale,
+                        snr_w=fixed_weight_snr(shapes, np.mean(pixel_var), sigma_w / scale),
+                        T_noise_factor=factor)
+    n = len(cat)
+    z = size_excess_sigma(cat)
+    assert 40 < np.median(cat["snr_w"]) < 90
+    assert abs(z.std() - 1) < 4 / np.sqrt(2 * n), z.std()      # measured 1.005 (n = 1800)
+    white = size_excess_sigma(cat.drop(columns="T_noise_factor"))
+    assert white.std() - 1 > 6 / np.sqrt(2 * n), white.std()   # measured 1.154 (F = 1.317)

@@ -345,3 +345,40 @@ def test_direct_psf_transform_gives_the_table_operator():
             g_table[plus] / g_table[minus], rel=1e-5)
     with pytest.raises(MetacalError, match="psf_transform"):
         MetacalOperator(psf, PIX / 5, PIX, psf_transform="fft")
+
+
+def _ground_psf():
+    """The ground set-up's PSF (Moffat beta = 2, FWHM 0.7") with its pixel, at 0.2" pixels."""
+    arr = galsim.Convolve(galsim.Moffat(beta=2.0, fwhm=0.7).shear(g1=0.03),
+                          galsim.Pixel(0.2)).drawImage(nx=41, ny=41, scale=0.2,
+                                                       method="no_pixel").array
+    return arr / arr.sum()
+
+
+def test_size_noise_factor_is_the_variance_of_the_size_statistic_in_pure_noise():
+    """``size_noise_factor`` (docs/method.md 5.8) against Monte Carlo: white noise through the
+    noshear map plus the 90-degree rotated noise-fix image (4.5), the size's linear response
+    a = W (r^2 - T*) summed at 36 well separated points per image; var(L) / (the images'
+    measured pixel variance x sum a^2) equals the factor within 4 of its error (sqrt(2 / N)
+    relative), and differs from the white-noise value 1 by far more."""
+    from bsm_ml.metadetect.pipeline import size_noise_factor
+
+    scale, s, t_psf = 0.2, 3.0, 6.0          # sigma_w = 0.6"; T* about the PSF's (pixel^2)
+    op = MetacalOperator(_ground_psf(), scale, scale, step=STEP, pad=8)
+    factor = size_noise_factor(op, s, t_psf)
+    sp, nper, n_images = 40, 6, 60
+    y, x = np.indices((sp, sp)) - sp // 2
+    a = np.exp(-(x**2 + y**2) / (2 * s * s)) * (x**2 + y**2 - t_psf)
+    rng = np.random.default_rng(8)
+    sums, pixel_var = [], []
+    for _ in range(n_images):
+        science, fix = rng.normal(0.0, 1.0, (2, sp * nper, sp * nper))
+        image = op.apply(science, "noshear") + np.rot90(op.apply(np.rot90(fix), "noshear"), -1)
+        cells = image.reshape(nper, sp, nper, sp).transpose(0, 2, 1, 3)
+        sums.append(np.sum(cells * a, axis=(2, 3)).ravel())
+        pixel_var.append(np.var(image[sp:-sp, sp:-sp]))
+    n = nper * nper * n_images
+    ratio = np.var(np.concatenate(sums)) / (np.mean(pixel_var) * np.sum(a * a))
+    err = ratio * np.sqrt(2.0 / n)
+    assert abs(ratio - factor) < 4 * err, (ratio, err, factor)   # measured 1.30 +- 0.04 against 1.318
+    assert factor - 1 > 5 * err

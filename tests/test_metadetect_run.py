@@ -273,6 +273,11 @@ def test_unflagged_rows_of_a_run_are_usable():
     cat = run(exp, rng=np.random.default_rng(1))
     good = cat[cat["flags"] == 0]
     assert len(good) and (good.snr > 0).all() and (good.r_half_arcsec > 0).all()
+    # The size's noise factor of the exposure's one operator on every row (docs/method.md 5.8).
+    from bsm_ml.metadetect.pipeline import metacal_operator, size_noise_factor
+    want = size_noise_factor(metacal_operator(exp, MetadetectConfig()), 0.2 / SCALE,
+                             cat.psf_T_pix2.iloc[0])
+    np.testing.assert_array_equal(cat.T_noise_factor, want)
     for _, t in good.groupby("mcal_type"):
         d = np.hypot(t.x.to_numpy()[:, None] - t.x.to_numpy(), t.y.to_numpy()[:, None]
                      - t.y.to_numpy())
@@ -404,3 +409,5 @@ def test_local_psf_operators_give_the_catalogue_of_table_built_operators(monkeyp
     for key in ("chi1", "chi2", "chi_corr1", "chi_corr2", "psm11", "p1", "psf_chi1"):
         np.testing.assert_allclose(fast[key], table[key], rtol=0, atol=1e-6, err_msg=key)
     np.testing.assert_allclose(fast.snr_w, table.snr_w, rtol=1e-3)
+    # The size's noise factor from the cell-shaped kernels and from the default shape.
+    np.testing.assert_allclose(fast.T_noise_factor, table.T_noise_factor, rtol=1e-3)

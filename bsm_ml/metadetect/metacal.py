@@ -646,6 +646,22 @@ class MetacalOperator:
             self._impulse[key] = float(np.mean(gains))
         return self._impulse[key]
 
+    def linear_noise_factor(self, weights) -> float:
+        """How much the noise of the noshear image correlates for the linear statistic
+        L = sum_i w_i O_i (docs/method.md 5.8):
+
+            var(L) / (sigma_O^2 sum_i w_i^2) = sum_j (O^T w)_j^2 / (G sum_i w_i^2)
+
+        for white input noise, with sigma_O^2 = G var_in the image's pixel variance
+        (:meth:`noise_gain`): 1 for white output noise. The noshear map is a convolution whose
+        impulse response h has |h^| = |h~^|, so |O^T w| = |O w| for a ``weights`` array that
+        holds the pattern with room for the response around it (the output is cut to its
+        shape). The 90-degree rotated noise-fix image adds the same for a pattern symmetric
+        under that rotation, so the ratio holds for the post-fix noise too."""
+        w = np.asarray(weights, dtype=np.float64)
+        return float(np.sum(self.apply(w, "noshear") ** 2)
+                     / (self.noise_gain("noshear") * np.sum(w ** 2)))
+
     def _gains_in(self, shape, mcal_type: str, offsets) -> list:
         """The sums of squares of :meth:`noise_gain` from a unit pixel at the centre of an
         image of ``shape``: its fine-grid response, resampled where the pixels around the unit

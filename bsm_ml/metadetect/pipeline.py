@@ -47,7 +47,8 @@ from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate_many
 from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
-           "quality_flags", "Cell", "CellPSF", "cell_psf", "PSF_COLUMNS", "PSF_EVALUATIONS",
+           "quality_flags", "Cell", "CellPSF", "cell_psf", "size_noise_factor", "PSF_COLUMNS",
+           "PSF_EVALUATIONS",
            "check_weight_width", "flag_radius_pix", "WEIGHT_WIDTH_MIN_PIX",
            "WEIGHT_WIDTH_MIN_PSF_FWHM", "weight_width", "SIGMA_W_AUTO_FACTOR",
            "SIGMA_W_AUTO_RULE", "check_sky_level"]
@@ -302,18 +303,45 @@ class Cell(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class CellPSF:
-    """The MetaCalibration operator of a cell and the KSB quantities of its reconvolution PSF
-    (``PSF_COLUMNS``, image pixels; bsm_ml.measure.measure_psf)."""
+    """The MetaCalibration operator of a cell, the KSB quantities of its reconvolution PSF
+    (``PSF_COLUMNS``, image pixels; bsm_ml.measure.measure_psf) and the correlation factor of
+    the size's noise (``T_noise_factor``, :func:`size_noise_factor`): the per-cell columns."""
 
     operator: MetacalOperator
     columns: dict
+
+
+def size_noise_factor(operator: MetacalOperator, s_pix: float, t_psf_pix2: float,
+                      shape=None) -> float:
+    """``T_noise_factor``: the variance of a point source's fixed-weight size T in the
+    correlated noise of the cell's MetaCalibration images over its white-noise value at the
+    same pixel variance (docs/method.md 5.8): the operator's
+    :meth:`~bsm_ml.metadetect.metacal.MetacalOperator.linear_noise_factor` of the size's
+    linear response a = W(r) (r^2 - T*), W the weight of width ``s_pix`` (pixels), T* =
+    ``t_psf_pix2`` (pixel^2), centred in an array of ``shape`` (default: the pattern out to
+    6 s plus four paddings of the operator for its response).
+
+    One number per operator, from the noshear map: a per-type value would move with the
+    MetaCalibration step (the size cut would respond to it, not to a true shear)."""
+    if shape is None:
+        half = int(np.ceil(6 * s_pix)) + 4 * operator.pad
+        shape = (2 * half + 1, 2 * half + 1)
+    y, x = np.indices(shape)
+    r2 = (x - shape[1] // 2) ** 2 + (y - shape[0] // 2) ** 2
+    return operator.linear_noise_factor(np.exp(-r2 / (2 * s_pix**2)) * (r2 - t_psf_pix2))
+
+
+def _cell_columns(operator: MetacalOperator, meta: dict, s_pix: float, shape=None) -> dict:
+    """The per-cell columns of the rows: ``PSF_COLUMNS`` and ``T_noise_factor``."""
+    return {**{k: meta[k] for k in PSF_COLUMNS},
+            "T_noise_factor": size_noise_factor(operator, s_pix, meta["psf_T_pix2"], shape)}
 
 
 @functools.lru_cache(maxsize=8)
 def _exposure_cell_psf(operator: MetacalOperator, pixel_scale: float, sigma_w: float) -> CellPSF:
     psf = measure_psf(operator.psf_meta_image, psf_pixel_scale=operator.psf_pixel_scale,
                       image_pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w)
-    return CellPSF(operator, {k: psf[k] for k in PSF_COLUMNS})
+    return CellPSF(operator, _cell_columns(operator, psf, sigma_w / pixel_scale))
 
 
 #: Local-PSF operators kept per process: the cells of a few exposures (matched variants and
@@ -339,7 +367,7 @@ def _local_cell_psf(psf_bytes: bytes, psf_shape, psf_pixel_scale, pixel_scale, s
     meta = measure_psf(operator.psf_meta_image, psf_pixel_scale=psf_pixel_scale,
                        image_pixel_scale=pixel_scale, sigma_w_arcsec=sigma_w)
     operator.release_psf_table()
-    return CellPSF(operator, {k: meta[k] for k in PSF_COLUMNS})
+    return CellPSF(operator, _cell_columns(operator, meta, sigma_w / pixel_scale, cell_shape))
 
 
 def cell_psf(exposure: Exposure, cfg: "MetadetectConfig", sigma_w: float,
