@@ -390,7 +390,7 @@ def test_null_rejection_rate_over_100_pairs():
 
 
 @pytest.mark.slow
-def test_issue_size_mismatch_at_3e5():
+def test_size_mismatch_at_3e5():
     """Two catalogues of 3e5 rows, the data's b with an extra 0.6 (r_half - 0.3") over
     r_half 0.1-0.7", the default trees: the size feature drives a difference at p < 1e-6 or
     the report's minimum detectable Delta b in the size bins is above the injected one (the

@@ -266,7 +266,7 @@ def boost(cat, *, selection: Selection | None = None, n_boot: int = 500,
         else:
             name = k
         if not np.isfinite(v[0]):
-            reasons.setdefault(name, "not finite (no PSF anisotropy?)")
+            reasons.setdefault(name, "not finite: no PSF anisotropy to fix it?")
             reasons[name + "_err"] = reasons[name]
         elif why:
             reasons[name + "_err"] = why

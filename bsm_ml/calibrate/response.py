@@ -453,7 +453,7 @@ def resampling_weights(method: str, n_units: int, n_boot: int,
 
 
 def error_with_reason(x: np.ndarray, n_units: int, unit: str = "field",
-                                method: str = "bootstrap"):
+                      method: str = "bootstrap"):
     """The error of replicates ``x`` (axis 0; replicate 0 the estimate) and, where it is
     undefined (NaN), why: returns (error, reason), reason an object array of str ('' where
     the error is defined); a float and a str for replicates of a scalar. ``method``: how the
