@@ -344,10 +344,13 @@ def _exposure_cell_psf(operator: MetacalOperator, pixel_scale: float, sigma_w: f
     return CellPSF(operator, _cell_columns(operator, psf, sigma_w / pixel_scale))
 
 
-#: Local-PSF operators kept per process: the cells of a few exposures (matched variants and
-#: the fields of a grid share cell positions, hence PSFs). Each holds its kernels for the cell
-#: shape (~2 MB), which give its noise gains too.
-_LOCAL_OPERATORS = 256
+#: Local-PSF operators kept per process: more than the 296 object cells of a 1000^2 exposure
+#: (matched variants and the fields of a grid share cell positions, hence PSFs, and a smaller
+#: cache evicts every operator before the next variant reuses it). Each entry holds ~1.9 MB
+#: for a 255^2 PSF image and 67-pixel cells (measured with tracemalloc: its kernels for the
+#: cell shape, which give its noise gains too, 0.9 MB; the PSF image, a view of the key's
+#: bytes, and the reconvolution PSF, 0.5 MB each): up to ~1 GB per process when full.
+_LOCAL_OPERATORS = 512
 
 
 @functools.lru_cache(maxsize=_LOCAL_OPERATORS)
