@@ -15,7 +15,9 @@ count the stars in the selected sample (diagnostics; the estimators never match)
     python training/diagnostics/star_cut.py --setup euclid --n-fields 12 --image-size 500
 
 ``--save DIR`` writes the two catalogues as Parquet, ``--load DIR`` analyses saved ones again
-(other cuts) without simulating.
+(other cuts) without simulating. ``--stars-only`` simulates the star fields with the galaxy
+grid spaced wider than the field (no galaxy light near the stars) and prints only the stars'
+size statistics: the noise of the size without neighbours, detected or not.
 """
 
 from __future__ import annotations
@@ -50,10 +52,14 @@ def _is_star(cat: pd.DataFrame, truth: pd.DataFrame, radius_pix: float = 1.5) ->
     return truth["star"].to_numpy(bool)[j] & (d < radius_pix)
 
 
-def catalogues(config: dict, star_density: float):
-    """(catalogue without stars, catalogue with stars) of the same fields."""
+#: Galaxy grid step of ``--stars-only`` (arcsec): wider than any field here, so no galaxy.
+STARS_ONLY_GRID_ARCSEC = 1000.0
+
+
+def catalogues(config: dict, densities):
+    """The catalogues of the same fields with each of the star ``densities`` (per arcmin^2)."""
     out = []
-    for density in (0.0, star_density):
+    for density in densities:
         cfg = SimConfig.from_dict({**config, "star_density_arcmin2": density})
         parts = []
         for fid, seed, fcfg in cfg.field_configs():
@@ -80,15 +86,25 @@ def main(argv=None) -> int:
                    help=f"floor of the sigma cut (default {STAR_SIZE_FLOOR})")
     p.add_argument("--save", type=Path, help="write the two catalogues to this directory")
     p.add_argument("--load", type=Path, help="read the two catalogues from this directory")
+    p.add_argument("--stars-only", action="store_true",
+                   help="fields without galaxies: the stars' size statistics only")
     args = p.parse_args(argv)
     t0 = time.process_time()
     config = {"setup": args.setup, "image_size": args.image_size, "n_fields": args.n_fields,
               "seed": args.seed, "variants": ["shear_sign", "rotation"]}
+    if args.stars_only:
+        (starry,) = catalogues({**config, "grid_spacing_arcsec": STARS_ONLY_GRID_ARCSEC},
+                               (args.star_density,))
+        print(f"{args.setup}, {args.n_fields} fields of {args.image_size}^2 pixels x 4 variants, "
+              f"stars {args.star_density}/arcmin^2, no galaxies")
+        star_statistics(starry)
+        print(f"CPU time {time.process_time() - t0:.0f} s")
+        return 0
     names = ("no_stars.parquet", "stars.parquet")
     if args.load:
         plain, starry = (pd.read_parquet(args.load / n) for n in names)
     else:
-        plain, starry = catalogues(config, args.star_density)
+        plain, starry = catalogues(config, (0.0, args.star_density))
     if args.save:
         args.save.mkdir(parents=True, exist_ok=True)
         for n, c in zip(names, (plain, starry)):
@@ -122,14 +138,26 @@ def main(argv=None) -> int:
               f"{err(r['m']):8.1e} {r['m'][0] - ref['m'][0]:10.3e} {err(r['m'] - ref['m']):8.1e} "
               f"{r['c1'][0]:10.3e} {err(r['c1']):8.1e} {r['c1'][0] - ref['c1'][0]:10.3e} "
               f"{err(r['c1'] - ref['c1']):8.1e}")
-    ns = starry[(starry.mcal_type == "noshear") & select(starry, sel)]
+    star_statistics(starry)
+    print(f"CPU time {time.process_time() - t0:.0f} s")
+    return 0
+
+
+def star_statistics(starry: pd.DataFrame) -> None:
+    """Print T_ratio and (T_ratio - 1) / sigma(T_ratio) of the selected noshear stars and
+    galaxies, and of the stars by snr_w, isolated or not."""
+    ns = starry[(starry.mcal_type == "noshear") & select(starry, Selection())]
     t = ns["T_pix2"] / ns["psf_T_pix2"]
     for name, g in ((" stars", t[ns.is_star]), (" galaxies", t[~ns.is_star])):
+        if len(g) == 0:
+            continue
         print(f"T_ratio of selected{name}: n = {len(g)}, percentiles 1/5/50/95/99 = "
               f"{np.round(np.percentile(g, [1, 5, 50, 95, 99]), 3).tolist()}")
     z = size_excess_sigma(ns)
     for name, keep in ((" stars", ns.is_star.to_numpy()), (" galaxies", ~ns.is_star.to_numpy())):
         zs = z[keep]
+        if len(zs) == 0:
+            continue
         print(f"(T_ratio - 1) / sigma of selected{name}: mean {np.mean(zs):.3f}, std "
               f"{np.std(zs):.3f}, median {np.median(zs):.3f}, percentiles 1/5/50/95/99 = "
               f"{np.round(np.percentile(zs, [1, 5, 50, 95, 99]), 2).tolist()}")
@@ -145,8 +173,6 @@ def main(argv=None) -> int:
                 print(f"  stars with {lo} < snr_w <= {hi}{name}: n = {len(zs)}, mean "
                       f"{np.mean(zs):.3f}, std {np.std(zs):.3f}, median {p50:.3f}, "
                       f"(p84 - p16) / 2 {0.5 * (p84 - p16):.3f}")
-    print(f"CPU time {time.process_time() - t0:.0f} s")
-    return 0
 
 
 if __name__ == "__main__":
