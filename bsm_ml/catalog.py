@@ -280,14 +280,14 @@ def t_ratio_err(cat: pd.DataFrame, source: str = "catalogue") -> np.ndarray:
     with s = sigma_w_arcsec / pixel_scale and T* = psf_T_pix2 (pixel^2): the linear error of
     T = S[W r^2 I] / S[W I] under white noise, whose pixel sums are replaced by their integrals,
     times sqrt(F), F = ``T_noise_factor`` the cell's correlation factor of that error in the
-    MetaCalibration noise (``bsm_ml.metadetect.pipeline.size_noise_factor``; F = 1, the
-    white-noise error, for catalogues without the column, written before 2026-12-17).
+    MetaCalibration noise (``bsm_ml.metadetect.pipeline.size_noise_factor``). A catalogue
+    without the column (written before 2026-12-17) is refused rather than given the
+    white-noise error, which is up to 2x too small for ground-based MetaCalibration images.
     NaN where snr_w is not positive."""
-    require_columns(cat, ("psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"), source)
-    t_psf, snr, sigma_w, scale = (cat[c].to_numpy(float, na_value=np.nan) for c in (
-        "psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale"))
-    factor = (cat["T_noise_factor"].to_numpy(float, na_value=np.nan)
-              if "T_noise_factor" in cat.columns else 1.0)
+    require_columns(cat, ("psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale",
+                          "T_noise_factor"), source)
+    t_psf, snr, sigma_w, scale, factor = (cat[c].to_numpy(float, na_value=np.nan) for c in (
+        "psf_T_pix2", "snr_w", "sigma_w_arcsec", "pixel_scale", "T_noise_factor"))
     s2 = (sigma_w / scale) ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
         err = np.sqrt(factor * (2 * s2**2 - 2 * t_psf * s2 + t_psf**2)) / (snr * t_psf)

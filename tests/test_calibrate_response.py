@@ -51,7 +51,7 @@ def test_select_cuts_each_row_on_its_own_values():
     # threshold 1 + 0.05 + 3 / snr_w is 1.11 at snr_w 50 (row 2 is a galaxy), 1.347 at 10.1
     # (row 5 is a point source).
     sigma = Selection(reject_stars=True, star_cut="size_sigma")
-    both = sizes.assign(sigma_w_arcsec=0.2, pixel_scale=0.2)
+    both = sizes.assign(sigma_w_arcsec=0.2, pixel_scale=0.2, T_noise_factor=1.0)
     np.testing.assert_array_equal(select(both, sigma),
                                   np.array(expected) & [1, 0, 1, 1, 1, 0, 1, 1, 1])
     assert select(both, dataclasses.replace(sigma, star_n_sigma=2.0))[5]

@@ -105,7 +105,7 @@ def test_size_excess_of_a_point_source_in_white_noise_is_unit_normal(profile):
     shapes = measure_stamps(stamps, pixel_scale=scale, sigma_w_arcsec=sigma_w, centres=centres)
     assert (shapes["flags"] == 0).all()
     cat = shapes.assign(psf_T_pix2=psf_cols["psf_T_pix2"], sigma_w_arcsec=sigma_w,
-                        pixel_scale=scale,
+                        pixel_scale=scale, T_noise_factor=1.0,    # white noise
                         snr_w=fixed_weight_snr(shapes, noise**2, sigma_w / scale))
     z = size_excess_sigma(cat)
     assert 70 < np.median(cat["snr_w"]) < 130
@@ -118,7 +118,7 @@ def test_size_excess_of_a_point_source_in_white_noise_is_unit_normal(profile):
         nx=size, ny=size, scale=scale).array + rng.normal(0.0, noise, (size, size))
     g = measure_stamps(galaxy[None], pixel_scale=scale, sigma_w_arcsec=sigma_w)
     g = g.assign(psf_T_pix2=psf_cols["psf_T_pix2"], sigma_w_arcsec=sigma_w, pixel_scale=scale,
-                 snr_w=fixed_weight_snr(g, noise**2, sigma_w / scale))
+                 T_noise_factor=1.0, snr_w=fixed_weight_snr(g, noise**2, sigma_w / scale))
     assert not point_source(g)[0] and size_excess_sigma(g)[0] > 5
 
 
@@ -126,13 +126,14 @@ def test_t_ratio_error_needs_its_columns_and_is_undefined_without_signal():
     from bsm_ml.catalog import point_source, t_ratio_err
 
     cat = pd.DataFrame({"T_pix2": [3.0, 3.0], "psf_T_pix2": [3.0, 3.0], "snr_w": [10.0, 0.0],
-                        "sigma_w_arcsec": 0.6, "pixel_scale": 0.2})
+                        "sigma_w_arcsec": 0.6, "pixel_scale": 0.2, "T_noise_factor": 1.0})
     err = t_ratio_err(cat)
     # s^2 = 9: sqrt(2 81 - 2 3 9 + 9) / (10 3), by hand.
     assert err[0] == pytest.approx(np.sqrt(117.0) / 30.0, rel=1e-12) and np.isnan(err[1])
     assert point_source(cat).tolist() == [True, False]
-    with pytest.raises(CatalogueError, match="snr_w"):
-        t_ratio_err(cat.drop(columns="snr_w"), "cat.parquet")
+    for column in ("snr_w", "T_noise_factor"):
+        with pytest.raises(CatalogueError, match=f"cat.parquet.*{column}"):
+            t_ratio_err(cat.drop(columns=column), "cat.parquet")
     # The cell's correlation factor of the size's noise scales the variance: F = 1.44.
     assert t_ratio_err(cat.assign(T_noise_factor=1.44))[0] == pytest.approx(
         1.2 * np.sqrt(117.0) / 30.0, rel=1e-12)
@@ -185,5 +186,5 @@ def test_size_excess_of_a_point_source_in_metacalibration_noise_is_unit_normal()
     z = size_excess_sigma(cat)
     assert 40 < np.median(cat["snr_w"]) < 90
     assert abs(z.std() - 1) < 4 / np.sqrt(2 * n), z.std()      # measured 1.005 (n = 1800)
-    white = size_excess_sigma(cat.drop(columns="T_noise_factor"))
+    white = size_excess_sigma(cat.assign(T_noise_factor=1.0))
     assert white.std() - 1 > 6 / np.sqrt(2 * n), white.std()   # measured 1.154 (F = 1.317)

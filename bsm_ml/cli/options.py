@@ -40,7 +40,7 @@ def add_selection_arguments(parser) -> None:
     g.add_argument("--star-cut", choices=STAR_CUTS,
                    help="t_ratio: T_ratio = T_pix2 / psf_T_pix2 < --star-t-ratio-max; "
                         "size_sigma: T_ratio < 1 + --star-size-floor + --star-n-sigma "
-                        "sigma(T_ratio), for ground-based set-ups (docs/method.md 5.8; "
+                        "sigma(T_ratio), the size in units of its noise error (docs/method.md 5.8; "
                         f"default {d.star_cut})")
     g.add_argument("--star-t-ratio-max", type=float,
                    help=f"size cut of --star-cut t_ratio (default {d.star_t_ratio_max})")
