@@ -23,6 +23,7 @@ import and the load of the cached machine code) is timed separately, in a subpro
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -99,8 +100,8 @@ def main():
             ens = model.ensemble_
             F = feature_table(test, model.features_)
             F = np.ascontiguousarray(F[np.isfinite(F).all(axis=1)])
-            old_ens = old.TreeEnsemble(ens.baseline, [old.Tree(**{f: getattr(t, f) for f in
-                                                                  old._FIELDS})
+            old_ens = old.TreeEnsemble(ens.baseline, [old.Tree(**{f.name: getattr(t, f.name) for f in
+                                                                  dataclasses.fields(old.Tree)})
                                                       for t in ens.trees], ens.n_features)
             b_new, b_old = ens.predict(F), old_ens.predict(F)
             row = {"trees": len(ens.trees),

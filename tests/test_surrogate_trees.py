@@ -3,6 +3,7 @@ a plain-Python walk of the node arrays and the numpy evaluator it replaced (comm
 on random trees of every shape, including ties at thresholds and trees too large for a
 lookup table."""
 
+import dataclasses
 import importlib.util
 import subprocess
 import sys
@@ -157,6 +158,6 @@ def test_equals_the_numpy_evaluator_it_replaced(ensemble, shipped):
                for j in range(ens.n_features)]
         X = np.column_stack([rng.choice(t, 20000) * (1 + rng.normal(0, 1e-3, 20000))
                              for t in thr])
-    trees = [old.Tree(**{f: getattr(t, f) for f in old._FIELDS}) for t in ens.trees]
+    trees = [old.Tree(**{f.name: getattr(t, f.name) for f in dataclasses.fields(old.Tree)}) for t in ens.trees]
     np.testing.assert_array_equal(ens.predict(X),
                                   old.TreeEnsemble(ens.baseline, trees, ens.n_features).predict(X))
