@@ -54,6 +54,7 @@ def check_recovery(model, n, rel_max, heldout_var_factor=1.0):
     return out
 
 
+@pytest.mark.slow
 def test_gbt_recovers_b_true():
     check_recovery(GBTBoost(), 200_000, rel_max=0.4)
 
@@ -74,10 +75,14 @@ def small():
 
 
 def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
-    """The starting value with weights s is sum t / sum s of the training split; with lr = 1
-    and l2 = 0 every leaf of a tree nulls sum (t - b s) exactly (to rounding: 1e-9 of the
-    leaf's noise sqrt(sum t^2), where any other weighting leaves O(1) of it)."""
-    from bsm_ml.surrogate.gbt import _bin_edges, _Grower
+    """The starting value with weights s is sum t / sum s of the training split; at learning
+    rate 1 every leaf of a tree nulls sum (t - b s) over its rows exactly (to rounding: 1e-9
+    of the leaf's noise sqrt(sum t^2), where any other weighting leaves O(1) of it); a tree
+    that loses on the held-out split is not kept (the scalar of all the rows)."""
+    from sklearn.ensemble import GradientBoostingRegressor
+
+    from bsm_ml.surrogate.gbt import export_tree
+    from bsm_ml.surrogate.trees import TreeEnsemble
     cat, _ = small
     sub = cat[training_rows(cat)]
     t, s, _ = null_target(sub)
@@ -87,30 +92,47 @@ def test_gbt_baseline_is_scalar_and_leaves_are_exact(small):
     tr, _ = m._split(len(t))
     assert m.metrics_["validation_split"] == "rows" and m.n_trees_ > 0
     assert m.baseline_ == pytest.approx(np.sum(t[tr]) / np.sum(s[tr]), rel=1e-12)
-    # one tree at lr = 1 fits noise and loses on the held-out split: the model is the scalar
-    # of all the rows
     with pytest.warns(UserWarning, match="the model is the scalar"):
         m1 = GBTBoost(learning_rate=1.0, max_iter=1, min_samples_leaf=2000).fit_catalogue(cat)
     assert m1.n_trees_ == 0 and m1.n_iter_ == 1 and m1.metrics_["scalar_fallback"]
     assert m1.baseline_ == pytest.approx(np.sum(t) / np.sum(s), rel=1e-12)
     np.testing.assert_array_equal(m1.predict(cat)[training_rows(cat)][keep], m1.baseline_)
+    # the learner's first tree at learning rate 1, read through export_tree
     F = feature_table(sub, m.features_)
-    rng = np.random.default_rng(0)
-    edges = [_bin_edges(F[:, j], 255, rng) for j in range(F.shape[1])]
-    codes = [np.searchsorted(e, F[:, j]).astype(np.uint8) for j, e in enumerate(edges)]
-    y, w = t / s, s
-    pred = np.full(len(t), m.baseline_)
-    tree, leaves = _Grower(codes, edges, 2000, 8, 0.0).grow(tr, w * (pred - y), w, 1.0)
-    assert len(leaves) == 8
-    for rows, v in leaves:
-        r = t[rows] - (pred[rows] + v) * s[rows]
-        assert abs(r.sum()) < 1e-9 * np.sqrt(np.sum(t[rows] ** 2))
-        assert len(rows) >= 2000
-    # the tree's arrays route every row to the leaf the learner put it in
+    est = GradientBoostingRegressor(learning_rate=1.0, n_estimators=1, max_leaf_nodes=8,
+                                    max_depth=None, min_samples_leaf=2000)
+    est.fit(F[tr], t[tr] / s[tr], sample_weight=s[tr])
+    tree = export_tree(est.estimators_[0, 0].tree_, 1.0)
+    assert np.sum(tree.feature < 0) == 8
+    b0 = np.sum(t[tr]) / np.sum(s[tr])
+    b = TreeEnsemble(b0, [tree], F.shape[1]).predict(F[tr])
+    for v in np.unique(b):
+        rows = b == v
+        r = t[tr][rows] - v * s[tr][rows]
+        assert abs(r.sum()) < 1e-9 * np.sqrt(np.sum(t[tr][rows] ** 2))
+        assert rows.sum() >= 2000
+
+
+def test_exported_trees_reproduce_scikit_learn(small):
+    """The project's arrays of scikit-learn's fitted trees (learning rate folded in) predict
+    what scikit-learn predicts, on rows exactly representable in float32 (scikit-learn's trees
+    compare float32 features; the project's evaluator compares float64)."""
+    from sklearn.ensemble import GradientBoostingRegressor
+
+    from bsm_ml.surrogate.gbt import export_tree
     from bsm_ml.surrogate.trees import TreeEnsemble
-    b_tree = TreeEnsemble(0.0, [tree], F.shape[1]).predict(F[tr])
-    for rows, v in leaves:
-        assert np.all(b_tree[np.searchsorted(tr, rows)] == v)
+    cat, _ = small
+    sub = cat[training_rows(cat)]
+    t, s, _ = null_target(sub)
+    keep = s > 0
+    F = feature_table(sub[keep], SAFE_FEATURES).astype(np.float32).astype(np.float64)
+    y, w = t[keep] / s[keep], s[keep]
+    est = GradientBoostingRegressor(learning_rate=0.3, n_estimators=12, max_leaf_nodes=6,
+                                    max_depth=None, min_samples_leaf=300).fit(F, y, w)
+    ens = TreeEnsemble(float(np.sum(w * y) / np.sum(w)),
+                       [export_tree(e.tree_, 0.3) for e in est.estimators_[:, 0]], F.shape[1])
+    np.testing.assert_allclose(ens.predict(F), est.predict(F), rtol=0, atol=1e-12)
+    assert len(np.unique(ens.predict(F))) > 20
 
 
 def test_gbt_predict_equals_an_independent_walk(small):
@@ -170,6 +192,7 @@ def test_array_fit_drops_nonpositive_s():
         GBTBoost(features=SAFE_FEATURES).fit(F[:, :3], t / s, sample_weight=s)
 
 
+@pytest.mark.slow
 def test_simulation_mode_with_truth_learns_the_chi_par_dependence():
     """With round-PSF truth the target has no shape noise: b_true(x) is recovered far better
     than from data alone, with chi_par among the features."""

@@ -38,6 +38,7 @@ def shear_signal(model, cat):
         np.std(r)
 
 
+@pytest.mark.slow
 def test_chi_par_feature_erases_shear_safe_model_keeps_it():
     cat, _ = boost_catalogue(np.random.default_rng(500), 150_000, shear_sigma=0.05)
     safe = GBTBoost(mode="data").fit_catalogue(cat)

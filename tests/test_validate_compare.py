@@ -45,9 +45,9 @@ N_FAST = 15_000
 
 
 def quick_gbt(features=FEATURES):
-    """Few, short trees on the features b_true depends on, coarse feature bins: cheap fits."""
+    """Few, short trees on the features b_true depends on: cheap fits."""
     return GBTBoost(mode="data", features=features, max_iter=30, learning_rate=0.3,
-                    n_iter_no_change=5, min_samples_leaf=500, max_bins=32)
+                    n_iter_no_change=5, min_samples_leaf=500)
 
 
 def observed(case: str, seed: int, n: int, amplitude: float = 0.6, c_detector: float = 3e-2):

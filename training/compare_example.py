@@ -69,9 +69,8 @@ def main(argv=None) -> int:
     if args.quick:
         args.n = 30_000
 
-    # the default safe features and trees; coarser feature bins make the fits
-    # per case affordable (scikit-learn's weighted binning dominates a fit)
-    model = GBTBoost(mode="data", max_bins=64)
+    # the default safe features and trees
+    model = GBTBoost(mode="data")
     sim = boost_catalogue(np.random.default_rng(7), args.n)[0]
     args.figures.mkdir(parents=True, exist_ok=True)
     summary = {"n": args.n, "c_detector": args.c_detector,

@@ -64,7 +64,7 @@ FEATURES = ("mag_w", "r_half_arcsec", "psf_r2_arcsec2", "abs_chi_perp")
 
 def quick_gbt():
     return GBTBoost(mode="data", features=FEATURES, max_iter=30, learning_rate=0.3,
-                    n_iter_no_change=5, min_samples_leaf=500, max_bins=32)
+                    n_iter_no_change=5, min_samples_leaf=500)
 
 
 def size_term(amplitude):

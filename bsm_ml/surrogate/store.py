@@ -183,8 +183,15 @@ def _build(cls, config):
     return model
 
 
+#: Fitting parameters of the trees' former learner (a numpy histogram boosting, to
+#: 2026-12-17): recorded in the config of model files it wrote, they do not enter prediction
+#: and are dropped when such a file is read.
+_FORMER_GBT_PARAMS = ("max_bins", "l2_regularization")
+
+
 def _rebuild_gbt(header):
-    model = _build(GBTBoost, header["config"])
+    config = {k: v for k, v in header["config"].items() if k not in _FORMER_GBT_PARAMS}
+    model = _build(GBTBoost, config)
     n_features = len(header["features"])
     trees = header.get("trees")
     if not isinstance(trees, list) or header.get("n_trees") != len(trees):
