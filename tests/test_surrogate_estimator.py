@@ -29,8 +29,8 @@ from bsm_ml.testing import boost_catalogue
 GBT_NOT_APPLICABLE = {
     # Weight 2 is not the same as a repeated row: min_samples_leaf counts rows (a leaf needs
     # that many galaxies, whatever their weights s) and the early-stopping split is drawn over
-    # rows, so a repeated row changes both. scikit-learn's own HistGradientBoostingRegressor
-    # fails this check for the same reasons.
+    # rows, so a repeated row changes both (scikit-learn's GradientBoostingRegressor, which
+    # fits the trees, also counts min_samples_leaf in rows).
     "check_sample_weight_equivalence_on_dense_data",
 }
 #: check_estimator checks the network cannot pass, and why.

@@ -23,8 +23,8 @@ ever sees the ensemble's own read-only copies of arrays that ``check_tree`` vali
 ensemble was built, and a row array of the checked shape: every index it follows is in range
 and every walk ends. The sum runs baseline first, then tree by tree, in float64, so b is
 bit-identical to a per-row walk in Python, to the earlier numpy evaluator (commit 2e7bb3a), and
-between a fitted and a reloaded ensemble (and equal to scikit-learn's HistGradientBoostingRegressor
-for the same trees). One thread.
+between a fitted and a reloaded ensemble (and equal, to float rounding, to the predictions of the
+scikit-learn GradientBoostingRegressor the trees were exported from). One thread.
 """
 
 from __future__ import annotations
