@@ -18,7 +18,8 @@ Part 2, varying PSF (this checkout only), side by side in one process: the same 
 (``--size``, default 1000) with a constant PSF (e1 = 0.1) and with the PSF e1 running from -0.06
 to +0.06 across x (psf_variation, PSFEx model of degree 4), MetaDetection + KSB with
 ``psf_evaluation`` centre and local: the first local run builds one MetaCalibration operator
-per object cell, a second finds them cached (the matched variants of a field). Then the
+per object cell (its PSF transforms from the PSFEx basis images' transforms, computed once
+per model), a second finds them cached (the matched variants of a field). Then the
 construction of a cell's operator itself, for ``--operators`` cell PSFs of the exposure, the
 way the local cells build it (``psf_transform="direct"``, gains on the cell's kernels) and the
 way the exposure's operator is built (PSF k-table, gains on a large image), alternated.

@@ -158,6 +158,24 @@ class PSFModel:
         """True (per element) where (x, y) lies outside :attr:`validity`."""
         return ~self.validity.contains(x, y)
 
+    def basis_images(self) -> np.ndarray | None:
+        """The basis images B_k, (n_terms, n, n) float64 at :attr:`pixel_scale`, of a model
+        whose effective PSF is a linear combination of them: ``image_at(x, y)`` is
+        sum_k c_k B_k / sum_k c_k sum(B_k) with c = :meth:`coefficients` (docs/method.md 12).
+        None (the default) for a model that is not such a combination."""
+        return None
+
+    def coefficients(self, x: float, y: float) -> np.ndarray:
+        """The coefficients c_k(x, y) of :meth:`basis_images` at exposure position (x, y),
+        before the unit-sum normalisation; outside :attr:`validity` those of the nearest point
+        of the box, as ``image_at`` uses."""
+        if self.basis_images() is None:
+            raise PSFModelError(f"{self.source}: this PSF model has no basis images")
+        return self._coefficients(*self.validity.clamp(float(x), float(y)))
+
+    def _coefficients(self, x: float, y: float) -> np.ndarray:
+        raise NotImplementedError
+
     def _evaluate(self, x: float, y: float) -> np.ndarray:
         raise NotImplementedError
 
@@ -331,13 +349,33 @@ class PSFExModel(PSFModel):
             validity = ValidityBox(zx - hx, zx + hx, zy - hy, zy + hy)
         self.validity = validity
 
+    def basis_images(self) -> np.ndarray | None:
+        """The PSF_MASK cube as GalSim reads it (float64, read-only) when the file's samples
+        are the effective PSF (PSF_SAMP <= 1, odd stamp); None otherwise (the PSF is then
+        drawn from GalSim's profile at the image scale)."""
+        if not self._direct:
+            return None
+        if "_basis" not in self.__dict__:
+            basis = np.array(self.psfex.basis, dtype=np.float64)
+            basis.setflags(write=False)
+            self._basis = basis
+        return self._basis
+
+    def _coefficients(self, x: float, y: float) -> np.ndarray:
+        # DES_PSFEx.getPSFArray's polynomial terms at FITS (1-based) position (x + 1, y + 1).
+        p = self.psfex
+        return psfex_terms((x + 1.0 - p.x_zero) / p.x_scale, (y + 1.0 - p.y_zero) / p.y_scale,
+                           int(p.fit_order))
+
     def _evaluate(self, x: float, y: float) -> np.ndarray:
         import galsim
 
         pos = galsim.PositionD(x + 1.0, y + 1.0)    # FITS (1-based) pixel coordinates
         where = f"{self.source} at (x, y) = ({x:.1f}, {y:.1f})"
         if self._direct:
-            image = np.asarray(self.psfex.getPSFArray(pos), dtype=np.float64)
+            # getPSFArray's sum, in float64 (GalSim rounds it to float32): the image is then
+            # exactly linear in the basis, which the cells' MetaCalibration transforms use.
+            image = np.tensordot(self._coefficients(x, y), self.basis_images(), 1)
         else:
             total = float(np.sum(self.psfex.getPSFArray(pos)))
             if not total > 0:  # GalSim would renormalise a negative PSF to flux 1

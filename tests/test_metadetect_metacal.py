@@ -347,6 +347,32 @@ def test_direct_psf_transform_gives_the_table_operator():
         MetacalOperator(psf, PIX / 5, PIX, psf_transform="fft")
 
 
+def test_psf_transforms_are_linear_in_the_image_and_can_be_given():
+    """The transforms of a PSF that is a weighted sum of two images are the weighted sums of
+    theirs; given to an operator (set_psf_transforms), they make the images of the operator
+    built from the summed PSF itself (to 1e-10 of the peak: the series' truncation)."""
+    p1 = _psf_image(OPTICS, PIX / 5, 101).astype(np.float64)      # the sum not in float32
+    p2 = _psf_image(galsim.Gaussian(fwhm=0.3), PIX / 5, 101).astype(np.float64)
+    mix = 0.3 * p1 + 0.7 * p2
+    kw = dict(step=STEP, pad=8, psf_transform="direct", gain_shape=(61, 61))
+    own = MetacalOperator(mix, PIX / 5, PIX, **kw)
+    den, num = own.psf_transforms((61, 61), np.stack([p1, p2]), tol=1e-16)
+    given = MetacalOperator(mix, PIX / 5, PIX, **kw)
+    given.set_psf_transforms((61, 61), 0.3 * den[0] + 0.7 * den[1],
+                             {t: 0.3 * v[0] + 0.7 * v[1] for t, v in num.items()})
+    image = np.random.default_rng(3).standard_normal((61, 61))
+    a, b = own.apply_all([image])[0], given.apply_all([image])[0]
+    for t in MCAL_TYPES:
+        np.testing.assert_allclose(b[t], a[t], rtol=0, atol=1e-10 * np.abs(a[t]).max())
+    with pytest.raises(MetacalError, match="already built"):
+        given.set_psf_transforms((61, 61), den[0], {t: v[0] for t, v in num.items()})
+    with pytest.raises(MetacalError, match="den must be"):
+        MetacalOperator(mix, PIX / 5, PIX, **kw).set_psf_transforms(
+            (61, 61), den[0][:-1], {t: v[0] for t, v in num.items()})
+    with pytest.raises(MetacalError, match="psf_transform='direct'"):
+        MetacalOperator(mix, PIX / 5, PIX, pad=8).psf_transforms((61, 61))
+
+
 def _ground_psf():
     """The ground set-up's PSF (Moffat beta = 2, FWHM 0.7") with its pixel, at 0.2" pixels."""
     arr = galsim.Convolve(galsim.Moffat(beta=2.0, fwhm=0.7).shear(g1=0.03),

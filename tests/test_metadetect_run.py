@@ -380,6 +380,34 @@ def test_psf_evaluation_is_validated():
         MetadetectConfig.from_dict({"psf_evaluation": "everywhere"})
 
 
+def test_local_psf_operators_from_the_basis_equal_those_from_the_image():
+    """A PSFEx cell's operator, whose PSF transforms are the basis images' transforms weighted
+    by the cell's coefficients, gives the MetaCalibration images and noise gains of an
+    operator built from the evaluated PSF image: to 1e-10 of the images' peak (the transform
+    series' truncation; measured 3e-12 of the kernels' peak) and 1e-12 relative."""
+    import bsm_ml.metadetect.pipeline as pipeline
+    from bsm_ml.metadetect.metacal import MetacalOperator
+
+    model, psf_at = _varying_gaussian_model()
+    exp = _varying_exposure(model, psf_at, _V_POSITIONS)
+    cfg = MetadetectConfig.from_dict(_V_CONFIG)
+    image = np.random.default_rng(2).normal(size=(67, 67))
+    pipeline._local_cell_psf.cache_clear()
+    pipeline._basis_psf_transforms.cache_clear()
+    for xy in [(20.3, 30.1), (139.6, 50.2)]:
+        cell = pipeline.Cell(owns=None, extent=(0, 67, 0, 67), psf_xy=xy)
+        basis_op = pipeline.cell_psf(exp, cfg, 0.2, cell).operator
+        image_op = MetacalOperator(model.image_at(*xy), model.pixel_scale, exp.pixel_scale,
+                                   pad=8, psf_transform="direct", gain_shape=(67, 67))
+        got, want = basis_op.apply_all([image])[0], image_op.apply_all([image])[0]
+        for t in MCAL_TYPES:
+            peak = np.abs(want[t]).max()
+            np.testing.assert_allclose(got[t], want[t], rtol=0, atol=1e-10 * peak, err_msg=t)
+            assert abs(basis_op.noise_gain(t) / image_op.noise_gain(t) - 1) < 1e-12
+    assert pipeline._basis_psf_transforms.cache_info().misses == 1     # the basis way, once
+    pipeline._local_cell_psf.cache_clear()
+
+
 def test_local_psf_operators_give_the_catalogue_of_table_built_operators(monkeypatch):
     """The cells' operators without a PSF k-table (and with the cell's noise gains) give the
     rows of operators built as the exposure's is: same detections and flags, polarisations to

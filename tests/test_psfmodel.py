@@ -200,3 +200,25 @@ def test_single_image_psf_needs_a_pixel_scale_and_is_normalised(tmp_path):
 def test_zero_flux_image_rejected():
     with pytest.raises(PSFModelError, match="zero or negative flux"):
         read_psf_model(np.zeros((5, 5)), image_pixel_scale=0.2, psf_pixel_scale=0.2)
+
+
+def test_psfex_basis_images_and_coefficients_give_the_model(tmp_path):
+    """image_at is sum_k c_k B_k over its sum, with c the polynomial terms (u, v in FITS
+    coordinates, an independent evaluation) and B the stored float32 cube; outside the
+    validity box the coefficients are those of the nearest point, as image_at uses."""
+    path = _write(tmp_path / "m.psf")
+    model = read_psf_model(path, image_pixel_scale=0.2)
+    basis = model.basis_images()
+    np.testing.assert_array_equal(basis, _basis().astype(np.float32).astype(np.float64))
+    for x, y in [(0.0, 0.0), (599.0, 0.0), (17.0, 580.0)]:
+        c = model.coefficients(x, y)
+        np.testing.assert_allclose(c, [1.0, (x + 1 - 300.5) / 599.0, (y + 1 - 300.5) / 599.0],
+                                   rtol=0, atol=1e-15)
+        combined = np.tensordot(c, basis, 1) / (c @ basis.sum(axis=(1, 2)))
+        np.testing.assert_allclose(model.image_at(x, y), combined, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(model.image_at(x, y), _expected(_basis(), x, y), rtol=0,
+                                   atol=1e-15)
+    np.testing.assert_array_equal(model.coefficients(-50.0, 700.0), model.coefficients(0, 599))
+    assert ConstantPSF(_gauss(25, 2.0) / _gauss(25, 2.0).sum(), 0.2).basis_images() is None
+    with pytest.raises(PSFModelError, match="no basis images"):
+        ConstantPSF(_gauss(25, 2.0) / _gauss(25, 2.0).sum(), 0.2).coefficients(0, 0)

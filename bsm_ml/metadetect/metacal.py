@@ -454,6 +454,67 @@ class MetacalOperator:
     def _padded_shape(self, shape) -> tuple[int, int]:
         return tuple(sfft.next_fast_len(n + 2 * self.pad, real=True) for n in shape)
 
+    def _kernel_grid(self, padded: tuple[int, int]):
+        """The kernels' frequencies: indices ky (fft order), kx (rfft) on the oversampled grid
+        of ``padded`` kept by |q| <= q_cut, and q = (qy, qx) in arcsec^-1."""
+        ny, nx = padded
+        s = self.oversample
+        p = self.pixel_scale
+        ky_max = min(int(np.floor(self.q_cut * ny * p / (2 * np.pi))), s * ny // 2 - 1)
+        kx_max = min(int(np.floor(self.q_cut * nx * p / (2 * np.pi))), s * nx // 2 - 1)
+        ky = np.concatenate([np.arange(0, ky_max + 1), np.arange(-ky_max, 0)])
+        kx = np.arange(0, kx_max + 1)
+        return ky, kx, 2 * np.pi * ky / (ny * p), 2 * np.pi * kx / (nx * p)
+
+    def psf_transforms(self, shape, images=None, tol: float = PSF_DFT_SERIES_TOL):
+        """The PSF transforms in the kernels of images of ``shape`` (docs/method.md 4.3).
+
+        Returns (den, num): den (n, ky, kx) the lanczos-interpolated transform P^(q) on the
+        kernel grid, num {type: (n, ky, kx)} the dilated target's P^(dilation S_t^-1 q)
+        (:func:`psf_dft_mapped`, series to ``tol``), for each of ``images`` (n, my, mx) at
+        ``psf_pixel_scale``; default the operator's PSF (n = 1). Both are linear in the image:
+        for a PSF that is a combination sum_k c_k B_k of basis images (a PSFEx model), the
+        coefficient-weighted sums of the basis images' transforms are the PSF's, and
+        :meth:`set_psf_transforms` gives them to an operator. "direct" psf_transform with
+        the "dilate" target only.
+        """
+        if not (self.psf_transform == "direct" and self.target == "dilate"):
+            raise MetacalError("psf_transforms needs psf_transform='direct' and target='dilate'")
+        images = self.psf_image[None] if images is None else np.asarray(images, np.float64)
+        if images.ndim != 3 or images.shape[1:] != self.psf_image.shape:
+            raise MetacalError(f"psf_transforms: images must be (n,) + {self.psf_image.shape}, "
+                               f"got {images.shape}")
+        _, _, qy, qx = self._kernel_grid(self._padded_shape(shape))
+        QX, QY = np.meshgrid(qx, qy)
+        ps = self.psf_pixel_scale
+        a = [self.dilation * self._inverse_shears[t] for t in MCAL_TYPES]
+        lk = [(_lanczos_k((m[0, 0] * QX + m[0, 1] * QY) * ps),
+               _lanczos_k((m[1, 0] * QX + m[1, 1] * QY) * ps)) for m in a]
+        lk_den = _lanczos_k(qx * ps)[None, :] * _lanczos_k(qy * ps)[:, None]
+        my, mx = self.psf_image.shape
+        ey = np.exp(-1j * np.outer(qy, (np.arange(my) - (my - 1) / 2) * ps))
+        ex = np.exp(-1j * np.outer((np.arange(mx) - (mx - 1) / 2) * ps, qx))
+        den = np.stack([ey @ im @ ex * lk_den for im in images])
+        maps = [psf_dft_mapped(im, ps, a, qx, qy, tol) for im in images]
+        num = {t: np.stack([d[i] * lk[i][0] * lk[i][1] for d in maps])
+               for i, t in enumerate(MCAL_TYPES)}
+        return den, num
+
+    def set_psf_transforms(self, shape, den, num) -> None:
+        """Use the PSF transforms (den (ky, kx), num {type: (ky, kx)}, as one image's
+        :meth:`psf_transforms`) for the kernels of images of ``shape``, instead of computing
+        them from the PSF image; before the first image of that shape is processed."""
+        padded = self._padded_shape(shape)
+        ky, kx, _, _ = self._kernel_grid(padded)
+        if any((padded, t) in self._kernels for t in MCAL_TYPES):
+            raise MetacalError("set_psf_transforms: kernels for this shape are already built")
+        for name, arr in [("den", den)] + [(t, num[t]) for t in MCAL_TYPES]:
+            if np.shape(arr) != (len(ky), len(kx)):
+                raise MetacalError(f"set_psf_transforms: {name} must be {(len(ky), len(kx))}, "
+                                   f"got {np.shape(arr)}")
+        self._kernels[("den", padded)] = np.asarray(den)
+        self._kernels[("num", padded)] = {t: np.asarray(num[t]) for t in MCAL_TYPES}
+
     def _kernel(self, padded: tuple[int, int], mcal_type: str):
         key = (padded, mcal_type)
         if key in self._kernels:
@@ -462,30 +523,24 @@ class MetacalOperator:
         s = self.oversample
         p = self.pixel_scale
         # Frequencies kept: |q| <= q_cut on the oversampled grid (fft order in y, rfft in x).
-        ky_max = min(int(np.floor(self.q_cut * ny * p / (2 * np.pi))), s * ny // 2 - 1)
-        kx_max = min(int(np.floor(self.q_cut * nx * p / (2 * np.pi))), s * nx // 2 - 1)
-        ky = np.concatenate([np.arange(0, ky_max + 1), np.arange(-ky_max, 0)])
-        kx = np.arange(0, kx_max + 1)
-        qy = 2 * np.pi * ky / (ny * p)
-        qx = 2 * np.pi * kx / (nx * p)
+        ky, kx, qy, qx = self._kernel_grid(padded)
+        ky_max = int(ky.max())
         QX, QY = np.meshgrid(qx, qy)
         lk = _lanczos_k(qx * p)[None, :] * _lanczos_k(qy * p)[:, None]
         den_key = ("den", padded)       # the same for every type: computed once per shape
+        num_key = ("num", padded)       # "direct": all five types at once (2p, 2m share work)
+        direct = self.psf_transform == "direct" and self.target == "dilate"
+        if direct and num_key not in self._kernels:
+            d, nums = self.psf_transforms(tuple(n - 2 * self.pad for n in padded))
+            self._kernels[den_key] = d[0]
+            self._kernels[num_key] = {t: v[0] for t, v in nums.items()}
         if den_key not in self._kernels:
             self._kernels[den_key] = self._psf_dft(qy, qx) * (
                 _lanczos_k(qx * self.psf_pixel_scale)[None, :]
                 * _lanczos_k(qy * self.psf_pixel_scale)[:, None])
         den = self._kernels[den_key]
         sinv = np.linalg.inv(shear_matrix(*self.shears[mcal_type]))
-        if self.psf_transform == "direct" and self.target == "dilate":
-            num_key = ("num", padded)       # all five types at once (2p and 2m share work)
-            if num_key not in self._kernels:
-                a = [self.dilation * self._inverse_shears[t] for t in MCAL_TYPES]
-                ps = self.psf_pixel_scale
-                self._kernels[num_key] = dict(zip(MCAL_TYPES, (
-                    d * _lanczos_k((m[0, 0] * QX + m[0, 1] * QY) * ps)
-                    * _lanczos_k((m[1, 0] * QX + m[1, 1] * QY) * ps)
-                    for m, d in zip(a, psf_dft_mapped(self.psf_image, ps, a, qx, qy)))))
+        if direct:
             num = self._kernels[num_key].pop(mcal_type)
         else:
             num = self.target_k(sinv[0, 0] * QX + sinv[0, 1] * QY,

@@ -43,7 +43,7 @@ from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX
 from bsm_ml.metadetect.detection import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.masks import fill_masked, mask_flag_radius, masked_neighbour
-from bsm_ml.metadetect.metacal import MetacalOperator, metacalibrate_many
+from bsm_ml.metadetect.metacal import PSF_DFT_SERIES_TOL, MetacalOperator, metacalibrate_many
 from bsm_ml.parallel import single_threaded
 
 __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "exposure_rng",
@@ -353,15 +353,51 @@ def _exposure_cell_psf(operator: MetacalOperator, pixel_scale: float, sigma_w: f
 _LOCAL_OPERATORS = 512
 
 
+#: Truncation of the basis images' transform series (:func:`psf_dft_mapped`): far below the
+#: per-cell one, so that their coefficient-weighted sum is as exact as a cell's own.
+_BASIS_SERIES_TOL = 1e-4 * PSF_DFT_SERIES_TOL
+
+
+@functools.lru_cache(maxsize=4)
+def _basis_psf_transforms(model, pixel_scale, step, target, cell_shape):
+    """A basis PSF model's basis images' transforms in the kernels of cells of ``cell_shape``
+    (:meth:`MetacalOperator.psf_transforms`) and the basis images' sums: computed once per
+    model, they give every cell's transforms as a weighted sum (:func:`cell_psf`)."""
+    b = model.validity
+    centre = model.image_at(0.5 * (b.xmin + b.xmax), 0.5 * (b.ymin + b.ymax))
+    operator = MetacalOperator(centre, model.pixel_scale, pixel_scale, step=step, target=target,
+                               pad=8, psf_transform="direct", gain_shape=cell_shape)
+    basis = model.basis_images()
+    den, num = operator.psf_transforms(cell_shape, basis, tol=_BASIS_SERIES_TOL)
+    return den, num, basis.sum(axis=(1, 2))
+
+
+class _NotKeyed:
+    """An argument of a cached function that its cache key ignores (it follows from the
+    arguments that are keyed)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __hash__(self):
+        return 0
+
+    def __eq__(self, other):
+        return isinstance(other, _NotKeyed)
+
+
 @functools.lru_cache(maxsize=_LOCAL_OPERATORS)
 def _local_cell_psf(psf_bytes: bytes, psf_shape, psf_pixel_scale, pixel_scale, step, target,
-                    sigma_w, cell_shape) -> CellPSF:
+                    sigma_w, cell_shape, transforms: _NotKeyed) -> CellPSF:
     psf = np.frombuffer(psf_bytes, dtype=np.float64).reshape(psf_shape)
     # No PSF k-table (the target's transform at the sheared frequencies is summed directly on
     # the cell's kernel grid), and the noise gains from the cell-shaped kernels: about a fifth
     # of the cost of an operator built the exposure's way (benchmarks/bench_psf_local.py).
     operator = MetacalOperator(psf, psf_pixel_scale, pixel_scale, step=step, target=target,
                                pad=8, psf_transform="direct", gain_shape=cell_shape)
+    if transforms.value is not None:
+        # ``transforms``: the PSF's transforms from a basis model, () -> (den, num).
+        operator.set_psf_transforms(cell_shape, *transforms.value())
     # Build every kernel this cell shape needs (a gauss target's sigma builds a PSF k-table,
     # tens of MB: freed once they are built).
     operator.apply_all([np.zeros(cell_shape)])
@@ -388,9 +424,21 @@ def cell_psf(exposure: Exposure, cfg: "MetadetectConfig", sigma_w: float,
                                   float(sigma_w))
     psf = np.ascontiguousarray(model.image_at(*cell.psf_xy), dtype=np.float64)
     y0, y1, x0, x1 = cell.extent
+    cell_shape = (y1 - y0, x1 - x0)
+    transforms = None
+    if model.basis_images() is not None and cfg.target == "dilate":
+        # The transforms are linear in the PSF image: the basis images' transforms (once per
+        # model) weighted by the cell's coefficients over the image's sum, instead of the
+        # cell's own (half the cost of a cell operator; benchmarks/bench_psf_local.py).
+        def transforms():
+            den, num, sums = _basis_psf_transforms(model, float(exposure.pixel_scale),
+                                                   float(cfg.step), cfg.target, cell_shape)
+            c = model.coefficients(*cell.psf_xy)
+            w = c / (c @ sums)
+            return np.tensordot(w, den, 1), {t: np.tensordot(w, v, 1) for t, v in num.items()}
     return _local_cell_psf(psf.tobytes(), psf.shape, float(model.pixel_scale),
                            float(exposure.pixel_scale), float(cfg.step), cfg.target,
-                           float(sigma_w), (y1 - y0, x1 - x0))
+                           float(sigma_w), cell_shape, _NotKeyed(transforms))
 
 
 def exposure_rng(exposure: Exposure, seed: int = 0) -> np.random.Generator:
