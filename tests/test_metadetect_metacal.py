@@ -86,6 +86,16 @@ def test_reconvolution_psf_is_the_dilated_psf():
         assert p is res.psf_image or np.array_equal(p, res.psf_image)
 
 
+def test_reconvolution_psf_image_is_galsims_dilated_psf_bit_for_bit():
+    """psf_meta_image skips GalSim's maxk / stepk search: the pixels of the dilated
+    InterpolatedImage drawn in real space the default way, exactly."""
+    psf = _psf_image(OPTICS, PIX / 5, 101).astype(np.float64)
+    op = MetacalOperator(psf, PIX / 5, PIX, pad=8, psf_transform="direct")
+    want = galsim.InterpolatedImage(galsim.Image(psf, scale=PIX / 5), x_interpolant="lanczos15") \
+        .dilate(1 + 2 * STEP).drawImage(nx=101, ny=101, scale=PIX / 5, method="no_pixel").array
+    np.testing.assert_array_equal(op.psf_meta_image, want.astype(np.float64))
+
+
 def test_gauss_target_is_round_and_wider_than_the_dilated_psf():
     psf = _psf_image(OPTICS, PIX / 5, 101)
     op = MetacalOperator(psf, PIX / 5, PIX, target="gauss")

@@ -432,12 +432,17 @@ class MetacalOperator:
                * np.sinc(qy * self.pixel_scale / (2 * np.pi)))
         return np.exp(-0.5 * s * s * (qx * qx + qy * qy)) * pix
 
-    def target_galsim(self):
-        """P_meta as a GalSim object (for drawing and for the reference implementation)."""
+    def target_galsim(self, real_space: bool = False):
+        """P_meta as a GalSim object (for drawing and for the reference implementation).
+
+        ``real_space``: for real-space drawing only, without the search for the transform's
+        extent (maxk, stepk), which is most of the object's cost and which such a drawing does
+        not use (the same pixels, bit for bit)."""
         import galsim
         if self.target == "dilate":
+            extent = dict(calculate_maxk=False, calculate_stepk=False) if real_space else {}
             psf = galsim.InterpolatedImage(galsim.Image(self.psf_image, scale=self.psf_pixel_scale),
-                                           x_interpolant=f"lanczos{_LANCZOS_ORDER}")
+                                           x_interpolant=f"lanczos{_LANCZOS_ORDER}", **extent)
             return psf.dilate(self.dilation)
         return galsim.Convolve(galsim.Gaussian(sigma=self.gauss_sigma),
                                galsim.Pixel(self.pixel_scale))
@@ -446,8 +451,9 @@ class MetacalOperator:
     def psf_meta_image(self) -> np.ndarray:
         """P_meta drawn (no_pixel: it contains the pixel) at psf_pixel_scale, the PSF's shape."""
         my, mx = self.psf_image.shape
-        im = self.target_galsim().drawImage(nx=mx, ny=my, scale=self.psf_pixel_scale,
-                                            method="no_pixel")
+        im = self.target_galsim(real_space=True).drawImage(nx=mx, ny=my,
+                                                           scale=self.psf_pixel_scale,
+                                                           method="no_pixel")
         return im.array.astype(np.float64)
 
     # -- k-space kernels per padded shape --------------------------------------------------
