@@ -52,6 +52,9 @@ def single_threaded(func: Callable) -> Callable:
 BACKENDS = ("local", "dask")
 
 
+#: The signals held while local workers are forked (see ``map_units``).
+_HELD_DURING_SPAWN = frozenset({signal.SIGINT, signal.SIGTERM})
+
 #: Seconds between a worker's checks that the process that started it is still alive.
 PARENT_CHECK_SECONDS = 0.2
 
@@ -72,6 +75,8 @@ def _init_worker(parent_pid: int) -> None:
     # A forked worker inherits the parent's Python handlers; SIGTERM (from ``_stop_workers``)
     # must end the worker, not raise inside the unit it is running.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Forked with both held (``map_units``): a Ctrl-C pending since is dropped, a SIGTERM ends it.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _HELD_DURING_SPAWN)
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     if os.getppid() != parent_pid:  # died before the watch started
         os._exit(1)
@@ -108,7 +113,15 @@ def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = 
     pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(units)), initializer=_init_worker,
                                   initargs=(os.getpid(),))
     try:
-        futures = {pool.submit(func, unit): i for i, unit in enumerate(units)}
+        # The workers are forked while the units are submitted. A signal landing during a fork
+        # runs its handler inside the fork's at-fork hooks, whose exceptions Python ignores, so
+        # a Ctrl-C there was lost and the run went on. Held over the submissions, it is
+        # delivered (and raised here) once they are done.
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_DURING_SPAWN)
+        try:
+            futures = {pool.submit(func, unit): i for i, unit in enumerate(units)}
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
         if ordered:
             for fut, i in futures.items():
                 yield i, fut.result()

@@ -235,6 +235,27 @@ def test_ctrl_c_stops_workers_at_once_without_traceback(exposures, tmp_path):
     assert not list((tmp_path / "cat.parquet").glob(".*.tmp"))
 
 
+def test_ctrl_c_while_the_workers_are_forked_is_not_lost(exposures, tmp_path):
+    """A Ctrl-C that lands while a worker is being forked ran inside the fork's at-fork hooks,
+    where Python ignores exceptions: it was lost and the run finished with exit 0 (2 of 3
+    tries here hit the window). Each try signals as soon as the first worker exists."""
+    for attempt in range(3):
+        out = tmp_path / f"cat{attempt}.parquet"
+        proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect",
+                                 str(exposures), "-o", str(out), "--jobs", "2", "--no-progress"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                start_new_session=True)
+        deadline = time.time() + 60
+        while not _children(proc.pid):
+            assert proc.poll() is None and time.time() < deadline, "no worker started"
+            time.sleep(0.0005)
+        time.sleep(0.001 * attempt)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, (attempt, err.decode()[-300:])
+        assert b"Traceback" not in err
+
+
 @pytest.mark.parametrize("change", [["--boost", "0"], ["--seed", "3"], ["--config", "cfg"]])
 def test_resume_with_other_settings_is_refused(exposures, tmp_path, capsys, change):
     files = sorted(exposures.glob("*.fits"))[:1]
