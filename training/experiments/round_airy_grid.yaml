@@ -9,7 +9,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation]
-  n_fields: 4000             # sigma_m ~ 1.7e-3 with the ramped cuts, extrapolated from 1599 fields (each field seed is independent of n_fields)
+  n_fields: 10800            # sigma_m ~ 1e-3 with the ramped cuts (docs/results.md 17); a field's seed is independent of n_fields
   seed: 11
 quick:
   n_fields: 4
