@@ -26,14 +26,18 @@ SMALL = {"setup": "euclid", "image_size": 200, "layout": "grid", "variants": ["s
          "psf_e1": 0.05, "seed": 11}
 
 
+def _write_exposures(directory, n_fields):
+    """The small Euclid-like exposures of ``n_fields`` fields (x shear sign) as FITS files."""
+    for fid, seed, fcfg in SimConfig.from_dict({**SMALL, "n_fields": n_fields}).field_configs():
+        for exp in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
+            exp.write(directory / f"{exp.exposure_id}.fits")
+    return directory
+
+
 @pytest.fixture(scope="module")
 def exposures(tmp_path_factory):
     """Six small Euclid-like exposures (3 fields x shear sign) as FITS files."""
-    d = tmp_path_factory.mktemp("exposures")
-    for fid, seed, fcfg in SimConfig.from_dict({**SMALL, "n_fields": 3}).field_configs():
-        for exp in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
-            exp.write(d / f"{exp.exposure_id}.fits")
-    return d
+    return _write_exposures(tmp_path_factory.mktemp("exposures"), 3)
 
 
 @pytest.fixture(scope="module")
@@ -313,11 +317,7 @@ def _descendants(pid):
 @pytest.fixture(scope="module")
 def many_exposures(tmp_path_factory):
     """40 small exposures: enough work that a run is still going well after its first unit."""
-    d = tmp_path_factory.mktemp("many")
-    for fid, seed, fcfg in SimConfig.from_dict({**SMALL, "n_fields": 20}).field_configs():
-        for exp in simulate_field(fcfg, np.random.default_rng(seed), fid, seed=seed):
-            exp.write(d / f"{exp.exposure_id}.fits")
-    return d
+    return _write_exposures(tmp_path_factory.mktemp("many"), 20)
 
 
 @pytest.mark.slow   # a LocalCluster takes 5-50 s to start on a busy 2-core machine
