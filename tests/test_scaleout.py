@@ -77,9 +77,18 @@ def _alive(pid):
         return False
 
 
+#: ``bsm-ml`` as a terminal starts a foreground job: SIGINT at Python's default handler. A
+#: process inherits an ignored SIGINT (a test runner's worker may pass one on), and Python then
+#: keeps it ignored, as ``nohup`` intends; a Ctrl-C test must not depend on that.
+BSM_ML_IN_A_TERMINAL = [sys.executable, "-c",
+                        "import signal, sys; signal.signal(signal.SIGINT, "
+                        "signal.default_int_handler); from bsm_ml.cli import main; "
+                        "sys.exit(main(sys.argv[1:]))"]
+
+
 def _start_with_workers(exposures, out, **popen):
     """Start ``metadetect --jobs 2`` in a subprocess; return it and its worker pids."""
-    proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect", str(exposures),
+    proc = subprocess.Popen([*BSM_ML_IN_A_TERMINAL, "metadetect", str(exposures),
                              "-o", str(out), "--jobs", "2", "--no-progress"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, **popen)
     deadline = time.time() + 60
@@ -245,7 +254,7 @@ def test_ctrl_c_while_the_workers_are_forked_is_not_lost(exposures, tmp_path):
     tries here hit the window). Each try signals as soon as the first worker exists."""
     for attempt in range(3):
         out = tmp_path / f"cat{attempt}.parquet"
-        proc = subprocess.Popen([sys.executable, "-m", "bsm_ml.cli", "metadetect",
+        proc = subprocess.Popen([*BSM_ML_IN_A_TERMINAL, "metadetect",
                                  str(exposures), "-o", str(out), "--jobs", "2", "--no-progress"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 start_new_session=True)
