@@ -42,7 +42,7 @@ from ..calibrate.selection import Selection
 from .base import B_ABS_MAX
 from .features import FEATURE_SCHEMA, FEATURES, check_features
 from .gbt import GBTBoost
-from .trees import TreeEnsemble, check_tree
+from .trees import TreeEnsemble
 
 __all__ = ["save", "load", "ModelFormatError", "FORMAT", "FORMAT_VERSION", "content_hash"]
 
@@ -199,20 +199,14 @@ def _rebuild_gbt(header):
     if not (type(header.get("n_iter")) is int and header["n_iter"] >= max(len(trees), 1)):
         raise ValueError(f"n_iter {header.get('n_iter')!r}: expected an integer >= the number "
                          "of trees (and >= 1)")
-    checked = []
-    for k, tree in enumerate(trees):
-        try:
-            checked.append(check_tree(tree, n_features))
-        except ValueError as err:
-            raise ValueError(f"tree {k}: {err}") from err
-    ensemble = TreeEnsemble(header["baseline"], checked, n_features)
+    ensemble = TreeEnsemble(header["baseline"], trees, n_features)   # checks every tree
     lo, hi = ensemble.value_range()
     if not (-B_ABS_MAX <= lo and hi <= B_ABS_MAX):
         raise ValueError(f"the trees reach b in [{lo:.4g}, {hi:.4g}], outside the sane range "
                          f"|b| <= {B_ABS_MAX:g}")
     model.ensemble_ = ensemble
     model.n_iter_ = header["n_iter"]
-    model.n_trees_ = len(checked)
+    model.n_trees_ = len(ensemble.trees)
     return model
 
 

@@ -276,16 +276,22 @@ def _kernel():
 
 class TreeEnsemble:
     """``b(x) = baseline + sum_k tree_k(x)``: validated trees and their evaluation (module
-    docstring). ``trees``: a list of ``Tree``; each is checked again here (``check_tree``),
-    whoever built it, and the evaluator works on the ensemble's own read-only copies."""
+    docstring). ``trees``: a list of ``Tree`` or of mappings of its five arrays (as a model
+    file holds them); each is checked here (``check_tree``; an error names the tree), whoever
+    built it, and the evaluator works on the ensemble's own read-only copies."""
 
     def __init__(self, baseline: float, trees, n_features: int):
         if not np.isfinite(baseline):
             raise ValueError(f"tree ensemble baseline {baseline} is not finite")
         self.baseline = float(baseline)
         self.n_features = int(n_features)
-        self.trees = [check_tree({f: getattr(t, f) for f in _FIELDS}, self.n_features)
-                      for t in trees]
+        self.trees = []
+        for k, tree in enumerate(trees):
+            arrays = tree if isinstance(tree, dict) else {f: getattr(tree, f) for f in _FIELDS}
+            try:
+                self.trees.append(check_tree(arrays, self.n_features))
+            except ValueError as err:
+                raise ValueError(f"tree {k}: {err}") from err
         self._packed = _pack(self.trees)
 
     def value_range(self):
