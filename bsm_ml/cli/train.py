@@ -39,14 +39,19 @@ def add_arguments(parser):
                         help="an estimator parameter (GBTBoost / NNBoost), e.g. "
                              "min_samples_leaf=200 for a small catalogue; repeatable")
     parser.add_argument("-o", "--output", required=True, help="model file to write")
+    parser.add_argument("--training-table", metavar="FILE",
+                        help="also write the rows the fit used (features, target, weight, "
+                             "field; Parquet, docs/formats.md 3.1): what `bsm-ml compare "
+                             "--sim-train FILE` needs for this model's own errors")
     parser.add_argument("--card", action="store_true",
                         help="also write the model card OUTPUT.md (command, training data, "
                              "features, parameters, metrics; add the limits by hand)")
     add_selection_arguments(parser)
 
 
-def model_card(model, args, cat, cpu_s: float) -> str:
-    """The Markdown model card of a freshly trained model (what `--card` writes)."""
+def model_card(model, args, cat, cpu_s: float, table=None) -> str:
+    """The Markdown model card of a freshly trained model (what `--card` writes); ``table``:
+    (path, rows, bytes) of its training table, if written."""
     from bsm_ml.surrogate.features import FEATURE_SCHEMA
     fields = cat["field_id"].nunique() if "field_id" in cat else "?"
     setups = sorted(map(str, cat["setup"].unique())) if "setup" in cat else ["?"]
@@ -63,6 +68,9 @@ def model_card(model, args, cat, cpu_s: float) -> str:
              f"features: {', '.join(model.features_)}",
              f"- parameters: {params}",
              f"- data hash (sha256 of the training arrays): `{model.data_hash_}`",
+             f"- content hash of the model file: `{model.content_sha256_}`",
+             *([f"- training table: `{Path(table[0]).name}` ({table[1]} rows, {table[2]:,} "
+                f"bytes; `bsm-ml compare --sim-train {Path(table[0]).name}`)"] if table else []),
              "", "## Training metrics", "", "```", format_metrics(model.metrics_), "```", ""]
     if model.mode == "simulation":
         lines.append("Simulation mode: the model may use chi_par and was trained against the "
@@ -141,8 +149,14 @@ def run(args) -> int:
     print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "
           f"-> {args.output} ({cpu_s:.0f} CPU-s)")
     print(format_metrics(model.metrics_))
+    table = None
+    if args.training_table:
+        from bsm_ml.surrogate.training_table import write_training_table
+        n = write_training_table(args.training_table, model, cat, selection_from_args(args))
+        table = (args.training_table, n, Path(args.training_table).stat().st_size)
+        print(f"training table -> {table[0]} ({n} rows, {table[2]} bytes)")
     if args.card:
         card = Path(str(args.output) + ".md")
-        write_text_atomic(card, model_card(model, args, cat, cpu_s))
+        write_text_atomic(card, model_card(model, args, cat, cpu_s, table))
         print(f"model card -> {card}")
     return 0

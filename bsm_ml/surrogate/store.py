@@ -95,8 +95,10 @@ def _header(model) -> dict:
             "versions": _versions()}
 
 
-def save(model, path) -> None:
-    """Write a fitted GBTBoost (JSON) or NNBoost (safetensors) to ``path`` atomically."""
+def save(model, path) -> str:
+    """Write a fitted GBTBoost (JSON) or NNBoost (safetensors) to ``path`` atomically; returns
+    the file's ``content_sha256``, also recorded on the model as ``content_sha256_`` (the
+    identity a training table refers to, bsm_ml.surrogate.training_table)."""
     path = Path(path)
     if not hasattr(model, "features_"):
         raise ValueError(f"save: {type(model).__name__} is not fitted")
@@ -110,6 +112,8 @@ def save(model, path) -> None:
         header["n_trees"] = model.n_trees_
         header["content_sha256"] = content_hash(header)
         write_bytes_atomic(path, json.dumps(header, allow_nan=False).encode())
+        model.content_sha256_ = header["content_sha256"]
+        return header["content_sha256"]
     elif model.kind == "nn":
         from safetensors.torch import save as st_save
         header["best_epoch"] = model.best_epoch_
@@ -117,6 +121,8 @@ def save(model, path) -> None:
         header["content_sha256"] = content_hash(header, tensors)
         write_bytes_atomic(path, st_save(tensors, metadata={"bsm_ml": json.dumps(
             header, allow_nan=False)}))
+        model.content_sha256_ = header["content_sha256"]
+        return header["content_sha256"]
     else:
         raise ValueError(f"save: not a bsm-ml model: {type(model).__name__}")
 
@@ -296,6 +302,7 @@ def load(path):
         model.baseline_ = float(header["baseline"])
         model.domain_ = header.get("domain")
         model.versions_ = header["versions"]
+        model.content_sha256_ = header["content_sha256"]
     except ModelFormatError:
         raise
     except Exception as err:

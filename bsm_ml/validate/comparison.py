@@ -49,9 +49,11 @@ bootstrap resamples, the former method, gave 20 replicates, so errors with 19 de
 freedom, heavy t tails under the maximum over ~40 entries, and a simulated p-value floored at
 1 / (n_mc + 1): a 0.24 difference in b on 3e5 galaxies came out at p = 0.002-0.008.
 
-Without the simulation catalogue (a shipped model alone) r_sim is unknown: b_sim is the
-model's mean, the model's own error is not included, and the report says so
-(``error_method="data only"``). The data side's error is always included.
+The simulation rows are the model's training catalogue or, for a shipped model, its training
+table (``bsm_ml.surrogate.training_table``: the rows its fit used, with their features,
+target, weight and field; the same numbers as the catalogue they came from). Without either
+r_sim is unknown: b_sim is the model's mean, the model's own error is not included, and the
+report says so (``error_method="data only"``). The data side's error is always included.
 
 The p-values
 ------------
@@ -148,6 +150,7 @@ from ..surrogate.features import (
     training_rows,
 )
 from ..surrogate.loss import quantile_bins
+from ..surrogate.training_table import TrainingTable, field_labels
 
 __all__ = ["compare", "compare_models", "CompareReport", "TrainingSet", "additive_bias",
            "ratio_estimate", "studentised", "studentised_null", "tail_p", "simulated_or_tail",
@@ -714,18 +717,51 @@ def _rows(cat: pd.DataFrame, names, selection: Selection, source: str):
     F = feature_table(sub, names)
     t, s, _ = null_target(sub)
     ok = np.all(np.isfinite(F), axis=1) & np.isfinite(t) & (s > 0)
-    field = sub["field_id"].astype("string")
-    field = field.mask(field.isna() | (field == ""), sub["exposure_id"].astype("string"))
-    unit, units = pd.factorize(field[ok], sort=True)
-    by = "field"
+    unit, n_units, by = _units(field_labels(sub)[ok])
+    return sub[ok], F[ok], t[ok], s[ok], unit, n_units, by, int((~ok).sum())
+
+
+def _units(labels):
+    """(unit, n_units, by): every row's error unit, its field (``labels``), or the row itself
+    with fewer than MIN_FIELDS fields."""
+    unit, units = pd.factorize(labels, sort=True)
     if len(units) < MIN_FIELDS:
-        unit, by = np.arange(int(ok.sum())), "row"
-    return sub[ok], F[ok], t[ok], s[ok], np.asarray(unit), int(ok.sum() and unit.max() + 1), \
-        by, int((~ok).sum())
+        return np.arange(len(unit)), len(unit), "row"
+    return np.asarray(unit), int(len(unit) and unit.max() + 1), "field"
+
+
+def _simulation_rows(sim, model_sim: BoostModel, names, selection: Selection, notes: list):
+    """(F, F_model, t, s, unit, n_units, by) of the simulation side: the rows of the model's
+    training catalogue or of its training table (``surrogate.training_table``), their features
+    ``names`` (binned) and the model's own (predicted on)."""
+    if isinstance(sim, TrainingTable):
+        sim.check_model(model_sim)
+        missing = [f for f in names if f not in sim.X.columns]
+        if missing:
+            raise ValueError(f"{sim.source}: the training table has no column(s) {missing}: the "
+                             "data model uses feature(s) the simulation model was not trained "
+                             "on, so its rows cannot be binned by them")
+        if sim.selection != selection:
+            notes.append(f"the training table's rows are those of the model's selection "
+                         f"{sim.selection.to_dict()}, not of the comparison's "
+                         f"{selection.to_dict()}")
+        unit, n_units, by = _units(pd.Series(sim.group))
+        return (sim.X[list(names)].to_numpy(np.float64),
+                sim.X[list(model_sim.features_)].to_numpy(np.float64),
+                sim.y * sim.sample_weight, sim.sample_weight, unit, n_units, by)
+    ts = TrainingSet.from_catalogue(sim, model_sim.features_, selection=selection,
+                                    as_data=False, source="simulation catalogue")
+    if ts.hash() != getattr(model_sim, "data_hash_", None):
+        notes.append("the simulation catalogue does not reproduce the simulation model's "
+                     "data hash (other rows or selection): its residuals are those of the "
+                     "catalogue given")
+    sub, F, t, s, unit, n_units, by, _ = _rows(sim, names, selection, "simulation catalogue")
+    return F, feature_table(sub, model_sim.features_), t, s, unit, n_units, by
 
 
 def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
-                   catalogue: pd.DataFrame, *, sim_catalogue: pd.DataFrame | None = None,
+                   catalogue: pd.DataFrame, *,
+                   sim_catalogue: pd.DataFrame | TrainingTable | None = None,
                    seed: int = 0, n_bins: int = 5, selection: Selection = Selection(),
                    alpha: float = 0.01, n_mc: int = 5000, delta_b: float | None = None,
                    n_boot: int = 200, smooth_degree: int = SMOOTH_DEGREE) -> CompareReport:
@@ -734,9 +770,9 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
 
     ``model_data``: the model trained on the data (for the reference column b_data_model and
     the additive bias it leaves; None: left out). ``sim_catalogue``: the simulation model's
-    training catalogue (its residual in every bin and that residual's error), or None (the
-    simulation model's own error is then not included: "data only"). Other parameters as in
-    ``compare``.
+    training catalogue or its ``TrainingTable`` (its residual in every bin and that residual's
+    error; a table of another model is refused, TrainingTableError), or None (the simulation
+    model's own error is then not included: "data only"). Other parameters as in ``compare``.
     """
     if not 0 < alpha < 1:
         raise ValueError(f"compare: alpha must be in (0, 1), got {alpha}")
@@ -788,20 +824,14 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
     n_sim = 0
     if sim_catalogue is not None:
         error_method = "catalogues"
-        ts = TrainingSet.from_catalogue(sim_catalogue, model_sim.features_, selection=selection,
-                                        as_data=False, source="simulation catalogue")
-        if ts.hash() != getattr(model_sim, "data_hash_", None):
-            notes.append("the simulation catalogue does not reproduce the simulation model's "
-                         "data hash (other rows or selection): its residuals are those of the "
-                         "catalogue given")
-        s_sub, s_F, s_t, s_s, s_unit, s_units, s_by, _ = _rows(sim_catalogue, names, selection,
-                                                               "simulation catalogue")
+        s_F, s_Fm, s_t, s_s, s_unit, s_units, s_by = _simulation_rows(
+            sim_catalogue, model_sim, names, selection, notes)
         if s_by == "row":
             notes.append(f"simulation catalogue: fewer than {MIN_FIELDS} fields, rows "
                          "resampled")
         n_sim = len(s_F)
         b_hat, u_sim = ratio_estimate(*bins.unit_sums(s_F, s_t, s_s, s_unit, s_units))
-        b_s_sim = model_sim.predict(feature_table(s_sub, model_sim.features_))
+        b_s_sim = model_sim.predict(s_Fm)
         sim_resid = b_hat - bins.means(s_F, b_s_sim, s_s)
         empty = ~np.isfinite(sim_resid)
         if empty.any():
