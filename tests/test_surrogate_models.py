@@ -24,6 +24,7 @@ import pytest
 from scipy import stats
 
 from bsm_ml.surrogate import GBTBoost, NNBoost
+from bsm_ml.surrogate.base import ModelOutputError
 from bsm_ml.surrogate.features import SAFE_FEATURES, feature_table, null_target, training_rows
 from bsm_ml.testing import boost_catalogue, recovery
 
@@ -279,6 +280,31 @@ def test_training_domain_is_recorded_and_checked(small):
     other = cat.assign(sigma_w_arcsec=0.3)
     with pytest.warns(UserWarning, match=r"100.0% of \d+ rows have sigma_w_arcsec \['0.3'\]"):
         m.predict(other)
+
+
+def test_wild_b_outside_the_training_selection_is_nan(small):
+    """A b beyond the sane range on catalogue rows outside the training selection (a network
+    extrapolating on flagged detections with |chi| of hundreds, as the ground network of
+    2026-12-17 did on 6 of 39,931 held-out rows) is NaN with a warning naming the count; on
+    rows inside the selection, or on a feature array, predict still refuses it."""
+    cat, _ = small
+    m = GBTBoost(max_iter=5, min_samples_leaf=1000).fit_catalogue(cat)
+    own = m._predict_features
+    j = m.features_.index("mag_w")
+    m._predict_features = lambda F: np.where(F[:, j] > 26, 50.0, own(F))   # wild past 26
+    faint = cat.index[:7]
+    junk = cat.copy()
+    junk.loc[faint, "mag_w"] = 27.0             # outside the selection (mag_w < 24.5)
+    with pytest.warns(UserWarning, match=r"sane range \|b\| <= 10 for 7 of \d+ rows outside the "
+                                         r"training selection \(min 50, max 50\): set to NaN"):
+        b = m.predict(junk)
+    assert np.isnan(b[:7]).all() and np.isfinite(b[7:]).all()
+    np.testing.assert_array_equal(b[7:], m.predict(cat)[7:])
+    with pytest.raises(ModelOutputError, match="sane range"):
+        m.predict(feature_table(junk, m.features_))
+    m._predict_features = lambda F: np.where(F[:, j] > 24, 50.0, own(F))   # wild inside it
+    with pytest.raises(ModelOutputError, match="sane range"):
+        m.predict(cat)
 
 
 def test_nn_too_small_a_catalogue_is_the_scalar():

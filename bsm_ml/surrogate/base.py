@@ -124,7 +124,8 @@ class BoostModel(RegressorMixin, BaseEstimator):
 
     ``predict(catalogue or X)``: b for every row (any mcal_type: the model is applied in all
     five catalogues); NaN where a feature is not finite, never a guess. A boost model refuses
-    b outside ``|b| <= B_ABS_MAX`` (ModelOutputError) and warns, with the fraction of rows,
+    b outside ``|b| <= B_ABS_MAX`` (ModelOutputError; on catalogue rows outside the training
+    selection such a b is NaN instead, with a warning) and warns, with the fraction of rows,
     when rows lie outside the training range of a feature (``domain_``) or a catalogue's
     set-up differs from the training one.
 
@@ -325,8 +326,24 @@ class BoostModel(RegressorMixin, BaseEstimator):
         if ok.any():
             b[ok] = self._predict_features(np.ascontiguousarray(F[ok]))
         if self.schema_features_:
+            b = self._outside_selection_unset(b, in_sample)
             self._check_output(b)
             self._check_domain(F[ok & in_sample])
+        return b
+
+    def _outside_selection_unset(self, b, in_sample):
+        """b with NaN, and a warning, for catalogue rows outside the training selection where
+        b leaves the sane range: rows the model was not made for (flagged or far fainter
+        detections, |chi| of hundreds) on which a network extrapolates without bound. Within
+        the selection such a b still makes predict fail (``_check_output``)."""
+        wild = ~in_sample & (np.abs(b) > B_ABS_MAX)
+        if wild.any():
+            lo, hi = np.min(b[wild]), np.max(b[wild])
+            warnings.warn(f"{type(self).__name__}: b outside the sane range |b| <= "
+                          f"{B_ABS_MAX:g} for {int(wild.sum())} of {len(b)} rows outside the "
+                          f"training selection (min {lo:.4g}, max {hi:.4g}): set to NaN, no b "
+                          "for them", UserWarning, stacklevel=3)
+            b = np.where(wild, np.nan, b)
         return b
 
     def _in_training_selection(self, cat):
