@@ -1,5 +1,6 @@
 """The models in models/ load (schema, structure and content hash checked), predict finite
-boosts of a sane size, and warn outside their training set-up."""
+boosts of a sane size, warn outside their training set-up, and ship with their training table
+(the rows of their fit, bsm_ml.surrogate.training_table)."""
 
 import warnings
 from pathlib import Path
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from bsm_ml.surrogate import load
+from bsm_ml.surrogate.training_table import read_training_table
 from bsm_ml.testing import synthetic_catalogue
 
 MODELS = sorted(p for p in (Path(__file__).parent.parent / "models").glob("*")
@@ -37,8 +39,27 @@ def test_shipped_model_predicts(path):
         assert "100.0% of 8000 rows have sigma_w_arcsec ['0.2']" in said
         assert "pixel_scale" in said
     else:
-        assert said == ""
+        # the set-up matches; the synthetic galaxies may lie outside the training ranges
+        assert "sigma_w_arcsec" not in said and "pixel_scale" not in said
     assert np.isfinite(b).all()
     # The trees and the network start from the training scalar b_sm (~1.04-1.15) and move by
     # tenths, also on these synthetic galaxies (outside the training population).
     assert 0.3 < np.median(b) < 2.5
+
+
+#: The models retrained on the regenerated catalogues of 2026-12-17, with their training tables
+#: (the Euclid-like ones follow when their training catalogue is complete).
+WITH_TABLES = [p for p in MODELS if p.name.startswith("ground_")]
+
+
+@pytest.mark.parametrize("path", WITH_TABLES, ids=lambda p: p.name)
+def test_shipped_model_has_its_training_table(path):
+    """models/NAME.train.parquet is the training table of models/NAME.json|safetensors (content
+    and data hash), holds every row of its fit, and stays small enough to ship."""
+    model = load(path)
+    table_path = path.with_suffix(".train.parquet")
+    table = read_training_table(table_path)
+    table.check_model(model)
+    assert len(table.X) == model.metrics_["n_train"]
+    assert model.domain_["features"] is not None
+    assert table_path.stat().st_size < 3_000_000
