@@ -1,7 +1,7 @@
 """MetaDetection + KSB of this project against AnaCal, on the same pixels, one core each.
 
     python benchmarks/bench_peers.py [--size 1000] [--rounds 3] [--exposure FILE]
-        [--checkout DIR ...] [--no-anacal]
+        [--checkout DIR ...] [--config JSON ...] [--no-anacal]
 
 One Euclid-like exposure of the project's simulator (``bench_metadetect.euclid_exposure``: Airy,
 eps = 0.1, random layout, full population) is written once to a FITS file (``--exposure FILE``
@@ -18,7 +18,11 @@ Codes:
   script imports), running ``bsm_ml.metadetect.pipeline.run`` with its defaults: five catalogues
   (noshear, 1p, 1m, 2p, 2m), KSB moments, correlated-noise fix. Several checkouts compare code
   versions side by side (e.g. ``git archive COMMIT | tar -x -C DIR``); the catalogues of every
-  checkout are compared with the first one's (rows per type, max |difference| of x, y, chi);
+  checkout are compared with the first one's (rows per type, max |difference| of x, y, chi;
+  for catalogues with other rows: how many rows are identical in every column, and how much of
+  the selected weight, with the experiments' selection, lies in rows that are not). With
+  ``--config JSON`` (repeatable: a ``MetadetectConfig`` mapping, e.g. '{"seed_snr_min": 7}'),
+  every checkout runs once per config instead of with the defaults;
 - AnaCal (``pip install 'bsm-ml[bench]'``): ``anacal.task.Task.process_image``, which detects,
   measures FPFS shapes with their analytic shear responses and the selection weight's response
   in one pass, with a pure-noise image for its renoising (the counterpart of the noise fix).
@@ -75,16 +79,17 @@ def image_scale_psf(exposure, size: int = 64) -> np.ndarray:
 class ProjectCode:
     """The project's MetaDetection + KSB, from whichever ``bsm_ml`` is on the path."""
 
-    def __init__(self, exposure, catalogue_out=None):
+    def __init__(self, exposure, catalogue_out=None, config=None):
         from bsm_ml.metadetect.pipeline import run
         self.run_md = run
         self.exposure = exposure
         self.catalogue_out = catalogue_out
+        self.config = config
 
     def run(self) -> dict:
-        cat = self.run_md(self.exposure, rng=np.random.default_rng(1))
+        cat = self.run_md(self.exposure, rng=np.random.default_rng(1), config=self.config)
         if self.catalogue_out:
-            cat[["mcal_type", "x", "y", "chi1", "chi2", "flags"]].to_parquet(self.catalogue_out)
+            cat.to_parquet(self.catalogue_out)
             self.catalogue_out = None
         counts = cat["mcal_type"].value_counts()
         return {t: int(counts.get(t, 0)) for t in ("noshear", "1p", "1m", "2p", "2m")}
@@ -125,7 +130,7 @@ def worker(args) -> None:
     exposure = read_exposure(args.exposure)
     with threadpool_limits(1):
         code = AnaCalCode(exposure) if args.worker == "anacal" else ProjectCode(
-            exposure, args.catalogue_out)
+            exposure, args.catalogue_out, json.loads(args.config[0]) if args.config else None)
         code.run()  # warm-up: imports, kernels, caches
         for line in sys.stdin:
             if line.strip() != "run":
@@ -155,13 +160,43 @@ class Worker:
         self.proc.wait()
 
 
+#: The selection the experiments use (training/experiments/*.yaml: the default cuts with
+#: ramps of 0.2 mag and 0.2 in ln S/N), for the selected weight of rows that differ.
+EXPERIMENT_SELECTION = {"mag_ramp": 0.2, "snr_ramp": 0.2}
+
+
+def differing_rows(a, b) -> str:
+    """For catalogues with other rows: the rows identical in every column common to both
+    (matched on mcal_type, x, y), and the selected weight (``EXPERIMENT_SELECTION``) of the
+    rows that are not, in each."""
+    from bsm_ml.calibrate.selection import Selection, selection_weight
+    key = ["mcal_type", "x", "y"]
+    columns = [c for c in a.columns if c in b.columns and c not in key]
+    merged = a.merge(b, on=key, how="inner", suffixes=("_a", "_b"))
+    same = np.ones(len(merged), dtype=bool)
+    for c in columns:
+        u, v = merged[f"{c}_a"], merged[f"{c}_b"]
+        same &= ((u == v) | (u.isna() & v.isna())).to_numpy()
+    identical = set(map(tuple, merged.loc[same, key].to_numpy()))
+    selection = Selection(**EXPERIMENT_SELECTION)
+    parts = []
+    for cat in (a, b):
+        w = selection_weight(cat, selection)
+        kept = np.array([k in identical for k in map(tuple, cat[key].to_numpy())], dtype=bool)
+        parts.append(f"{w[~kept].sum():.2f} of {w.sum():.2f}")
+    return (f"other detections ({len(a)} against {len(b)} rows; {len(identical)} rows "
+            f"identical in all {len(columns)} columns; selected weight in the other rows "
+            + " against ".join(parts) + ")")
+
+
 def compare_catalogues(reference, other) -> str:
-    """Rows per type equal? Max |difference| of x, y, chi1, chi2 after sorting by position."""
+    """Rows per type equal? Max |difference| of x, y, chi1, chi2 after sorting by position
+    (:func:`differing_rows` otherwise)."""
     import pandas as pd
     a, b = pd.read_parquet(reference), pd.read_parquet(other)
     if len(a) != len(b) or (a["mcal_type"].value_counts().sort_index()
                             != b["mcal_type"].value_counts().sort_index()).any():
-        return f"different detections ({len(a)} against {len(b)} rows)"
+        return differing_rows(a, b)
     key = ["mcal_type", "y", "x"]
     a = a.sort_values(key).reset_index(drop=True)
     b = b.sort_values(key).reset_index(drop=True)
@@ -180,6 +215,9 @@ def main():
                     "and written there (default: a temporary file)")
     ap.add_argument("--checkout", action="append", default=None,
                     help="a source tree with bsm_ml/ (repeatable; default: this one)")
+    ap.add_argument("--config", action="append", default=None,
+                    help="a MetadetectConfig as JSON, e.g. '{\"seed_snr_min\": 7}' (repeatable: "
+                         "every checkout runs once per config; default: the defaults)")
     ap.add_argument("--no-anacal", action="store_true", help="time the project only")
     ap.add_argument("--worker", choices=["project", "anacal"], help=argparse.SUPPRESS)
     ap.add_argument("--catalogue-out", help=argparse.SUPPRESS)
@@ -187,6 +225,12 @@ def main():
     if args.worker:
         worker(args)
         return
+    for config in args.config or []:
+        try:
+            from bsm_ml.metadetect.pipeline import MetadetectConfig
+            MetadetectConfig.from_dict(json.loads(config))
+        except (ValueError, TypeError) as exc:   # json's JSONDecodeError is a ValueError
+            ap.error(f"--config {config!r}: {exc}")
     with tempfile.TemporaryDirectory(prefix="bench_peers_") as tmp:
         exposure_path = args.exposure or str(Path(tmp) / "exposure.fits")
         if not Path(exposure_path).exists():
@@ -199,13 +243,17 @@ def main():
             print(f"exposure {args.size}x{args.size} written once to {exposure_path} "
                   f"({int(exposure.meta.get('n_galaxies', len(exposure.truth)))} galaxies)")
         workers, catalogues = [], []
-        for i, checkout in enumerate(args.checkout or [str(ROOT)]):
+        configs = args.config or [None]
+        for checkout in args.checkout or [str(ROOT)]:
             env = {**os.environ, "PYTHONPATH": str(Path(checkout).resolve())}
-            out = str(Path(tmp) / f"catalogue_{i}.parquet")
-            catalogues.append(out)
-            workers.append(Worker(f"project@{checkout}",
-                                  [sys.executable, __file__, "--worker", "project", "--exposure",
-                                   exposure_path, "--catalogue-out", out], env))
+            for config in configs:
+                out = str(Path(tmp) / f"catalogue_{len(catalogues)}.parquet")
+                catalogues.append(out)
+                argv = [sys.executable, __file__, "--worker", "project", "--exposure",
+                        exposure_path, "--catalogue-out", out]
+                argv += ["--config", config] if config else []
+                workers.append(Worker(f"project@{checkout}" + (f" {config}" if config else ""),
+                                      argv, env))
         if not args.no_anacal:
             workers.append(Worker("anacal", [sys.executable, __file__, "--worker", "anacal",
                                              "--exposure", exposure_path], dict(os.environ)))

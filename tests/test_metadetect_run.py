@@ -439,3 +439,38 @@ def test_local_psf_operators_give_the_catalogue_of_table_built_operators(monkeyp
     np.testing.assert_allclose(fast.snr_w, table.snr_w, rtol=1e-3)
     # The size's noise factor from the cell-shaped kernels and from the default shape.
     np.testing.assert_allclose(fast.T_noise_factor, table.T_noise_factor, rtol=1e-3)
+
+
+def test_a_higher_seed_threshold_leaves_the_rows_of_the_remaining_cells_unchanged():
+    """Raising seed_snr_min only removes the cells of faint seeds: the cells that remain see
+    the same pixels, noise-fix field and operator, so the rows of the galaxies that keep their
+    cells (here every galaxy far above both thresholds) are identical to the last bit, while the
+    faint galaxies lose their cells (fewer cells, other rows among the faint ones)."""
+    rng = np.random.default_rng(21)
+    n = 300
+    bright = rng.uniform(30, n - 30, size=(12, 2))
+    faint = rng.uniform(30, n - 30, size=(25, 2))
+    psf = galsim.Airy(lam_over_diam=800e-9 * 206265 / 1.2, obscuration=0.3).shear(g1=0.05)
+    objects = ([(galsim.Exponential(half_light_radius=0.25, flux=3000), x, y) for x, y in bright]
+               + [(galsim.Exponential(half_light_radius=0.25, flux=f), x, y)
+                  for (x, y), f in zip(faint, rng.uniform(40, 120, len(faint)))])
+    img = _draw(objects, (n, n), psf) + rng.normal(0, 1.0, (n, n))
+    exp = Exposure(image=img, psf_image=_psf_image(psf), psf_pixel_scale=SCALE / 5,
+                   pixel_scale=SCALE, zero_point=30.0, variance=1.0,
+                   meta={"exposure_id": "seeds", "sigma_w_arcsec": 0.2})
+    low, high = MetadetectConfig(seed_snr_min=5.0), MetadetectConfig(seed_snr_min=10.0)
+    n_low, n_high = len(cell_layout(exp, low, 0.2)), len(cell_layout(exp, high, 0.2))
+    assert 12 <= n_high < n_low - 5, (n_low, n_high)
+    cats = [run(exp, config=cfg, rng=np.random.default_rng(1)) for cfg in (low, high)]
+    d = np.hypot(*(cats[0][c].to_numpy()[:, None] - p for c, p in (("x", bright[:, 0]),
+                                                                    ("y", bright[:, 1]))))
+    rows = d.min(axis=1) < 2.0
+    assert rows.sum() >= 5 * 11, rows.sum()     # (nearly) every bright galaxy in every type
+    key = ["mcal_type", "x", "y"]
+    merged = cats[0][rows].merge(cats[1], on=key, how="left", suffixes=("", "_high"),
+                                 indicator=True)
+    assert (merged["_merge"] == "both").all()
+    for c in ("chi1", "chi2", "chi_corr1", "chi_corr2", "flux_w", "snr_w", "flags", "snr",
+              "r_half_arcsec", "T_pix2", "psm11", "p1"):
+        np.testing.assert_array_equal(merged[f"{c}_high"].to_numpy(), merged[c].to_numpy(),
+                                      err_msg=c)
