@@ -13,7 +13,8 @@ import contextlib
 import os
 from pathlib import Path
 
-__all__ = ["atomic_path", "temporary_name", "write_text_atomic", "write_bytes_atomic"]
+__all__ = ["atomic_path", "temporary_name", "write_text_atomic", "write_bytes_atomic",
+           "write_csv_atomic", "save_figure_atomic"]
 
 
 def temporary_name(path) -> Path:
@@ -53,3 +54,20 @@ def write_bytes_atomic(path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def write_csv_atomic(path, frame, **to_csv_kwargs) -> None:
+    """Write the pandas DataFrame ``frame`` to ``path`` as CSV atomically."""
+    with atomic_path(path) as tmp:
+        frame.to_csv(tmp, **to_csv_kwargs)
+
+
+def save_figure_atomic(fig, path, **savefig_kwargs) -> None:
+    """Save the matplotlib figure ``fig`` to ``path`` atomically.
+
+    The format comes from the name the user asked for (``.png``, ``.pdf``, ...), not from the
+    temporary name, which ends in ``.tmp``.
+    """
+    fmt = Path(path).suffix.lstrip(".") or None
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=fmt, **savefig_kwargs)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bsm_ml.atomic import write_text_atomic
+from bsm_ml.atomic import write_csv_atomic, write_text_atomic
 from bsm_ml.cli.options import add_selection_arguments, selection_from_args
 
 DEFAULT_BINS = "mag_w:5,T_pix2:5,noise_sigma:4,psf_chi_abs:4"
@@ -103,9 +103,9 @@ def run(args) -> int:
     if args.output:
         out = Path(args.output)
         out.mkdir(parents=True, exist_ok=True)
-        overall.to_csv(out / "evaluate_overall.csv", index=False)
-        binned.to_csv(out / "evaluate_bins.csv", index=False)
-        response.to_csv(out / "evaluate_response.csv", index=False)
+        write_csv_atomic(out / "evaluate_overall.csv", overall, index=False)
+        write_csv_atomic(out / "evaluate_bins.csv", binned, index=False)
+        write_csv_atomic(out / "evaluate_response.csv", response, index=False)
         meta = {"catalogue": str(args.catalogue), "models": list(map(str, args.models)),
                 "scalar_b": scalar, "n_boot": args.n_boot,
                 "command": "bsm-ml " + " ".join(args.argv),
@@ -113,7 +113,7 @@ def run(args) -> int:
                 "bins": json.loads(binned.to_json(orient="records")),
                 "correction_response": json.loads(response.to_json(orient="records"))}
         if truth is not None:
-            truth[1].to_csv(out / "evaluate_truth_bins.csv", index=False)
+            write_csv_atomic(out / "evaluate_truth_bins.csv", truth[1], index=False)
             plot_truth(truth[1], out / "evaluate_truth.png")
             meta["truth_overall"] = json.loads(truth[0].to_json(orient="records"))
             meta["truth_bins"] = json.loads(truth[1].to_json(orient="records"))

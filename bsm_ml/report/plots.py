@@ -13,6 +13,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ..atomic import save_figure_atomic  # noqa: E402
+
 M_REQUIREMENT = 2e-3
 C_REQUIREMENT = 5.2e-5
 #: Limits on the changes a perturbation may cause (PSF-model errors, docs/method.md 9).
@@ -126,6 +128,6 @@ def _finish(fig, axes, xlabel: str, ylabels, title: str, path) -> Path:
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
     return Path(path)

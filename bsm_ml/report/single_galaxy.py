@@ -49,7 +49,7 @@ import galsim
 import numpy as np
 import pandas as pd
 
-from bsm_ml.atomic import write_text_atomic
+from bsm_ml.atomic import save_figure_atomic, write_csv_atomic, write_text_atomic
 from bsm_ml.measure import measure_psf, measure_stamps
 from bsm_ml.sim.psf import effective_psf_image
 from bsm_ml.sim.scene import SERSIC_TRUNC, SETUPS
@@ -315,7 +315,7 @@ def plot_single_galaxy(df: pd.DataFrame, eps_psf: float, path, title: str = "") 
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
     return Path(path)
 
@@ -327,7 +327,7 @@ def write_single_galaxy(cfg: SingleGalaxyConfig, df: pd.DataFrame, out_dir, *, q
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = cfg.name + ("_quick" if quick else "")
     files = [out_dir / f"{stem}.csv", out_dir / f"{stem}.json", out_dir / f"{stem}.png"]
-    df.to_csv(files[0], index=False)
+    write_csv_atomic(files[0], df, index=False)
     run_cfg = dataclasses.asdict(cfg.resolved(quick))
     run_cfg.pop("quick")
     meta = {"experiment": cfg.name, "kind": cfg.kind, "description": cfg.description,

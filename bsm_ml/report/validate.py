@@ -13,7 +13,7 @@ import pandas as pd
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ..atomic import write_text_atomic  # noqa: E402
+from ..atomic import save_figure_atomic, write_csv_atomic, write_text_atomic  # noqa: E402
 from ..validate.comparison import CompareReport, fmt  # noqa: E402
 
 __all__ = ["plot_evaluation", "plot_truth", "plot_b", "plot_significance",
@@ -52,7 +52,7 @@ def plot_evaluation(binned: pd.DataFrame, overall: pd.DataFrame, path, *,
     fig.suptitle((title or "held-out residual PSF leakage") + (f"\n{d}" if d else ""),
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -77,7 +77,7 @@ def plot_truth(binned: pd.DataFrame, path, *, allocation: float = 5.2e-5,
     fig.suptitle(title or "held-out per-galaxy residual PSF leakage (PSF-sign truth)",
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -111,7 +111,7 @@ def plot_b(rep: CompareReport, path, title: str | None = None) -> None:
     fig.suptitle(title or f"b(x) on the data: overall p = {rep.p_value:.3g} "
                  f"({rep.error_method} errors)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -137,7 +137,7 @@ def plot_significance(rep: CompareReport, path, title: str | None = None) -> Non
     ax.set_title(title or f"* : p_adj < {rep.alpha}; overall p = {rep.p_value:.3g}",
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -186,7 +186,7 @@ def write_compare_report(rep: CompareReport, directory) -> Path:
     (delta / delta_err, feature x bin) into ``directory``; returns the Markdown path."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    rep.table.to_csv(d / "compare_table.csv", index=False)
+    write_csv_atomic(d / "compare_table.csv", rep.table, index=False)
     plot_b(rep, d / "compare_b.png")
     plot_significance(rep, d / "compare_significance.png")
     md = d / "compare_report.md"
