@@ -9,6 +9,7 @@ data-vs-simulation comparison) is the next stage, ``bsm_ml.validate``.
     b = model.predict(catalogue)                      # b per row, any mcal_type
     corrected = apply_model(model, catalogue)         # b_sm, chi_corr, flags: bsm-ml predict
     save(model, "b_gbt.json"); model = load("b_gbt.json")
+    write_training_table("b_gbt.train.parquet", model, catalogue)   # for compare --sim-train
 
 NNBoost (torch, Lightning) is imported lazily, so using the trees never imports torch.
 """
@@ -18,11 +19,12 @@ from .base import training_sample
 from .features import FEATURE_SCHEMA, FEATURES, SAFE_FEATURES, feature_table, psf_frame
 from .gbt import GBTBoost
 from .store import ModelFormatError, load, save
+from .training_table import read_training_table, write_training_table
 from .truth import psf_sign_truth
 
 __all__ = ["FEATURE_SCHEMA", "FEATURES", "SAFE_FEATURES", "feature_table", "psf_frame",
            "GBTBoost", "NNBoost", "save", "load", "ModelFormatError", "psf_sign_truth",
-           "training_sample", "apply_model"]
+           "training_sample", "apply_model", "read_training_table", "write_training_table"]
 
 
 def __getattr__(name):
