@@ -254,3 +254,86 @@ def test_stars_take_the_psf_at_their_position():
         assert len(stars) > 3
         local, centre = residual(a, b, stars, True), residual(a, b, stars, False)
         assert local < 0.1 and local < 0.1 * centre, (local, centre)
+
+
+def _stamp_galaxies():
+    """A few galaxies for the stamp tests: faint and bright (all three GSParams tiers), one at
+    an exact pixel centre (no sub-pixel offset), one partly off the image."""
+    gals = Population().draw(7, np.random.default_rng(11))
+    gals.loc[0, "flux"] = 4000.0                # tier 2 (> 1500 sigma)
+    gals.loc[1, "flux"] = 500.0                 # tier 1
+    gals.insert(0, "y", [30.3, 20.0, 55.7, 70.1, 12.9, 44.4, 78.6])
+    gals.insert(0, "x", [31.6, 40.0, 12.2, 66.5, 50.5, 2.1, 25.3])
+    return gals
+
+
+def _galsim_stamps(gals, half, psfs, shape, sigma, shear, fft_sizes=None):
+    """The same galaxies drawn with GalSim's public drawImage, one stamp each."""
+    from bsm_ml.sim.scene import GSPARAMS_TIERS, gsparams_index, unit_sersic
+
+    image = galsim.ImageD(shape[1], shape[0], xmin=0, ymin=0, scale=0.1)
+    tiers = gsparams_index(gals["flux"].to_numpy() / sigma)
+    for i, g in enumerate(gals.itertuples()):
+        gs = GSPARAMS_TIERS[tiers[i]][1]
+        if fft_sizes is not None:
+            gs = gs.withParams(minimum_fft_size=galsim.Image.good_fft_size(int(fft_sizes[i])))
+        gal = unit_sersic(g.sersic_n, GSPARAMS_TIERS[tiers[i]][1]).withGSParams(gs)
+        gal = gal.dilate(g.r_half_arcsec).withFlux(g.flux).shear(g1=g.e1_int, g2=g.e2_int)
+        gal = gal.shear(g1=shear[0], g2=shear[1])
+        ix, iy = int(np.floor(g.x + 0.5)), int(np.floor(g.y + 0.5))
+        h = int(half[i])
+        stamp = galsim.ImageD(galsim.BoundsI(ix - h, ix + h, iy - h, iy + h), scale=0.1)
+        galsim.Convolve(gal, psfs[i].withGSParams(gs), gsparams=gs).drawImage(
+            image=stamp, center=galsim.PositionD(g.x, g.y), method="auto")
+        overlap = stamp.bounds & image.bounds
+        image[overlap] += stamp[overlap]
+    return image.array
+
+
+def test_stamps_are_galsims_drawing_bit_for_bit():
+    """draw_galaxies (PSF and pixel k-images computed once per FFT grid, GalSim's drawing
+    steps called directly) gives GalSim's drawImage pixels exactly: constant and per-galaxy
+    PSFs, GalSim's own FFT box and a given one (as GalSim's minimum_fft_size)."""
+    from bsm_ml.sim.psf import PSFSpec
+    from bsm_ml.sim.scene import draw_galaxies, stamp_half_widths
+
+    gals, sigma, shape, shear = _stamp_galaxies(), 0.8318, (90, 80), (0.01, -0.02)
+    spec = PSFSpec("airy", e1=0.05, e2=-0.01)
+    half = np.minimum(stamp_half_widths(gals, spec, 0.1, sigma, 12.8, 0.02), 40)
+    psf = spec.galsim()
+    own = [PSFSpec("airy", e1=0.01 * i).galsim() for i in range(len(gals))]
+    boxes = 2 * half + np.arange(len(gals)) * 9
+    for psfs, boxes_i in ((psf, None), (own, None), (psf, boxes), (own, boxes)):
+        new = draw_galaxies(shape, gals, half, psfs, 0.1, sigma, shear=shear, fft_sizes=boxes_i)
+        ref = _galsim_stamps(gals, half, [psf] * len(gals) if psfs is psf else own, shape,
+                             sigma, shear, boxes_i)
+        assert new.max() > 100 * sigma
+        assert np.array_equal(new, ref), np.abs(new - ref).max() / sigma
+
+
+def test_fft_box_keeps_the_wrapped_light_below_its_tolerance():
+    """Each faint galaxy drawn on its box from fft_box_sizes against a 512-pixel box (copies
+    40" away): every pixel differs by less than the tolerance (the bound is per copy; the
+    nearest dominates). The tighter tolerance needs larger boxes than stamp + stamp."""
+    from bsm_ml.sim.psf import PSFSpec
+    from bsm_ml.sim.scene import draw_galaxies, fft_box_sizes, stamp_half_widths
+
+    gals, sigma, shape = _stamp_galaxies().iloc[2:], 0.8318, (90, 80)
+    spec = PSFSpec("airy", e1=0.05)
+    half = stamp_half_widths(gals, spec, 0.1, sigma, 12.8, 0.01)
+    for tol in (2.5e-5, 1e-5):
+        boxes = fft_box_sizes(half, gals, spec, 0.1, sigma, 12.8, 0.01, tol)
+        assert (boxes > 2 * half + 1).all() and (boxes < 512).all()
+        for i in range(len(gals)):
+            one = dict(shape=shape, gals=gals.iloc[i:i + 1], half_widths=half[i:i + 1],
+                       psf=spec.galsim(), pixel_scale=0.1, noise_sigma=sigma)
+            small = draw_galaxies(**one, fft_sizes=boxes[i:i + 1])
+            large = draw_galaxies(**one, fft_sizes=[512])
+            assert 0 < np.abs(small - large).max() < tol * sigma
+
+
+def test_fft_wrap_tolerance_is_checked():
+    with pytest.raises(ValueError, match="fft_wrap_tolerance"):
+        SimConfig.from_dict({"fft_wrap_tolerance": 0.0})
+    with pytest.raises(ValueError, match="fft_wrap_tolerance"):
+        SimConfig.from_dict({"fft_wrap_tolerance": "small"})

@@ -58,6 +58,10 @@ star_density_arcmin2       0.0                stars (point sources through the P
 star_bright_mag            18.0               brightest stars
 star_faint_mag             25.0               faintest stars
 star_slope                 0.15               d log10 N / dm of the star counts
+fft_wrap_tolerance         null               galaxy FFT boxes sized so that each periodic
+                                              copy puts less than this many noise sigma
+                                              into any stamp pixel (sim.scene.fft_box_sizes;
+                                              e.g. 2.5e-5); null: GalSim's box (>= 128 px)
 =========================  =================  ================================================
 
 Seeds: field i is simulated from ``np.random.default_rng(field_seed(seed, i))``, a SeedSequence
@@ -127,6 +131,7 @@ class SimConfig:
     star_bright_mag: object = 18.0
     star_faint_mag: object = 25.0
     star_slope: object = 0.15
+    fft_wrap_tolerance: object = None
 
     # -- construction -------------------------------------------------------------------
     @classmethod
@@ -263,6 +268,7 @@ class SimConfig:
         number("star_bright_mag")
         number("star_faint_mag", self.star_bright_mag, 32.0, low_open=True)
         number("star_slope")
+        number("fft_wrap_tolerance", 0, 1, low_open=True, optional=True)
 
 
 def field_seed(seed: int, index: int) -> int:

@@ -55,6 +55,7 @@ from .psf import (
 
 __all__ = ["Setup", "SETUPS", "VARIANTS", "GSPARAMS_TIERS", "gsparams_index", "SERSIC_TRUNC", "STAMP_TOLERANCE",
            "simulate_field", "field_layout", "draw_galaxies", "stamp_half_widths",
+           "fft_box_sizes",
            "field_stars", "draw_stars",
            "variant_list", "exposure_id"]
 
@@ -237,6 +238,23 @@ def stamp_half_widths(gals: pd.DataFrame, psf, pixel_scale: float,
     return half
 
 
+def fft_box_sizes(half_widths, gals: pd.DataFrame, psf, pixel_scale: float,
+                  noise_sigma: float, max_radius_arcsec: float, max_shear: float,
+                  tolerance: float) -> np.ndarray:
+    """Smallest FFT box in pixels for each galaxy's stamp (``draw_galaxies(fft_sizes=...)``).
+
+    An FFT drawing is periodic: a stamp pixel (within ``half_widths`` of the centre) also
+    receives the light of the galaxy's copies one box width away, from at least
+    box - half_width from their centres. A box of half_width + w, with w the stamp half-width
+    of :func:`stamp_half_widths` at ``tolerance``, keeps each copy's light below ``tolerance``
+    noise sigma in every stamp pixel (the nearest copies dominate; benchmarks/sim.md measures the
+    sum). The other arguments are those of :func:`stamp_half_widths`.
+    """
+    wrap = stamp_half_widths(gals, psf, pixel_scale, noise_sigma, max_radius_arcsec,
+                             max_shear=max_shear, tolerance=tolerance)
+    return np.asarray(half_widths) + wrap
+
+
 def field_stars(cfg, setup: Setup, rng: np.random.Generator) -> pd.DataFrame:
     """Stars of one field (``star_*`` keys of the config): x, y (pixels, uniform over the
     image), mag, flux. Empty, without any draw from ``rng``, when ``star_density_arcmin2`` is 0.
@@ -281,7 +299,8 @@ def draw_stars(shape, stars: pd.DataFrame, half_widths, psf, pixel_scale: float,
 
 
 def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
-                  pixel_scale: float, noise_sigma: float, shear=(0.0, 0.0)) -> np.ndarray:
+                  pixel_scale: float, noise_sigma: float, shear=(0.0, 0.0),
+                  fft_sizes=None) -> np.ndarray:
     """Noiseless image of the galaxies ``gals`` convolved with ``psf``, one stamp each.
 
     Each galaxy is the unit truncated Sersic of index ``sersic_n`` dilated to ``r_half_arcsec``,
@@ -290,7 +309,11 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
     squares of half-width ``half_widths`` pixels around the nearest pixel; the GalSim settings
     follow the flux in units of ``noise_sigma`` (GSPARAMS_TIERS). ``psf`` is one GSObject, or
     a sequence of one per galaxy (a PSF varying across the field, each galaxy drawn with the
-    PSF at its own position). Returns a (ny, nx) float64 array.
+    PSF at its own position). ``fft_sizes``: per galaxy, the smallest FFT box in pixels
+    (:func:`fft_box_sizes`); None keeps GalSim's own box (at least ``minimum_fft_size``, 128).
+    Each stamp is GalSim's FFT drawing (``drawImage(method='auto')``) with, for a constant PSF,
+    the PSF's and the pixel's k-images computed once per FFT grid (:func:`_draw_stamp`).
+    Returns a (ny, nx) float64 array.
     """
     ny, nx = shape
     image = galsim.ImageD(galsim.BoundsI(0, nx - 1, 0, ny - 1), scale=pixel_scale)
@@ -304,6 +327,13 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
             raise ValueError(f"draw_galaxies: {len(psf_list)} PSFs for {len(gals)} galaxies")
     else:
         psfs = [psf.withGSParams(gs) for _, gs in GSPARAMS_TIERS]
+    if fft_sizes is not None and len(fft_sizes) != len(gals):
+        raise ValueError(f"draw_galaxies: {len(fft_sizes)} FFT sizes for {len(gals)} galaxies")
+    pixels = [galsim.Pixel(scale=1.0, gsparams=gs) for _, gs in GSPARAMS_TIERS]
+    wcs = galsim.PixelScale(pixel_scale)
+    # k-images of the PSF and the pixel per (tier, FFT grid): the same for every galaxy drawn
+    # on that grid when the PSF is constant. A varying PSF is drawn per galaxy.
+    k_cache = None if per_galaxy else {}
     g1, g2 = shear
     for i, (x, y, flux, r_h, n, e1, e2, h, tier) in enumerate(zip(*cols, half_widths, tiers)):
         ix, iy = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
@@ -314,12 +344,73 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
         gs = GSPARAMS_TIERS[tier][1]
         gal = unit_sersic(n, gs).dilate(r_h).withFlux(flux)
         gal = gal.shear(g1=e1, g2=e2).shear(g1=g1, g2=g2)
-        stamp = galsim.ImageD(bounds, scale=pixel_scale)
         p = psf_list[i].withGSParams(gs) if per_galaxy else psfs[tier]
-        draw_finite(galsim.Convolve(gal, p, gsparams=gs), stamp,
-                    center=galsim.PositionD(x, y), method="auto")
+        conv = galsim.Convolve(gal, p, gsparams=gs)
+        box = None if fft_sizes is None else int(fft_sizes[i])
+        stamp = _draw_stamp(conv, pixels[tier], wcs, int(h), (x - ix, y - iy), box,
+                            None if k_cache is None else k_cache.setdefault(tier, {}))
+        if stamp is None:
+            # Non-finite pixels (the Airy's NaN ring on this grid): GalSim's drawing with
+            # draw_finite's nudges, on the same FFT box.
+            stamp = galsim.ImageD(bounds, scale=pixel_scale)
+            if box is not None:
+                conv = conv.withGSParams(minimum_fft_size=box)
+            draw_finite(conv, stamp, center=galsim.PositionD(x, y), method="auto")
+        else:
+            stamp.setOrigin(ix - h, iy - h)
         image[overlap] += stamp[overlap]
     return image.array
+
+
+def _draw_stamp(conv: galsim.Convolution, pixel: galsim.Pixel, wcs: galsim.PixelScale,
+                half: int, offset, fft_size, k_cache) -> galsim.Image | None:
+    """``conv`` drawn as ``drawImage(stamp, center=..., method='auto')`` draws it by FFT on a
+    stamp of half-width ``half`` whose centre pixel is ``offset`` (pixels) from the profile's
+    centre, with the same operations in the same order (GalSim 2.8: ``drawImage`` ->
+    ``drawFFT``, ``Convolution._drawKImage``, ``Transformation._drawKImage``), so the pixels are
+    identical bit for bit (tests/test_sim_scene.py), but:
+
+    - the k-images of ``conv``'s second object (the PSF) and of the pixel are taken from
+      ``k_cache`` (a dict, keyed by the FFT grid) when given, not recomputed per galaxy;
+    - with ``fft_size``, the FFT box is at least that many pixels and GalSim's own lower
+      bound (``minimum_fft_size``) does not apply; otherwise GalSim's box.
+
+    Returns the stamp, bounds centred on (0, 0), or None if a pixel is not finite.
+    """
+    prof = wcs.profileToImage(conv, flux_ratio=1.0, offset=galsim.PositionD(*offset))
+    full = galsim.Convolve(prof, pixel, gsparams=conv.gsparams)
+    prof, pixel = full.obj_list
+    gal, psf = prof.original.obj_list
+    stamp = galsim.ImageD(galsim.BoundsI(-half, half, -half, half), scale=1.0)
+    if fft_size is None:
+        kimage, n_fft = full.drawFFT_makeKImage(stamp)
+    else:
+        # drawFFT_makeKImage's rules without minimum_fft_size.
+        n_fft = galsim.Image.good_fft_size(max(full.getGoodImageSize(1.0), 2 * half + 1,
+                                               fft_size))
+        dk = 2.0 * np.pi / n_fft
+        n_k = n_fft if n_fft * dk / 2 > full.maxk else int(np.ceil(full.maxk / dk)) * 2
+        kimage = galsim.ImageCD(galsim.BoundsI(0, n_k // 2, -(n_k // 2), n_k // 2), scale=dk)
+    jac = prof._jac
+    gal._drawKImage(kimage, jac)
+    key = (n_fft, kimage.bounds, kimage.scale)
+    if k_cache is None or key not in k_cache:
+        psf_k, pixel_k = kimage.copy(), kimage.copy()
+        psf._drawKImage(psf_k, jac)
+        pixel._drawKImage(pixel_k)
+        if k_cache is None:
+            k_cache = {}
+        k_cache[key] = (psf_k.array, pixel_k.array)
+    psf_k, pixel_k = k_cache[key]
+    kimage.array[:, :] *= psf_k
+    if prof._has_offset:
+        galsim._galsim.ApplyKImagePhases(kimage._image, kimage.scale, 0, prof._dx, prof._dy,
+                                         prof._flux_scaling)
+    elif abs(prof._flux_scaling - 1.0) > prof.gsparams.kvalue_accuracy:
+        kimage.array[:, :] *= prof._flux_scaling
+    kimage.array[:, :] *= pixel_k
+    full.drawFFT_finish(stamp, kimage, n_fft, False)
+    return stamp if np.isfinite(stamp.array).all() else None
 
 
 @single_threaded
@@ -363,9 +454,12 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
     variation = PSFVariation.from_dict(cfg.psf_variation)
     # The +eps and -eps PSFs are rotations of each other (round base profile), so one wing
     # bound serves both, and every variant uses the same stamps.
-    half = stamp_half_widths(gals, base_psf if variation is None else
-                             variation.extremes(base_psf, cfg.image_size), p, sigma,
-                             setup.max_stamp_radius_arcsec, max_shear=abs(cfg.shear))
+    bound_psf = base_psf if variation is None else variation.extremes(base_psf, cfg.image_size)
+    half = stamp_half_widths(gals, bound_psf, p, sigma, setup.max_stamp_radius_arcsec,
+                             max_shear=abs(cfg.shear))
+    fft_sizes = None if cfg.fft_wrap_tolerance is None else fft_box_sizes(
+        half, gals, bound_psf, p, sigma, setup.max_stamp_radius_arcsec, abs(cfg.shear),
+        cfg.fft_wrap_tolerance)
     if len(stars):
         star_half = stamp_half_widths(stars.assign(r_half_arcsec=0.0, e1_int=0.0, e2_int=0.0),
                                       base_psf if variation is None else
@@ -409,8 +503,8 @@ def simulate_field(cfg, rng: np.random.Generator, field_id: str = "f000000",
             psf_model = varying_psf_model(model_psf, signed, int(cfg.image_size), float(p),
                                           int(oversampling), int(psf_stamp),
                                           int(cfg.psf_model_degree))
-        image = draw_galaxies(shape, drawn, half, psf, p, sigma,
-                              shear=(g1, g2)) + noise_image
+        image = draw_galaxies(shape, drawn, half, psf, p, sigma, shear=(g1, g2),
+                              fft_sizes=fft_sizes) + noise_image
         if len(stars):
             image = image + draw_stars(shape, stars, star_half, star_psf, p, sigma)
         if model_psf not in psf_images:
