@@ -122,7 +122,7 @@ def write_training_table(path, model, catalogue: pd.DataFrame,
     # field-level features: one value per field) are dictionary-encoded; the per-galaxy ones
     # byte-stream split, which puts the bytes of equal significance together for zstd. On
     # 24,000 synthetic rows of the nine features: 58 bytes a row, against 83 plainly
-    # compressed and 88 raw (docs/formats.md 3.1).
+    # compressed and 88 raw; 54.5 on the shipped ground models' rows (docs/formats.md 3.1).
     repeated = [c for c in [*features, TARGET, WEIGHT]
                 if len(np.unique(table.column(c).to_numpy())) <= len(X) // 10]
     galaxy = [c for c in [*features, TARGET, WEIGHT] if c not in repeated]
