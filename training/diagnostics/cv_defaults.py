@@ -11,7 +11,8 @@ size whose b has noise DELTA) is scored by ``cross_val_score`` with ``GroupKFold
 exposures (the fields of this generator; ``--folds``, or ``--folds-large`` from ``--large``
 rows on, to save CPU): the held-out score is the weighted null residual relative to the
 held-out fold's own scalar (``BoostModel.score``), and the scalar b_sm of the training folds
-is scored the same way. A default must never score below the scalar (criterion (a)); among
+is scored the same way (``minus_scalar``), and so is the paired difference to the first
+setting on the same folds (``minus_first``). A default must never score below the scalar (criterion (a)); among
 those that do not, the one with the best mean score over the sizes is chosen. A model fitted
 on the whole catalogue is then judged on an independent catalogue of the same size (at least
 20,000 rows): ``rms_s2``, the rms of b - b_true weighted by s^2 (the additive bias a wrong b
@@ -56,14 +57,15 @@ def _scalar_scores(y, w, splits):
 
 
 def _parse_settings(text):
-    """{name: {param: value}} from "NAME:K=V,K=V;NAME:..." (values: int, float or string)."""
+    """{name: {param: value}} from "NAME:K=V,K=V;NAME:..." (values: int, float, a tuple of
+    ints written "16x16", or string)."""
     out = {}
     for item in filter(None, text.split(";")):
         name, _, rest = item.partition(":")
         params = {}
         for kv in filter(None, rest.split(",")):
             k, _, v = kv.partition("=")
-            for conv in (int, float):
+            for conv in (int, float, lambda u: tuple(int(h) for h in u.split("x"))):
                 try:
                     v = conv(v)
                     break
@@ -119,6 +121,7 @@ def main(argv=None):
                      "score": float(s_scalar.mean()),
                      "score_err": float(s_scalar.std() / np.sqrt(len(s_scalar)))})
         print(json.dumps(rows[-1]), flush=True)
+        first = None
         for name, params in settings.items():
             t0 = time.process_time()
             proto = _estimator(args.model, params, y, w)
@@ -132,12 +135,18 @@ def main(argv=None):
                 except ValueError:          # b outside the sane range (ModelOutputError)
                     rel = rms = float("nan")
             d = s - s_scalar
+            if first is None:
+                first = s
+            dd = s - first
             stop = full.metrics_["early_stopping"]
             rows.append({"n": n, "n_train": len(X), "setting": name, "folds": folds,
                          "params": {k: getattr(proto, k) for k in params},
                          "score": float(s.mean()), "score_err": float(s.std() / np.sqrt(len(s))),
+                         "fold_minus_scalar": d.tolist(),
                          "minus_scalar": float(d.mean()),
                          "minus_scalar_err": float(d.std(ddof=1) / np.sqrt(len(d))),
+                         "minus_first": float(dd.mean()),
+                         "minus_first_err": float(dd.std(ddof=1) / np.sqrt(len(dd))),
                          "stopped_at": stop["stopped_at"], "run": stop["run"],
                          "rel_heldout": float(rel), "rms_s2_heldout": rms,
                          "cpu_s": time.process_time() - t0})
