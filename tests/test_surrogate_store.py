@@ -269,3 +269,13 @@ def test_metadetect_refuses_tampered_boost_model(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "tree 3: tree child index 1000000" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_a_file_from_before_subsample_loads(gbt_file, cat):
+    """Model files written before GBTBoost had ``subsample`` (no such key in their config) load
+    as fitted with every row (subsample 1) and predict as before."""
+    before = load(gbt_file).predict(cat)
+    _rewrite(gbt_file, header=lambda h: h["config"].pop("subsample"))
+    m = load(gbt_file)
+    assert m.subsample == 1.0
+    np.testing.assert_array_equal(m.predict(cat), before)

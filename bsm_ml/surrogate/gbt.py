@@ -95,6 +95,11 @@ class GBTBoost(BoostModel):
     validation_by : None (split rows) or a catalogue column (e.g. ``"field_id"``) whose groups
         go to the validation split whole (``BoostModel.fit``).
     n_iter_no_change : early-stopping patience in iterations.
+    subsample : fraction of the training split each tree is fitted on (drawn anew per tree;
+        < 1 is stochastic gradient boosting, about ``subsample`` x the CPU per tree; a leaf
+        then nulls its drawn rows, not all of them); the held-out split is never used. 0.5
+        scored below the default 1 at 5e5 rows in cross-validation by fields
+        (training/diagnostics/recovery_plan.md).
     random_state : int seed (the split; scikit-learn's tie-breaking between equal splits).
 
     Learned attributes: ``ensemble_`` (``trees.TreeEnsemble``), ``baseline_`` (the scalar
@@ -107,7 +112,7 @@ class GBTBoost(BoostModel):
 
     def __init__(self, mode="data", features=None, *, learning_rate=0.1, max_iter=500,
                  max_leaf_nodes=8, min_samples_leaf="auto", validation_fraction=0.2,
-                 validation_by=None, n_iter_no_change=20, random_state=0):
+                 validation_by=None, n_iter_no_change=20, subsample=1.0, random_state=0):
         self.mode = mode
         self.features = features
         self.learning_rate = learning_rate
@@ -117,6 +122,7 @@ class GBTBoost(BoostModel):
         self.validation_fraction = validation_fraction
         self.validation_by = validation_by
         self.n_iter_no_change = n_iter_no_change
+        self.subsample = subsample
         self.random_state = random_state
 
     def _check_params(self):
@@ -126,6 +132,8 @@ class GBTBoost(BoostModel):
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
         if int(self.max_iter) < 1 or int(self.n_iter_no_change) < 1:
             raise ValueError("max_iter and n_iter_no_change must be >= 1")
+        if not 0 < self.subsample <= 1:
+            raise ValueError(f"subsample must be in (0, 1], got {self.subsample}")
         msl = self.min_samples_leaf
         if not (msl == "auto" or (isinstance(msl, (int, np.integer)) and msl >= 1)):
             raise ValueError(f"min_samples_leaf must be 'auto' or an integer >= 1, got {msl!r}")
@@ -162,7 +170,7 @@ class GBTBoost(BoostModel):
             GradientBoostingRegressor(
                 loss="squared_error", learning_rate=lr, n_estimators=int(self.max_iter),
                 max_leaf_nodes=int(self.max_leaf_nodes), max_depth=None, min_samples_leaf=msl,
-                random_state=self.random_state).fit(F[tr], y[tr], sample_weight=w[tr],
+                subsample=float(self.subsample), random_state=self.random_state).fit(F[tr], y[tr], sample_weight=w[tr],
                                                     monitor=monitor)
         # Never worse than the scalar on the held-out split: if the last ensemble is, keep the
         # best prefix instead (0 trees: the scalar b_sm).

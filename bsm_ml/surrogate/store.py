@@ -197,6 +197,9 @@ _FORMER_GBT_PARAMS = ("max_bins", "l2_regularization")
 
 def _rebuild_gbt(header):
     config = {k: v for k, v in header["config"].items() if k not in _FORMER_GBT_PARAMS}
+    # files written before ``subsample`` existed (2026-12-17) fitted every tree on the whole
+    # training split
+    config.setdefault("subsample", 1.0)
     model = _build(GBTBoost, config)
     n_features = len(header["features"])
     trees = header.get("trees")
