@@ -102,7 +102,14 @@ class MetadetectConfig:
         detected on the original image (detections of the sheared images belong to the cell of
         the nearest seed, a Voronoi tiling fixed by the unsheared data and shared by all five
         types); ``"tiles"`` is a regular grid of cores of ``cell_size`` plus ``cell_buffer``.
-    seed_snr_min : S/N a seed detection needs to get a cell of its own (objects mode).
+    seed_snr_min : sep S/N (on the original image) a seed detection needs to get a cell of its
+        own (objects mode). The cells are most of a run's cost; a higher threshold drops the
+        cells of fainter seeds and leaves the rows of the remaining cells identical (same
+        pixels, noise-fix field and operator), so it changes the measurement only for a
+        galaxy the selection holds whose own seed it drops. On the Euclid-like set-ups 8 kept
+        every selected row of the default selection and cost 0.66 of the CPU on a random-layout
+        exposure; on the ground set-up (sigma_w = 0.6") it dropped 8% of the selected weight,
+        so the default stays 5 (benchmarks/peers.md, 2026-12-17).
     object_cell_buffer : pixels between a stamp's edge and its cell's edge (objects mode); must
         exceed the deconvolution edge ringing (about 12 pixels for the Euclid-like set-up).
     cell_size : core size of a tile in pixels (tiles mode).
