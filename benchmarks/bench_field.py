@@ -18,7 +18,9 @@ reduced sums, so that identical outputs of the checkouts are checked in the same
         --experiment training/experiments/round_airy_grid.yaml --fields 1,2 --rounds 3
 
 The experiment's reduction (``reduce_catalogue``) exists only in newer checkouts; for older
-ones the reduce phase and the sums hash are left empty.
+ones the reduce phase and the sums hash are left empty. With ``--experiment-in-checkout`` each
+checkout reads the experiment from its own tree (the path taken relative to it), so a setting
+that only the newer code knows (e.g. ``fft_wrap_tolerance``) is timed as each code defines it.
 """
 
 import argparse
@@ -111,6 +113,8 @@ def main():
     ap.add_argument("--checkout", action="append", required=True, metavar="NAME=DIR",
                     help="a checkout to time (repeat); its code is imported from DIR")
     ap.add_argument("--experiment", required=True, help="experiment YAML (absolute or cwd)")
+    ap.add_argument("--experiment-in-checkout", action="store_true",
+                    help="read --experiment (a relative path) from each checkout's own tree")
     ap.add_argument("--label", default=None, help="scan point (default: the first)")
     ap.add_argument("--quick", action="store_true", help="the experiment's quick size")
     ap.add_argument("--fields", default="1,2", help="field indices to time (comma separated)")
@@ -129,7 +133,9 @@ def main():
     records = []
     for r in range(args.rounds):
         for name, path in checkouts:
-            for rec in run_worker(path, payload):
+            experiment = path / args.experiment if args.experiment_in_checkout else None
+            for rec in run_worker(path, payload if experiment is None else
+                                  {**payload, "experiment": str(experiment)}):
                 rec.update(code=name, round=r + 1)
                 records.append(rec)
                 total = rec["sim"] + rec["metadetect"] + rec.get("reduce", 0.0)

@@ -3,6 +3,8 @@ description: "Euclid-like random layout (blending), eps_PSF = 0.05: m, c, b_sm; 
 sim:
   setup: euclid
   layout: random
+  fft_wrap_tolerance: 2.5e-5   # FFT boxes from the wrapped light, not GalSim's 128 minimum
+                              # (benchmarks/sim.md: the same images to < 1e-3 sigma)
   density_factor: 1.0
   lens_positions: true       # blends must respond to shear as on the sky (docs/method.md 10, 11)
   image_size: 600
