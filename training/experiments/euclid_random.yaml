@@ -4,7 +4,7 @@ sim:
   setup: euclid
   layout: random
   fft_wrap_tolerance: 2.5e-5   # FFT boxes from the wrapped light, not GalSim's 128 minimum
-                              # (benchmarks/sim.md: the same images to < 1e-3 sigma)
+                              # (benchmarks/sim.md: images within 1.6e-4 sigma)
   density_factor: 1.0
   lens_positions: true       # blends must respond to shear as on the sky (docs/method.md 10, 11)
   image_size: 600
