@@ -2,6 +2,7 @@
 b(x) (``bsm_ml.testing``; docs/compare.md, "Calibration and power").
 
     python training/compare_power.py --part select [--select-pairs 40] [--n 10000]
+    python training/compare_power.py --part select-large [--large-pairs 4]   # 3e5 rows
     python training/compare_power.py --part null [--pairs 100] [--n 10000]
     python training/compare_power.py --part power [--power-pairs 20] [--n 10000]
     python training/compare_power.py --part headline     # the 3e5-row case
@@ -9,16 +10,30 @@ b(x) (``bsm_ml.testing``; docs/compare.md, "Calibration and power").
 Plan and criteria (fixed before the runs):
 
 - select (run first; it decides the overall statistic, then null, power and headline are run
-  once with it): the candidates of ``CANDIDATES`` (max-T over the bins; the smooth test of
-  degree 1 and 2; the Bonferroni combination of max-T with each) on the same pairs, 40 per
-  case, seeds 50000 + i / 60000 + i (none of the other studies'), ``--n`` rows, the quick trees
-  below. Cases: null; shifted null (the data's sizes x1.2, b the same function: the
-  distributions differ, the b(x) do not); size (extra 1.5 (r_half - 0.3")); population
-  (sizes x1.2 and extra ``bsm_ml.testing.size_term``, amplitude 0.3: not linear); detector
-  (c = 1e-2 along the PSF). Criteria: a candidate qualifies if its rejection at 0.05 in both
-  null cases is 5% within 2 binomial sigma (3.4% for 40 pairs); the chosen one has the
-  largest mean rejection at 0.01 over the three alternatives; within 1/40 of it, the simpler
-  (one test before a combination, lower degree).
+  once with it): the candidates of ``CANDIDATES`` on the same pairs, 40 per case, seeds
+  50000 + i / 60000 + i (none of the other studies'), ``--n`` rows, the quick trees below.
+  Cases: null; shifted null (the data's sizes x1.2, b the same function: the distributions
+  differ, the b(x) do not); size (extra 1.5 (r_half - 0.3")); population (sizes x1.2 and
+  extra ``bsm_ml.testing.size_term``, amplitude 0.3: not linear); detector (c = 1e-2 along
+  the PSF). First selection (2026-12-17 morning): max-T, the smooth test of degree 1 and 2
+  and the Bonferroni combinations of max-T with each; the smooth test of degree 1 was chosen.
+  Second selection (2026-12-17 afternoon, written before its runs): max-T and the smooth test
+  of degree 1 (the current choice) as references; the selected smooth test (Schwarz rule
+  over the constant and one feature's Legendre terms, docs/method.md 8.10) with degree 1 and
+  with degree <= 2; and 2 min(selected 1, smooth 1), which keeps the full smooth test's
+  reach for a difference spread over several features.
+  Criteria: a candidate qualifies if its rejection at 0.05 in both null cases is 5% within
+  2 binomial sigma (3.4% for 40 pairs); among those, the largest mean rejection at 0.01 over
+  the three alternatives; candidates within 1/40 of the best tie. Second selection only: ties
+  are broken by the smallest median p over the ``select-large`` pairs, and candidates within
+  a factor 2 of that median tie again; a final tie goes to the simpler (one test before a
+  combination, lower degree, the current choice before a new one).
+- select-large (second selection only, with select): ``--large-pairs`` pairs of 3e5 rows of
+  the 3e5-row case below (size term 0.6 (r_half - 0.3"), r_half 0.1-0.7", the default trees)
+  with seeds 80000 + i / 90000 + i, other than the reported pairs; every candidate's p, and
+  where the power goes: the Wald statistic of every model of the family, the full test's W,
+  K and Satterthwaite degrees of freedom, and the ideal test that knows the shape with the
+  clustered errors (the projection of both sides' residuals on f = r_half - 0.3" alone).
 - null: ``--pairs`` independent (data, simulation) pairs from the same generator (data seed
   10000 + i, simulation seed 20000 + i), ``--n`` rows each. The rejection rate of p_value and
   of p_global at 0.05 must be 5% within 2 binomial sigma (sqrt(0.05 0.95 / pairs)), and the
@@ -35,7 +50,7 @@ Plan and criteria (fixed before the runs):
 Models: trees on the features b_true depends on (mag_w, r_half_arcsec, psf_r2_arcsec2,
 abs_chi_perp), 30 iterations, so that a pair costs about a CPU-second (the comparison's
 statistics do not depend on the model class).
-Writes select.csv + select.json, null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
+Writes select.csv + select.json, select_large.csv + select_large.json, null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
 """
 
 from __future__ import annotations
@@ -96,7 +111,9 @@ def main(argv=None) -> int:
     ap.add_argument("--power-pairs", type=int, default=20, help="pairs per amplitude")
     ap.add_argument("--n", type=int, default=10_000, help="rows per catalogue")
     ap.add_argument("--select-pairs", type=int, default=40, help="pairs per selection case")
-    ap.add_argument("--part", choices=("select", "null", "power", "headline"), required=True,
+    ap.add_argument("--large-pairs", type=int, default=4, help="pairs of select-large")
+    ap.add_argument("--part", choices=("select", "select-large", "null", "power", "headline"),
+                    required=True,
                     help="which study (module docstring); each writes its own files")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "compare_power")
     args = ap.parse_args(argv)
@@ -126,6 +143,8 @@ def main(argv=None) -> int:
 
     if args.part == "select":
         return select_study(args, summary)
+    if args.part == "select-large":
+        return select_large_study(args, summary)
     if args.part == "null":
         return null_study(args, summary)
     return power_study(args, summary)
@@ -140,14 +159,23 @@ SELECT_CASES = {
     "detector": {"c_detector": 1e-2},
 }
 
-#: The candidate overall p-values of the selection study, from (p_bins, p_smooth1, p_smooth2).
+#: The candidate overall p-values of the (second) selection study, from the p-values of
+#: (max-T, smooth 1, selected 1, selected 2).
 CANDIDATES = {
-    "max-T (bins)": lambda b, s1, s2: b,
-    "smooth, degree 1": lambda b, s1, s2: s1,
-    "smooth, degree 2": lambda b, s1, s2: s2,
-    "2 min(max-T, smooth 1)": lambda b, s1, s2: min(1.0, 2 * min(b, s1)),
-    "2 min(max-T, smooth 2)": lambda b, s1, s2: min(1.0, 2 * min(b, s2)),
+    "max-T (bins)": lambda b, s1, l1, l2: b,
+    "smooth, degree 1": lambda b, s1, l1, l2: s1,
+    "selected, degree 1": lambda b, s1, l1, l2: l1,
+    "selected, degree <= 2": lambda b, s1, l1, l2: l2,
+    "2 min(selected 1, smooth 1)": lambda b, s1, l1, l2: min(1.0, 2 * min(l1, s1)),
 }
+
+
+def candidate_p(data, sim, model, seed):
+    """(report, p of every input of CANDIDATES, the degree-2 report) for one pair."""
+    rep = compare(data, sim, model=model, seed=seed, alpha=0.01, smooth_degree=1)
+    rep2 = compare_models(rep.model_data, rep.model_sim, data, sim_catalogue=sim, seed=seed,
+                          alpha=0.01, smooth_degree=2)
+    return rep, (rep.p_bins, rep.p_smooth, rep.p_selected, rep2.p_selected), rep2
 
 
 def select_study(args, summary) -> int:
@@ -160,12 +188,11 @@ def select_study(args, summary) -> int:
             data = observed_catalogue(np.random.default_rng(50_000 + i), args.n, **kw)
             data = data[data["mcal_type"] == "noshear"]
             sim = boost_catalogue(np.random.default_rng(60_000 + i), args.n)[0]
-            rep = compare(data, sim, model=quick_gbt(), seed=i, alpha=0.01, smooth_degree=1)
-            rep2 = compare_models(rep.model_data, rep.model_sim, data, sim_catalogue=sim, seed=i,
-                                  alpha=0.01, smooth_degree=2)
-            p = (rep.p_bins, rep.p_smooth, rep2.p_smooth)
+            rep, p, rep2 = candidate_p(data, sim, quick_gbt(), i)
             rows.append({"case": case, "pair": i, "p_bins": p[0], "p_smooth1": p[1],
-                         "p_smooth2": p[2], **{k: f(*p) for k, f in CANDIDATES.items()}})
+                         "p_selected1": p[2], "p_selected2": p[3],
+                         "selected1": rep.selected_model, "selected2": rep2.selected_model,
+                         **{k: f(*p) for k, f in CANDIDATES.items()}})
         print(case, flush=True)
     sel = pd.DataFrame(rows)
     sel.to_csv(args.out / "select.csv", index=False)
@@ -186,6 +213,61 @@ def select_study(args, summary) -> int:
                          "table": table.round(4).to_dict(orient="records")}
     print(table.to_string(index=False), flush=True)
     (args.out / "select.json").write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+def ideal_clustered(cat, model_sim, amplitude_shape, as_data):
+    """(beta, psi): the projection of the simulation model's residual per unit s on the one
+    known shape f(r_half) (no constant), with its field-clustered influences: one side of
+    the ideal test that knows the shape, with the comparison's own error model."""
+    from bsm_ml.surrogate.features import TRUTH_COLUMNS, feature_table
+    from bsm_ml.validate.comparison import projection_estimate
+    sub = cat[training_rows(cat)]
+    if as_data:
+        sub = sub.drop(columns=[c for c in TRUTH_COLUMNS if c in sub.columns])
+    t, s, _ = null_target(sub)
+    b = model_sim.predict(feature_table(sub, model_sim.features_))
+    ok = np.isfinite(t) & (s > 0) & np.isfinite(b)
+    f = amplitude_shape(sub["r_half_arcsec"].to_numpy()[ok])
+    unit, units = pd.factorize(sub["field_id"].to_numpy()[ok])
+    return projection_estimate(f[:, None], (t - b * s)[ok], s[ok], unit, len(units))
+
+
+def select_large_study(args, summary) -> int:
+    """The 3e5-row case on pairs of seeds 80000 + i / 90000 + i (module docstring): every
+    candidate's p and where the power goes."""
+    t0 = time.process_time()
+    rows = []
+    kw = dict(r_half_range=(0.1, 0.7))
+    z_rows = oracle_z(300_000, 0.6, **kw)
+    for i in range(args.large_pairs):
+        data = observed_catalogue(np.random.default_rng(80_000 + i), 300_000,
+                                  extra_b=size_term(0.6), **kw)
+        data = data[data["mcal_type"] == "noshear"]
+        sim = boost_catalogue(np.random.default_rng(90_000 + i), 300_000, **kw)[0]
+        rep, p, rep2 = candidate_p(data, sim, GBTBoost(mode="data"), i)
+        shape = size_term(1.0)
+        bd, psd = ideal_clustered(data, rep.model_sim, shape, as_data=True)
+        bs, pss = ideal_clustered(sim, rep.model_sim, shape, as_data=False)
+        sd = float(np.sqrt(psd.T @ psd + pss.T @ pss)[0, 0])
+        row = {"pair": i, "p_bins": p[0], "p_smooth1": p[1], "p_selected1": p[2],
+               "p_selected2": p[3], **{k: f(*p) for k, f in CANDIDATES.items()},
+               "W_full": rep.smooth_chi2, "K_full": rep.smooth_dof,
+               "selected1": rep.selected_model, "W_selected1": rep.selected_chi2,
+               "selected2": rep2.selected_model, "W_selected2": rep2.selected_chi2,
+               "ideal_z_expected": 0.6 / sd, "ideal_z": float((bd - bs)[0] / sd),
+               "oracle_z_rows": z_rows,
+               "cpu_s": time.process_time() - t0}
+        print(json.dumps(row), flush=True)
+        print(rep.summary(), flush=True)
+        rows.append(row)
+    large = pd.DataFrame(rows)
+    large.to_csv(args.out / "select_large.csv", index=False)
+    summary["select_large"] = {"pairs": args.large_pairs, "cpu_s": round(time.process_time()
+                                                                        - t0, 1),
+                               "median_p": {k: float(large[k].median()) for k in CANDIDATES}}
+    print(json.dumps(summary["select_large"], indent=1), flush=True)
+    (args.out / "select_large.json").write_text(json.dumps(summary, indent=1))
     return 0
 
 

@@ -399,26 +399,38 @@ def wald(diff: np.ndarray, V: np.ndarray) -> np.ndarray:
     return np.sum(diff * x, axis=-1)
 
 
-def wald_null(influences, n_mc: int, rng: np.random.Generator, batch: int = 500) -> np.ndarray:
+def wald_null(influences, n_mc: int, rng: np.random.Generator, blocks=None,
+              batch: int = 500) -> np.ndarray:
     """Null draws (n_mc,) of the Wald statistic of the smooth test, with the same error model
     as ``studentised_null``: per unit a Gaussian weight z for the difference (sum z psi) and
     an independent Gamma(3/2) weight g of mean 1 and variance 2/3 for its covariance
-    (sum g psi psi^T), so the noise of a covariance estimated from the fields is included."""
+    (sum g psi psi^T), so the noise of a covariance estimated from the fields is included.
+
+    ``blocks``: column slices of the influences, one Wald statistic each from the same draws
+    (the models of the selected smooth test, jointly); the result is then (n_mc, n_blocks).
+    The draws of a first block are those of the block alone (the same random stream)."""
     K = influences[0].shape[1]
+    single = blocks is None
+    blocks = [slice(0, K)] if single else blocks
     out = []
     for start in range(0, n_mc, batch):
         m = min(batch, n_mc - start)
-        diff, V = np.zeros((m, K)), np.zeros((m, K, K))
+        diff = np.zeros((m, K))
+        V = [np.zeros((m, u.shape[1], u.shape[1])) for u in (influences[0][:, b] for b in blocks)]
         for u in influences:
             if len(u) > _WILD_MAX_UNITS:
                 vals, vecs = np.linalg.eigh(u.T @ u)
                 diff += rng.standard_normal((m, K)) @ (vecs * np.sqrt(np.clip(vals, 0, None))).T
-                V += u.T @ u
+                for Vb, b in zip(V, blocks):
+                    Vb += u[:, b].T @ u[:, b]
                 continue
             diff += rng.standard_normal((m, len(u))) @ u
-            V += np.einsum("mf,fk,fl->mkl", rng.gamma(1.5, 1 / 1.5, (m, len(u))), u, u)
-        out.append(wald(diff, V))
-    return np.concatenate(out)
+            g = rng.gamma(1.5, 1 / 1.5, (m, len(u)))
+            for Vb, b in zip(V, blocks):
+                Vb += np.einsum("mf,fk,fl->mkl", g, u[:, b], u[:, b])
+        out.append(np.column_stack([wald(diff[:, b], Vb) for Vb, b in zip(V, blocks)]))
+    W = np.concatenate(out)
+    return W[:, 0] if single else W
 
 
 def wald_tail(W: float, K: int, nu: float) -> float:
@@ -431,10 +443,39 @@ def wald_tail(W: float, K: int, nu: float) -> float:
     return float(stats.f.sf(W * d2 / (nu * K), K, d2))
 
 
+def smooth_family(names, degree: int) -> list:
+    """The models of the selected smooth test, as (name, columns of ``SmoothBasis.design``):
+    the constant alone, and for every feature the constant with P_1 .. P_d of its rank,
+    d = 1 .. ``degree`` (module docstring)."""
+    nf = len(names)
+    family = [("constant", (0,))]
+    for j, name in enumerate(names):
+        for d in range(1, degree + 1):
+            family.append((f"{name} (degree {d})" if degree > 1 else name,
+                           (0,) + tuple(1 + (k - 1) * nf + j for k in range(1, d + 1))))
+    return family
+
+
+def _orthonormal(X: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """T with X T orthonormal under the weights s^2 on these rows; directions the rows do not
+    constrain are dropped (T has fewer columns)."""
+    _, sv, vt = np.linalg.svd(X * s[:, None], full_matrices=False)
+    keep = sv > 1e-8 * sv[0]
+    return vt[keep].T / sv[keep]
+
+
+def _satterthwaite(diff, V, influences) -> float:
+    """Degrees of freedom of the covariance along the observed difference (``smooth_test``)."""
+    a = np.linalg.solve(V, diff)
+    u = np.concatenate([x @ a for x in influences])
+    return float(3 * np.sum(u**2) ** 2 / np.sum(u**4)) if np.any(u) else np.inf
+
+
 def smooth_test(F, e, s, unit, n_units, sim=None, *, degree: int, n_mc: int,
-                rng: np.random.Generator) -> dict:
+                rng: np.random.Generator, names=None) -> dict:
     """The smooth test (module docstring): the difference of the two sides' projections of
-    the residual per unit s onto ``SmoothBasis.of(F, degree)``, and its Wald statistic.
+    the residual per unit s onto ``SmoothBasis.of(F, degree)``, and its Wald statistic; and
+    the selected smooth test on the same null draws.
 
     ``F, e, s, unit, n_units``: the data rows' features (the binned ones), residuals
     e = t - b_sim s of the simulation model, s, and error units; ``sim``: the same tuple for
@@ -444,29 +485,56 @@ def smooth_test(F, e, s, unit, n_units, sim=None, *, degree: int, n_mc: int,
     directions kept, may be below 1 + degree x n_features. Returns W, K, nu (Satterthwaite
     degrees of freedom of the covariance along the observed difference), p (simulated, or the
     Hotelling tail beyond the simulation's resolution), beta (data - simulation, in the
-    orthonormal basis) and its covariance V.
+    orthonormal basis) and its covariance V; and ``selected``: the model of ``smooth_family``
+    (features named by ``names``) that the Schwarz rule picks, max W_S - K_S log n over the
+    data's n rows, with its W, K and p (the same rule applied to every null draw; beyond the
+    simulation's resolution the sum of the family's Hotelling tails, a union bound), and
+    every model's W (``W_models``).
     """
+    names = [f"feature {j}" for j in range(F.shape[1])] if names is None else list(names)
     basis = SmoothBasis.of(F, degree)
     X = basis.design(F)
-    _, sv, vt = np.linalg.svd(X * s[:, None], full_matrices=False)
-    keep = sv > 1e-8 * sv[0]
-    T = vt[keep].T / sv[keep]
-    beta, psi = projection_estimate(X @ T, e, s, unit, n_units)
-    influences = [psi]
-    if sim is not None:
-        s_F, s_e, s_s, s_unit, s_units = sim
-        beta_s, psi_s = projection_estimate(basis.design(s_F) @ T, s_e, s_s, s_unit, s_units)
-        beta = beta - beta_s
-        influences.append(psi_s)
-    V = sum(u.T @ u for u in influences)
-    K = int(keep.sum())
-    W = float(wald(beta, V))
-    a = np.linalg.solve(V, beta)
-    u = np.concatenate([x @ a for x in influences])
-    nu = float(3 * np.sum(u**2) ** 2 / np.sum(u**4)) if np.any(u) else np.inf
-    null = wald_null(influences, n_mc, rng)
-    p = float(simulated_or_tail(W, null, wald_tail(W, K, nu))[0])
-    return {"W": W, "K": K, "nu": nu, "p": p, "beta": beta, "V": V}
+    X_sim = basis.design(sim[0]) if sim is not None else None
+    family = [("all", tuple(range(X.shape[1])))] + smooth_family(names, degree)
+    models, psi_d, psi_s, blocks, col = [], [], [], [], 0
+    for name, cols in family:
+        T = _orthonormal(X[:, cols], s)
+        if name != "all" and T.shape[1] < len(cols):
+            continue  # a feature the rows do not constrain adds nothing to the constant
+        beta, psi = projection_estimate(X[:, cols] @ T, e, s, unit, n_units)
+        influences = [psi]
+        if sim is not None:
+            _, s_e, s_s, s_unit, s_units = sim
+            beta_s, psi_sim = projection_estimate(X_sim[:, cols] @ T, s_e, s_s, s_unit,
+                                                  s_units)
+            beta = beta - beta_s
+            influences.append(psi_sim)
+            psi_s.append(psi_sim)
+        psi_d.append(psi)
+        V = sum(u.T @ u for u in influences)
+        K = T.shape[1]
+        models.append({"name": name, "beta": beta, "V": V, "K": K, "W": float(wald(beta, V)),
+                       "nu": _satterthwaite(beta, V, influences)})
+        blocks.append(slice(col, col + K))
+        col += K
+    influences = [np.hstack(psi_d)] + ([np.hstack(psi_s)] if sim is not None else [])
+    null = wald_null(influences, n_mc, rng, blocks=blocks)
+    full = models[0]
+    p = float(simulated_or_tail(full["W"], null[:, 0],
+                                wald_tail(full["W"], full["K"], full["nu"]))[0])
+    # the Schwarz rule on the observed statistics and on every null draw
+    fam = models[1:]
+    penalty = np.log(len(F)) * np.array([m["K"] for m in fam])
+    pick = int(np.argmax([m["W"] for m in fam] - penalty))
+    W_sel = fam[pick]["W"]
+    null_fam = null[:, 1:]
+    null_sel = null_fam[np.arange(len(null_fam)), np.argmax(null_fam - penalty, axis=1)]
+    union = min(1.0, sum(wald_tail(W_sel, m["K"], m["nu"]) for m in fam))
+    p_sel = float(simulated_or_tail(W_sel, null_sel, union)[0])
+    return {"W": full["W"], "K": full["K"], "nu": full["nu"], "p": p, "beta": full["beta"],
+            "V": full["V"],
+            "selected": {"model": fam[pick]["name"], "W": W_sel, "K": fam[pick]["K"],
+                         "p": p_sel, "W_models": {m["name"]: m["W"] for m in fam}}}
 
 
 # -- additive bias ----------------------------------------------------------------------------
@@ -515,6 +583,9 @@ class CompareReport:
     p_bins : p-value of the max-T test over the bins.
     p_smooth, smooth_chi2, smooth_dof, smooth_degree : the smooth test's p-value, Wald
         statistic W, number of components K and polynomial degree.
+    p_selected, selected_model, selected_chi2, selected_dof : the selected smooth test's
+        p-value, the model the Schwarz rule picked (a feature's name or "constant"), its W
+        and its number of components.
     p_global : p-value of the global entry alone (the pre-specified test of an offset, more
         powerful than the overall test against a difference that is the same everywhere).
     statistic : T, the largest |delta| / delta_err (the "all" row included).
@@ -543,6 +614,10 @@ class CompareReport:
     smooth_chi2: float
     smooth_dof: int
     smooth_degree: int
+    p_selected: float
+    selected_model: str
+    selected_chi2: float
+    selected_dof: int
     p_global: float
     statistic: float
     table: pd.DataFrame
@@ -871,7 +946,8 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
     sim_rows = ((s_F, s_t - b_s_sim * s_s, s_s, s_unit, s_units)
                 if sim_catalogue is not None else None)
     smooth = smooth_test(F, t - b_s * s, s, unit, n_units, sim_rows, degree=smooth_degree,
-                         n_mc=n_mc, rng=np.random.default_rng([seed, 1]))
+                         n_mc=n_mc, rng=np.random.default_rng([seed, 1]), names=names)
+    selected = smooth["selected"]
     p_value = smooth["p"]  # the overall test (docs/compare.md: why this one)
     p_global = float(simulated_or_tail(t_obs[0], null_t[:, 0], tail_p(t_obs[0], dof[0]))[0])
     p_adj = simulated_or_tail(t_obs, null, bonferroni(t_obs))
@@ -919,7 +995,9 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
                      f"{sorted(set(MCAL_TYPES) - types)}")
     return CompareReport(p_value=p_value, p_bins=p_bins, p_smooth=smooth["p"],
                          smooth_chi2=smooth["W"], smooth_dof=smooth["K"],
-                         smooth_degree=smooth_degree, p_global=p_global, statistic=statistic,
+                         smooth_degree=smooth_degree, p_selected=selected["p"],
+                         selected_model=selected["model"], selected_chi2=selected["W"],
+                         selected_dof=selected["K"], p_global=p_global, statistic=statistic,
                          table=table,
                          features_driving=driving, feature_p=feature_p,
                          min_detectable=min_detectable, additive_bias=bias,
