@@ -247,6 +247,67 @@ def test_smooth_test_null_is_uniform_and_sees_a_trend_as_expected():
     assert out["p"] < 1e-6
 
 
+def _units_3(rng, n_units, n_per, coef):
+    """Clustered rows with three uniform features: e = s (c_0 + sum_j c_j (x_j - 0.5)) +
+    noise (``_regression_units`` with more features)."""
+    unit = np.repeat(np.arange(n_units), n_per)
+    x = rng.uniform(0, 1, (unit.size, 3))
+    s = rng.gamma(3.0, 0.02, unit.size)
+    noise = rng.normal(0, 0.3, unit.size) + rng.normal(0, 0.1, n_units)[unit]
+    e = s * (coef[0] + (x - 0.5) @ np.asarray(coef[1:])) + noise
+    return x, e, s, unit
+
+
+def test_selected_smooth_test_null_is_uniform():
+    """Same b on both sides (25 and 40 units, three features): the selected smooth test's
+    p-values (the Schwarz rule applied to every null draw) are uniform (KS p > 0.01) and
+    reject 5% at 0.05 within 2.5 binomial sigma; under the null the rule mostly picks the
+    constant (the log n penalty)."""
+    rng = np.random.default_rng(8)
+    p, picks = [], []
+    for _ in range(150):
+        data = _units_3(rng, 25, 60, (0.1, 0.4, 0.0, -0.2))
+        sim = _units_3(rng, 40, 60, (0.1, 0.4, 0.0, -0.2))
+        out = smooth_test(*data[:3], data[3], 25, sim[:3] + (sim[3], 40), degree=1, n_mc=300,
+                          rng=rng, names=("x1", "x2", "x3"))["selected"]
+        p.append(out["p"])
+        picks.append(out["model"])
+    p = np.array(p)
+    print("selected test, rejection at 0.05", np.mean(p < 0.05), "KS",
+          stats.kstest(p, "uniform").pvalue, "constant picked", picks.count("constant"))
+    assert stats.kstest(p, "uniform").pvalue > 0.01
+    assert abs(np.mean(p < 0.05) - 0.05) < 2.5 * np.sqrt(0.05 * 0.95 / p.size)
+    assert picks.count("constant") > 0.8 * len(picks)
+
+
+def test_selected_smooth_test_picks_the_feature_and_its_wald():
+    """A slope A in x2 only: the rule picks x2, and the statistic is the Wald statistic of
+    the two-column model (1, x2) computed here by hand on the raw x2 (the rank basis of a
+    uniform feature spans nearly the same functions: within 3%); its p is below 1e-6 and below
+    the full smooth test's (4 components for the same noncentrality). An offset alone: the
+    rule picks the constant."""
+    rng = np.random.default_rng(9)
+    A = 1.0
+    data = _units_3(rng, 100, 200, (0.1, 0.4, A, -0.2))
+    sim = _units_3(rng, 100, 200, (0.1, 0.4, 0.0, -0.2))
+    out = smooth_test(*data[:3], data[3], 100, sim[:3] + (sim[3], 100), degree=1, n_mc=300,
+                      rng=rng, names=("x1", "x2", "x3"))
+    sel = out["selected"]
+    cols = [np.column_stack([np.ones(len(x)), x[:, 1] - 0.5]) for x in (data[0], sim[0])]
+    bd, pd_ = projection_estimate(cols[0], data[1], data[2], data[3], 100)
+    bs, ps_ = projection_estimate(cols[1], sim[1], sim[2], sim[3], 100)
+    diff = bd - bs
+    W = float(diff @ np.linalg.solve(pd_.T @ pd_ + ps_.T @ ps_, diff))
+    print("selected", sel, "by hand W", W, "full", out["W"], out["p"])
+    assert sel["model"] == "x2" and sel["K"] == 2
+    assert sel["W"] == pytest.approx(W, rel=0.03)
+    assert sel["p"] < 1e-6 and sel["p"] < out["p"]
+    data = _units_3(rng, 100, 200, (0.1 + 3.0, 0.4, 0.0, -0.2))
+    out = smooth_test(*data[:3], data[3], 100, sim[:3] + (sim[3], 100), degree=1, n_mc=300,
+                      rng=rng, names=("x1", "x2", "x3"))
+    assert out["selected"]["model"] == "constant" and out["selected"]["p"] < 1e-6
+
+
 # -- end to end on small catalogues -----------------------------------------------------------
 def test_null_no_significant_difference(sim_fast):
     """Same generator, different seeds: no significant difference, p not tiny, no feature

@@ -21,7 +21,11 @@ Plan and criteria (fixed before the runs):
   of degree 1 (the current choice) as references; the selected smooth test (Schwarz rule
   over the constant and one feature's Legendre terms, docs/method.md 8.10) with degree 1 and
   with degree <= 2; and 2 min(selected 1, smooth 1), which keeps the full smooth test's
-  reach for a difference spread over several features.
+  reach for a difference spread over several features. Amended before any 1e4-row result
+  was read, after the first select-large pair (selected test: the constant picked, p set by
+  the 2-component models' tails in its union bound): the min-p smooth test of degree 1 (the
+  smallest of the constant's, every feature's and the full model's own p, against the same
+  minimum on the null draws; Bonferroni over the models beyond them).
   Criteria: a candidate qualifies if its rejection at 0.05 in both null cases is 5% within
   2 binomial sigma (3.4% for 40 pairs); among those, the largest mean rejection at 0.01 over
   the three alternatives; candidates within 1/40 of the best tie. Second selection only: ties
@@ -160,13 +164,14 @@ SELECT_CASES = {
 }
 
 #: The candidate overall p-values of the (second) selection study, from the p-values of
-#: (max-T, smooth 1, selected 1, selected 2).
+#: (max-T, smooth 1, selected 1, selected 2, min-p 1).
 CANDIDATES = {
-    "max-T (bins)": lambda b, s1, l1, l2: b,
-    "smooth, degree 1": lambda b, s1, l1, l2: s1,
-    "selected, degree 1": lambda b, s1, l1, l2: l1,
-    "selected, degree <= 2": lambda b, s1, l1, l2: l2,
-    "2 min(selected 1, smooth 1)": lambda b, s1, l1, l2: min(1.0, 2 * min(l1, s1)),
+    "max-T (bins)": lambda b, s1, l1, l2, m1: b,
+    "smooth, degree 1": lambda b, s1, l1, l2, m1: s1,
+    "selected, degree 1": lambda b, s1, l1, l2, m1: l1,
+    "selected, degree <= 2": lambda b, s1, l1, l2, m1: l2,
+    "2 min(selected 1, smooth 1)": lambda b, s1, l1, l2, m1: min(1.0, 2 * min(l1, s1)),
+    "min-p, degree 1": lambda b, s1, l1, l2, m1: m1,
 }
 
 
@@ -175,7 +180,7 @@ def candidate_p(data, sim, model, seed):
     rep = compare(data, sim, model=model, seed=seed, alpha=0.01, smooth_degree=1)
     rep2 = compare_models(rep.model_data, rep.model_sim, data, sim_catalogue=sim, seed=seed,
                           alpha=0.01, smooth_degree=2)
-    return rep, (rep.p_bins, rep.p_smooth, rep.p_selected, rep2.p_selected), rep2
+    return rep, (rep.p_bins, rep.p_smooth, rep.p_selected, rep2.p_selected, rep.p_min), rep2
 
 
 def select_study(args, summary) -> int:
@@ -190,8 +195,9 @@ def select_study(args, summary) -> int:
             sim = boost_catalogue(np.random.default_rng(60_000 + i), args.n)[0]
             rep, p, rep2 = candidate_p(data, sim, quick_gbt(), i)
             rows.append({"case": case, "pair": i, "p_bins": p[0], "p_smooth1": p[1],
-                         "p_selected1": p[2], "p_selected2": p[3],
+                         "p_selected1": p[2], "p_selected2": p[3], "p_min1": p[4],
                          "selected1": rep.selected_model, "selected2": rep2.selected_model,
+                         "min_p_model": rep.min_p_model,
                          **{k: f(*p) for k, f in CANDIDATES.items()}})
         print(case, flush=True)
     sel = pd.DataFrame(rows)
@@ -216,10 +222,11 @@ def select_study(args, summary) -> int:
     return 0
 
 
-def ideal_clustered(cat, model_sim, amplitude_shape, as_data):
+def ideal_clustered(cat, model_sim, amplitude_shape, as_data, by="field"):
     """(beta, psi): the projection of the simulation model's residual per unit s on the one
-    known shape f(r_half) (no constant), with its field-clustered influences: one side of
-    the ideal test that knows the shape, with the comparison's own error model."""
+    known shape f(r_half) (no constant), with its field-clustered influences (``by="row"``:
+    rows as units): one side of the ideal test that knows the shape, with the comparison's
+    own error model."""
     from bsm_ml.surrogate.features import TRUTH_COLUMNS, feature_table
     from bsm_ml.validate.comparison import projection_estimate
     sub = cat[training_rows(cat)]
@@ -230,6 +237,8 @@ def ideal_clustered(cat, model_sim, amplitude_shape, as_data):
     ok = np.isfinite(t) & (s > 0) & np.isfinite(b)
     f = amplitude_shape(sub["r_half_arcsec"].to_numpy()[ok])
     unit, units = pd.factorize(sub["field_id"].to_numpy()[ok])
+    if by == "row":
+        unit, units = np.arange(int(ok.sum())), np.arange(int(ok.sum()))
     return projection_estimate(f[:, None], (t - b * s)[ok], s[ok], unit, len(units))
 
 
@@ -250,12 +259,17 @@ def select_large_study(args, summary) -> int:
         bd, psd = ideal_clustered(data, rep.model_sim, shape, as_data=True)
         bs, pss = ideal_clustered(sim, rep.model_sim, shape, as_data=False)
         sd = float(np.sqrt(psd.T @ psd + pss.T @ pss)[0, 0])
+        psd_r = ideal_clustered(data, rep.model_sim, shape, as_data=True, by="row")[1]
+        pss_r = ideal_clustered(sim, rep.model_sim, shape, as_data=False, by="row")[1]
+        sd_rows = float(np.sqrt(psd_r.T @ psd_r + pss_r.T @ pss_r)[0, 0])
         row = {"pair": i, "p_bins": p[0], "p_smooth1": p[1], "p_selected1": p[2],
                "p_selected2": p[3], **{k: f(*p) for k, f in CANDIDATES.items()},
                "W_full": rep.smooth_chi2, "K_full": rep.smooth_dof,
                "selected1": rep.selected_model, "W_selected1": rep.selected_chi2,
                "selected2": rep2.selected_model, "W_selected2": rep2.selected_chi2,
+               "p_min1": p[4], "min_p_model": rep.min_p_model,
                "ideal_z_expected": 0.6 / sd, "ideal_z": float((bd - bs)[0] / sd),
+               "ideal_z_expected_rows": 0.6 / sd_rows,
                "oracle_z_rows": z_rows,
                "cpu_s": time.process_time() - t0}
         print(json.dumps(row), flush=True)

@@ -101,6 +101,22 @@ basis projects differently on the two sides; the bins' marginal means share this
 feature averages over the others' distribution), and the shifted-null study of
 docs/compare.md is the check.
 
+The selected smooth test
+------------------------
+Every component the smooth test carries costs power: a difference along one feature uses
+two of its K = 1 + n_features components, and the others add chi^2 noise (and covariance
+noise: with ~100 fields per side Hotelling's tail is far above chi^2_K at p ~ 1e-6). The
+selected smooth test is a data-driven smooth test (Ledwina 1994; Kallenberg & Ledwina 1997)
+over the family ``smooth_family``: the constant alone, and the constant with P_1 .. P_d of one
+feature's rank, d = 1 .. degree, each model S with its own Wald statistic W_S (the same
+projection and errors, on its own orthonormalised basis). The Schwarz rule picks the model
+with the largest W_S - K_S log n (n data rows), and the statistic is its W. The null is the
+same rule applied to every simulated null draw (all the models' statistics from the same
+field weights), so the selection is paid for exactly; beyond the simulation's resolution the
+p-value is the sum of the models' Hotelling tails, a union bound ({W_selected >= w} lies in
+the union of the {W_S >= w}), conservative by at most the number of models. It gives up a
+difference that only a combination of features shows, which the full smooth test keeps.
+
 The overall ``p_value`` is the smooth test's with degree 1 (``SMOOTH_DEGREE``), chosen on
 separate synthetic pairs among the max-T, the smooth test of degree 1 and 2 and their
 Bonferroni combinations (docs/compare.md): at the same calibration it had 2x the max-T's
@@ -433,14 +449,16 @@ def wald_null(influences, n_mc: int, rng: np.random.Generator, blocks=None,
     return W[:, 0] if single else W
 
 
-def wald_tail(W: float, K: int, nu: float) -> float:
+def wald_tail(W, K: int, nu: float):
     """P(W' >= W) for Hotelling's T^2 with ``K`` dimensions and a covariance of ``nu`` degrees
-    of freedom, W' ~ nu K / (nu - K + 1) F(K, nu - K + 1) (chi^2_K for large nu); 1 where
-    nu <= K (the tail is then left to the simulation)."""
+    of freedom, W' ~ nu K / (nu - K + 1) F(K, nu - K + 1) (chi^2_K for an infinite nu); 1 where
+    nu <= K (the tail is then left to the simulation). ``W`` may be an array."""
     if nu <= K:
-        return 1.0
+        return np.ones(np.shape(W)) if np.ndim(W) else 1.0
+    if not np.isfinite(nu):
+        return stats.chi2.sf(W, K)
     d2 = nu - K + 1
-    return float(stats.f.sf(W * d2 / (nu * K), K, d2))
+    return stats.f.sf(np.asarray(W) * d2 / (nu * K), K, d2)
 
 
 def smooth_family(names, degree: int) -> list:
@@ -529,12 +547,24 @@ def smooth_test(F, e, s, unit, n_units, sim=None, *, degree: int, n_mc: int,
     W_sel = fam[pick]["W"]
     null_fam = null[:, 1:]
     null_sel = null_fam[np.arange(len(null_fam)), np.argmax(null_fam - penalty, axis=1)]
-    union = min(1.0, sum(wald_tail(W_sel, m["K"], m["nu"]) for m in fam))
+    union = min(1.0, sum(float(wald_tail(W_sel, m["K"], m["nu"])) for m in fam))
     p_sel = float(simulated_or_tail(W_sel, null_sel, union)[0])
+    # the smallest of every model's own p-value (the full one included), against the same
+    # statistic on the null draws; beyond them, Bonferroni over the models
+    p_models = np.array([float(wald_tail(m["W"], m["K"], m["nu"])) for m in models])
+    null_p = np.column_stack([wald_tail(null[:, k], m["K"], m["nu"])
+                              for k, m in enumerate(models)])
+    best = int(np.argmin(p_models))
+    q = max(float(p_models[best]), 1e-300)
+    p_min = float(simulated_or_tail(-np.log(q), -np.log(np.maximum(null_p.min(axis=1),
+                                                                   1e-300)),
+                                    min(1.0, len(models) * q))[0])
     return {"W": full["W"], "K": full["K"], "nu": full["nu"], "p": p, "beta": full["beta"],
             "V": full["V"],
             "selected": {"model": fam[pick]["name"], "W": W_sel, "K": fam[pick]["K"],
-                         "p": p_sel, "W_models": {m["name"]: m["W"] for m in fam}}}
+                         "p": p_sel, "W_models": {m["name"]: m["W"] for m in fam}},
+            "min_p": {"model": models[best]["name"], "W": models[best]["W"],
+                      "K": models[best]["K"], "p": p_min}}
 
 
 # -- additive bias ----------------------------------------------------------------------------
@@ -586,6 +616,8 @@ class CompareReport:
     p_selected, selected_model, selected_chi2, selected_dof : the selected smooth test's
         p-value, the model the Schwarz rule picked (a feature's name or "constant"), its W
         and its number of components.
+    p_min, min_p_model : the min-p smooth test's p-value and the model of the smallest p
+        ("all" for the full smooth test).
     p_global : p-value of the global entry alone (the pre-specified test of an offset, more
         powerful than the overall test against a difference that is the same everywhere).
     statistic : T, the largest |delta| / delta_err (the "all" row included).
@@ -618,6 +650,8 @@ class CompareReport:
     selected_model: str
     selected_chi2: float
     selected_dof: int
+    p_min: float
+    min_p_model: str
     p_global: float
     statistic: float
     table: pd.DataFrame
@@ -997,7 +1031,8 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
                          smooth_chi2=smooth["W"], smooth_dof=smooth["K"],
                          smooth_degree=smooth_degree, p_selected=selected["p"],
                          selected_model=selected["model"], selected_chi2=selected["W"],
-                         selected_dof=selected["K"], p_global=p_global, statistic=statistic,
+                         selected_dof=selected["K"], p_min=smooth["min_p"]["p"],
+                         min_p_model=smooth["min_p"]["model"], p_global=p_global, statistic=statistic,
                          table=table,
                          features_driving=driving, feature_p=feature_p,
                          min_detectable=min_detectable, additive_bias=bias,
