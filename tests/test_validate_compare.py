@@ -259,24 +259,25 @@ def _units_3(rng, n_units, n_per, coef):
 
 
 def test_selected_smooth_test_null_is_uniform():
-    """Same b on both sides (25 and 40 units, three features): the selected smooth test's
-    p-values (the Schwarz rule applied to every null draw) are uniform (KS p > 0.01) and
-    reject 5% at 0.05 within 2.5 binomial sigma; under the null the rule mostly picks the
-    constant (the log n penalty)."""
+    """Same b on both sides (25 and 40 units, three features): the p-values of the selected
+    smooth test (the Schwarz rule applied to every null draw) and of the min-p one are
+    uniform (KS p > 0.01) and reject 5% at 0.05 within 2.5 binomial sigma; under the null
+    the rule mostly picks the constant (the log n penalty)."""
     rng = np.random.default_rng(8)
     p, picks = [], []
     for _ in range(150):
         data = _units_3(rng, 25, 60, (0.1, 0.4, 0.0, -0.2))
         sim = _units_3(rng, 40, 60, (0.1, 0.4, 0.0, -0.2))
         out = smooth_test(*data[:3], data[3], 25, sim[:3] + (sim[3], 40), degree=1, n_mc=300,
-                          rng=rng, names=("x1", "x2", "x3"))["selected"]
-        p.append(out["p"])
-        picks.append(out["model"])
-    p = np.array(p)
-    print("selected test, rejection at 0.05", np.mean(p < 0.05), "KS",
-          stats.kstest(p, "uniform").pvalue, "constant picked", picks.count("constant"))
-    assert stats.kstest(p, "uniform").pvalue > 0.01
-    assert abs(np.mean(p < 0.05) - 0.05) < 2.5 * np.sqrt(0.05 * 0.95 / p.size)
+                          rng=rng, names=("x1", "x2", "x3"))
+        p.append((out["selected"]["p"], out["min_p"]["p"]))
+        picks.append(out["selected"]["model"])
+    for name, pk in zip(("selected", "min-p"), np.array(p).T):
+        print(name, "rejection at 0.05", np.mean(pk < 0.05), "KS",
+              stats.kstest(pk, "uniform").pvalue)
+        assert stats.kstest(pk, "uniform").pvalue > 0.01
+        assert abs(np.mean(pk < 0.05) - 0.05) < 2.5 * np.sqrt(0.05 * 0.95 / pk.size)
+    print("constant picked", picks.count("constant"))
     assert picks.count("constant") > 0.8 * len(picks)
 
 
@@ -284,8 +285,8 @@ def test_selected_smooth_test_picks_the_feature_and_its_wald():
     """A slope A in x2 only: the rule picks x2, and the statistic is the Wald statistic of
     the two-column model (1, x2) computed here by hand on the raw x2 (the rank basis of a
     uniform feature spans nearly the same functions: within 3%); its p is below 1e-6 and below
-    the full smooth test's (4 components for the same noncentrality). An offset alone: the
-    rule picks the constant."""
+    the full smooth test's (4 components for the same noncentrality); the min-p test takes x2's
+    model too. An offset alone: the rule picks the constant."""
     rng = np.random.default_rng(9)
     A = 1.0
     data = _units_3(rng, 100, 200, (0.1, 0.4, A, -0.2))
@@ -302,6 +303,7 @@ def test_selected_smooth_test_picks_the_feature_and_its_wald():
     assert sel["model"] == "x2" and sel["K"] == 2
     assert sel["W"] == pytest.approx(W, rel=0.03)
     assert sel["p"] < 1e-6 and sel["p"] < out["p"]
+    assert out["min_p"]["model"] == "x2" and out["min_p"]["p"] < out["p"]
     data = _units_3(rng, 100, 200, (0.1 + 3.0, 0.4, 0.0, -0.2))
     out = smooth_test(*data[:3], data[3], 100, sim[:3] + (sim[3], 100), degree=1, n_mc=300,
                       rng=rng, names=("x1", "x2", "x3"))
