@@ -127,20 +127,36 @@ def main(argv=None) -> int:
 
     if args.part == "headline":
         out = {}
-        for amplitude in (0.6, 0.0):
+        kw = dict(r_half_range=(0.1, 0.7))
+        # (name, data seed, simulation seed, compare seed, amplitude): the pair reported
+        # since 2026-12-16, its null twin, and the slow test's pair (seeds 70 / 71)
+        cases = (("0.6", 10_000, 20_000, 0, 0.6), ("0.0", 10_000, 20_000, 0, 0.0),
+                 ("0.6, seeds 70/71", 70, 71, 7, 0.6))
+        for name, seed_d, seed_s, seed, amplitude in cases:
             t0 = time.process_time()
-            rep = pair(0, 300_000, amplitude, GBTBoost(mode="data"), r_half_range=(0.1, 0.7))
+            data = observed_catalogue(np.random.default_rng(seed_d), 300_000,
+                                      extra_b=size_term(amplitude), **kw)
+            data = data[data["mcal_type"] == "noshear"]
+            sim = boost_catalogue(np.random.default_rng(seed_s), 300_000, **kw)[0]
+            rep = compare(data, sim, model=GBTBoost(mode="data"), seed=seed, alpha=0.01)
             r = rep.table[rep.table["feature"] == "r_half_arcsec"]
-            out[str(amplitude)] = {
+            shape = size_term(1.0)
+            bd, psd = ideal_clustered(data, rep.model_sim, shape, as_data=True)
+            bs, pss = ideal_clustered(sim, rep.model_sim, shape, as_data=False)
+            sd = float(np.sqrt(psd.T @ psd + pss.T @ pss)[0, 0])
+            out[name] = {
+                "ideal_z_expected": amplitude / sd, "ideal_z": float((bd - bs)[0] / sd),
                 "p_value": rep.p_value, "p_global": rep.p_global, "p_bins": rep.p_bins,
                 "p_smooth": rep.p_smooth, "W": rep.smooth_chi2, "K": rep.smooth_dof,
+                "p_selected": rep.p_selected, "selected_model": rep.selected_model,
+                "p_min": rep.p_min, "min_p_model": rep.min_p_model,
                 "T": rep.statistic,
                 "features_driving": rep.features_driving,
                 "r_half_bins": r[["mean", "delta", "delta_err", "significance"]].round(4)
                 .to_dict(orient="list"),
                 "min_detectable": rep.min_detectable, "cpu_s": time.process_time() - t0,
-                "oracle_z": oracle_z(300_000, amplitude, r_half_range=(0.1, 0.7))}
-            print(amplitude, json.dumps(out[str(amplitude)], indent=1), flush=True)
+                "oracle_z": oracle_z(300_000, amplitude, **kw)}
+            print(name, json.dumps(out[name], indent=1), flush=True)
             print(rep.summary(), flush=True)
         (args.out / "headline.json").write_text(json.dumps({**summary, **out}, indent=1))
         return 0
@@ -286,7 +302,7 @@ def select_large_study(args, summary) -> int:
 
 
 #: The p-values whose calibration the null study reports.
-NULL_P = ("p_value", "p_global", "p_bins", "p_smooth")
+NULL_P = ("p_value", "p_global", "p_bins", "p_smooth", "p_selected", "p_min")
 
 
 def null_study(args, summary) -> int:
@@ -295,7 +311,8 @@ def null_study(args, summary) -> int:
     for i in range(args.pairs):
         rep = pair(i, args.n, 0.0, quick_gbt())
         rows.append({"pair": i, "p_value": rep.p_value, "p_global": rep.p_global,
-                     "p_bins": rep.p_bins, "p_smooth": rep.p_smooth, "T": rep.statistic,
+                     "p_bins": rep.p_bins, "p_smooth": rep.p_smooth,
+                     "p_selected": rep.p_selected, "p_min": rep.p_min, "T": rep.statistic,
                      "W": rep.smooth_chi2, "K": rep.smooth_dof})
     null = pd.DataFrame(rows)
     null.to_csv(args.out / "null.csv", index=False)
@@ -320,7 +337,8 @@ def power_study(args, summary) -> int:
             rep = pair(1000 + i, args.n, amplitude, quick_gbt())
             rows.append({"amplitude": amplitude, "pair": i, "p_value": rep.p_value,
                          "p_global": rep.p_global, "p_bins": rep.p_bins,
-                         "p_smooth": rep.p_smooth, "T": rep.statistic})
+                         "p_smooth": rep.p_smooth, "p_selected": rep.p_selected,
+                         "p_min": rep.p_min, "T": rep.statistic})
         print(amplitude, flush=True)
     power = pd.DataFrame(rows)
     power.to_csv(args.out / "power.csv", index=False)
@@ -329,6 +347,8 @@ def power_study(args, summary) -> int:
         power_global=("p_global", lambda p: float(np.mean(p < 0.01))),
         power_bins=("p_bins", lambda p: float(np.mean(p < 0.01))),
         power_smooth=("p_smooth", lambda p: float(np.mean(p < 0.01))),
+        power_selected=("p_selected", lambda p: float(np.mean(p < 0.01))),
+        power_min=("p_min", lambda p: float(np.mean(p < 0.01))),
         median_p=("p_value", "median")).reset_index()
     z = np.array([oracle_z(args.n, a) for a in table["amplitude"]])
     zc = stats.norm.ppf(1 - 0.01 / 2)

@@ -101,27 +101,35 @@ basis projects differently on the two sides; the bins' marginal means share this
 feature averages over the others' distribution), and the shifted-null study of
 docs/compare.md is the check.
 
-The selected smooth test
-------------------------
+The min-p smooth test: the overall p-value
+------------------------------------------
 Every component the smooth test carries costs power: a difference along one feature uses
 two of its K = 1 + n_features components, and the others add chi^2 noise (and covariance
 noise: with ~100 fields per side Hotelling's tail is far above chi^2_K at p ~ 1e-6). The
-selected smooth test is a data-driven smooth test (Ledwina 1994; Kallenberg & Ledwina 1997)
-over the family ``smooth_family``: the constant alone, and the constant with P_1 .. P_d of one
-feature's rank, d = 1 .. degree, each model S with its own Wald statistic W_S (the same
-projection and errors, on its own orthonormalised basis). The Schwarz rule picks the model
-with the largest W_S - K_S log n (n data rows), and the statistic is its W. The null is the
-same rule applied to every simulated null draw (all the models' statistics from the same
-field weights), so the selection is paid for exactly; beyond the simulation's resolution the
-p-value is the sum of the models' Hotelling tails, a union bound ({W_selected >= w} lies in
-the union of the {W_S >= w}), conservative by at most the number of models. It gives up a
-difference that only a combination of features shows, which the full smooth test keeps.
+family ``smooth_family`` holds smaller models: the constant alone, and the constant with
+P_1 .. P_d of one feature's rank, d = 1 .. degree; each model S has its own Wald statistic
+W_S (the same projection and errors, on its own orthonormalised basis) and its own p_S
+(Hotelling's tail with the Satterthwaite degrees of freedom of its covariance).
 
-The overall ``p_value`` is the smooth test's with degree 1 (``SMOOTH_DEGREE``), chosen on
-separate synthetic pairs among the max-T, the smooth test of degree 1 and 2 and their
-Bonferroni combinations (docs/compare.md): at the same calibration it had 2x the max-T's
-power on a linear size term, 6x on a tanh one and 1.2x on an offset. ``p_bins`` (max-T) stays beside it and gives the per-bin
-adjusted p-values and ``features_driving``: a difference confined to one bin is its domain.
+- The **min-p smooth test** (``p_value``): the statistic is the smallest p_S over the family
+  and the full model, and its null the same minimum over every simulated null draw (all the
+  models' statistics from the same field weights, so their dependence is exact); beyond the
+  simulation's resolution, Bonferroni over the models (M min p_S, tight when the smallest p
+  is far below the others). An offset is tested with 1 component, a difference along one
+  feature with 2, a combination of features by the full model, at the price of the factor M.
+- The **selected smooth test** (``p_selected``; Ledwina 1994, Kallenberg & Ledwina 1997): the
+  Schwarz rule picks the family model with the largest W_S - K_S log n (n data rows), the
+  statistic is its W, and its null the same rule on every null draw; beyond the draws the
+  sum of the models' Hotelling tails (a union bound, as {W_selected >= w} lies in the union
+  of the {W_S >= w}). At large W its tail is that of the 2-component models whatever the rule
+  picks, so it gains little over the full test.
+
+The min-p test was chosen on separate synthetic pairs among the max-T, the smooth test, the
+selected test of degree 1 and <= 2, and two combinations (docs/compare.md, second selection):
+at the same calibration it had the largest mean power (0.40 at alpha = 0.01 over a linear
+size term, a tanh one and an offset, against 0.33 for the smooth test and 0.20 for the max-T).
+``p_bins`` (max-T) stays beside it and gives the per-bin adjusted p-values and
+``features_driving``: a difference confined to one bin is its domain.
 
 Power: the minimum detectable difference of an entry, at 80% power, is
 ``mde = (z_{1 - alpha / (2 G)} + z_0.8) delta_err`` for the family-wise test over G entries
@@ -609,7 +617,7 @@ class CompareReport:
     Attributes
     ----------
     p_value : overall p-value of "the simulation-trained b(x) is right for the data": the
-        smooth test's (module docstring).
+        min-p smooth test's (module docstring).
     p_bins : p-value of the max-T test over the bins.
     p_smooth, smooth_chi2, smooth_dof, smooth_degree : the smooth test's p-value, Wald
         statistic W, number of components K and polynomial degree.
@@ -694,9 +702,12 @@ def _summary_lines(rep: CompareReport) -> list:
     bins = rep.table.iloc[1:]
     n_pos = int(np.sum(bins["delta"] > 0))
     md = rep.min_detectable
-    lines = [f"overall: p = {rep.p_value:.3g}, the smooth test (W = {rep.smooth_chi2:.1f} "
-             f"for K = {rep.smooth_dof} components: constant and degree-{rep.smooth_degree} "
-             f"polynomials of the features' ranks); the bins' max-T: p = {rep.p_bins:.3g} (max |delta|/sigma = {rep.statistic:.2f} over "
+    lines = [f"overall: p = {rep.p_value:.3g}, the min-p smooth test (smallest p of the "
+             f"constant, each feature's degree-{rep.smooth_degree} polynomials of its rank, "
+             f"and all of them, here: {rep.min_p_model}); all features' smooth test: "
+             f"p = {rep.p_smooth:.3g} (W = {rep.smooth_chi2:.1f} for K = {rep.smooth_dof}); "
+             f"the bins' max-T: p = {rep.p_bins:.3g} (max |delta|/sigma = "
+             f"{rep.statistic:.2f} over "
              f"{len(rep.table)} entries); {rep.n_mc} null draws, analytic tails beyond; errors: "
              f"{rep.error_method}, {rep.n_eval} data rows"
              + (f", {rep.n_sim} simulation rows" if rep.n_sim else ""),
@@ -982,7 +993,7 @@ def compare_models(model_data: BoostModel | None, model_sim: BoostModel,
     smooth = smooth_test(F, t - b_s * s, s, unit, n_units, sim_rows, degree=smooth_degree,
                          n_mc=n_mc, rng=np.random.default_rng([seed, 1]), names=names)
     selected = smooth["selected"]
-    p_value = smooth["p"]  # the overall test (docs/compare.md: why this one)
+    p_value = smooth["min_p"]["p"]  # the overall test (docs/compare.md: why this one)
     p_global = float(simulated_or_tail(t_obs[0], null_t[:, 0], tail_p(t_obs[0], dof[0]))[0])
     p_adj = simulated_or_tail(t_obs, null, bonferroni(t_obs))
     p_adj = np.where(defined, p_adj, np.nan)
