@@ -88,7 +88,8 @@ def main(argv=None) -> int:
         sig = rep.table[rep.table["significant"]]
         summary["cases"][case] = {
             "p_value": rep.p_value, "p_global": rep.p_global, "p_bins": rep.p_bins,
-            "p_smooth": rep.p_smooth, "statistic": rep.statistic,
+            "p_smooth": rep.p_smooth, "p_min_model": rep.min_p_model,
+            "statistic": rep.statistic,
             "min_detectable": rep.min_detectable,
             "features_driving": rep.features_driving,
             "global": rep.global_delta,

@@ -38,6 +38,8 @@ Plan and criteria (fixed before the runs):
   where the power goes: the Wald statistic of every model of the family, the full test's W,
   K and Satterthwaite degrees of freedom, and the ideal test that knows the shape with the
   clustered errors (the projection of both sides' residuals on f = r_half - 0.3" alone).
+  With ``--exposures 1000`` (a diagnostic, not part of the choice): the same with ten times
+  more fields of a tenth of the rows each.
 - null: ``--pairs`` independent (data, simulation) pairs from the same generator (data seed
   10000 + i, simulation seed 20000 + i), ``--n`` rows each. The rejection rate of p_value and
   of p_global at 0.05 must be 5% within 2 binomial sigma (sqrt(0.05 0.95 / pairs)), and the
@@ -116,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=10_000, help="rows per catalogue")
     ap.add_argument("--select-pairs", type=int, default=40, help="pairs per selection case")
     ap.add_argument("--large-pairs", type=int, default=4, help="pairs of select-large")
+    ap.add_argument("--exposures", type=int, default=100,
+                    help="exposures (fields) per catalogue in select-large")
     ap.add_argument("--part", choices=("select", "select-large", "null", "power", "headline"),
                     required=True,
                     help="which study (module docstring); each writes its own files")
@@ -263,7 +267,7 @@ def select_large_study(args, summary) -> int:
     candidate's p and where the power goes."""
     t0 = time.process_time()
     rows = []
-    kw = dict(r_half_range=(0.1, 0.7))
+    kw = dict(r_half_range=(0.1, 0.7), n_exposures=args.exposures)
     z_rows = oracle_z(300_000, 0.6, **kw)
     for i in range(args.large_pairs):
         data = observed_catalogue(np.random.default_rng(80_000 + i), 300_000,
@@ -292,12 +296,13 @@ def select_large_study(args, summary) -> int:
         print(rep.summary(), flush=True)
         rows.append(row)
     large = pd.DataFrame(rows)
-    large.to_csv(args.out / "select_large.csv", index=False)
+    stem = "select_large" + ("" if args.exposures == 100 else f"_{args.exposures}_exposures")
+    large.to_csv(args.out / f"{stem}.csv", index=False)
     summary["select_large"] = {"pairs": args.large_pairs, "cpu_s": round(time.process_time()
                                                                         - t0, 1),
                                "median_p": {k: float(large[k].median()) for k in CANDIDATES}}
     print(json.dumps(summary["select_large"], indent=1), flush=True)
-    (args.out / "select_large.json").write_text(json.dumps(summary, indent=1))
+    (args.out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
     return 0
 
 

@@ -164,8 +164,9 @@ def compare_markdown(rep: CompareReport) -> str:
                 "of the data catalogue only (no simulation catalogue given): the simulation "
                 "model's own error is NOT included, the p-value is too small unless the "
                 "simulations are far larger than the data")
-             + "; the overall p-value is the smooth test (the difference projected onto the "
-             "constant and low-order polynomials of the features' ranks, a Wald test), the "
+             + "; the overall p-value is the min-p smooth test (the difference projected onto "
+             "the constant, onto each feature's low-order polynomials of its rank, and onto "
+             "all of them, a Wald test each; the smallest p against its own null), the "
              "bins' one the single-step max-|t| test, both with a simulated null and an "
              "analytic tail (bsm_ml/validate/comparison.py).", "",
              "![b of both models against each feature](compare_b.png)", "",
