@@ -435,7 +435,7 @@ def test_bad_input():
 @pytest.mark.slow
 def test_null_rejection_rate_over_100_pairs():
     """100 null pairs of 1e4 rows (training/compare_power.py's design): rejection at 0.05 is
-    5% within 2.5 binomial sigma, for p_value (the smooth test), p_global and p_bins (max-T),
+    5% within 2.5 binomial sigma, for p_value (the min-p smooth test), p_global and p_bins (max-T),
     and all are uniform (KS)."""
     ps = []
     for i in range(100):

@@ -50,13 +50,15 @@ Plan and criteria (fixed before the runs):
   (a matched filter on the data rows, z = A sqrt(sum (f s)^2) / sigma_t with f = r - 0.3",
   its variance doubled for two equally large catalogues), at the same alpha.
 - headline: two catalogues of 3e5 rows, the size term 0.6 (r_half - 0.3") with r_half uniform
-  in 0.1-0.7" (the issue's setting); and the same with A = 0 (null); the default trees (the
-  quick ones below fit b = 19 where s is tiny and the trees refuse such a model).
+  in 0.1-0.7" (the issue's setting), seeds 10000 / 20000; the same with A = 0 (null); and
+  the slow test's pair (seeds 70 / 71); the default trees (the quick ones below fit b = 19
+  where s is tiny and the trees refuse such a model); with the ideal test of select-large.
 
 Models: trees on the features b_true depends on (mag_w, r_half_arcsec, psf_r2_arcsec2,
 abs_chi_perp), 30 iterations, so that a pair costs about a CPU-second (the comparison's
 statistics do not depend on the model class).
-Writes select.csv + select.json, select_large.csv + select_large.json, null.csv + null.json, power.csv + power.json + power.png, headline.json to ``--out``.
+Writes select.csv + select.json, select_large.csv + select_large.json, null.csv +
+null.json, power.csv + power.json + power.png, headline.json to ``--out``.
 """
 
 from __future__ import annotations
@@ -365,28 +367,33 @@ def power_study(args, summary) -> int:
     print(table.to_string(index=False), flush=True)
     (args.out / "power.json").write_text(json.dumps(summary, indent=1))
 
+    power_figure(power, table, args.power_pairs, args.n, args.out / "power.png")
+    return 0
+
+
+def power_figure(power, table, m, n, path):
+    """The power curve (docs/compare.md) from the power study's rows and table."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     k = power.groupby("amplitude")["p_value"].apply(lambda p: np.sum(p < 0.01)).to_numpy()
-    m = args.power_pairs
     lo, hi = stats.beta.ppf(0.16, k, m - k + 1), stats.beta.ppf(0.84, k + 1, m - k)
     frac = k / m
     ax.errorbar(table["amplitude"], frac, [frac - np.nan_to_num(lo), np.nan_to_num(hi, nan=1) - frac],
-                fmt="o-", capsize=3, label="compare, overall p < 0.01")
-    ax.plot(table["amplitude"], table["power_bins"], "^--", ms=4, label="max-T over the bins "
-            "alone (the former overall p)")
+                fmt="o-", capsize=3, label="compare, overall p < 0.01 (min-p smooth test)")
+    ax.plot(table["amplitude"], table["power_smooth"], "v--", ms=4, label="all features' smooth "
+            "test (the overall p until 2026-12-17 pm)")
+    ax.plot(table["amplitude"], table["power_bins"], "^--", ms=4, label="max-T over the bins")
     ax.plot(table["amplitude"], table["power_global"], "s--", ms=4, label="p_global < 0.01")
     ax.plot(table["amplitude"], table["oracle_power"], "k:", label="oracle (shape known)")
     ax.axhline(0.01, color="0.6", lw=0.8)
     ax.set_xlabel("A: extra b = A (r_half - 0.3\")")
     ax.set_ylabel("rejection rate at alpha = 0.01")
-    ax.set_title(f"{args.n} rows per catalogue, {m} pairs per point", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.set_title(f"{n} rows per catalogue, {m} pairs per point", fontsize=9)
+    ax.legend(fontsize=6.5, loc="upper left")
     fig.tight_layout()
-    fig.savefig(args.out / "power.png", dpi=110)
-    return 0
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":
