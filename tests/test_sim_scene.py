@@ -311,6 +311,25 @@ def test_stamps_are_galsims_drawing_bit_for_bit():
         assert np.array_equal(new, ref), np.abs(new - ref).max() / sigma
 
 
+def test_another_galsim_draws_through_its_public_drawing(monkeypatch):
+    """With a GalSim whose internals are not the pinned ones, draw_galaxies uses drawImage
+    itself: the same pixels as the pinned steps, constant PSF, GalSim's box and a given one."""
+    from bsm_ml.sim import scene
+    from bsm_ml.sim.psf import PSFSpec
+
+    gals, sigma, shape = _stamp_galaxies(), 0.8318, (90, 80)
+    spec = PSFSpec("airy", e1=0.05, e2=-0.01)
+    half = np.minimum(scene.stamp_half_widths(gals, spec, 0.1, sigma, 12.8, 0.02), 40)
+    boxes = 2 * half + np.arange(len(gals)) * 9
+    for boxes_i in (None, boxes):
+        args = (shape, gals, half, spec.galsim(), 0.1, sigma)
+        pinned = scene.draw_galaxies(*args, shear=(0.01, -0.02), fft_sizes=boxes_i)
+        with monkeypatch.context() as m:
+            m.setattr(scene, "GALSIM_DRAWING_STEPS_PINNED", False)
+            public = scene.draw_galaxies(*args, shear=(0.01, -0.02), fft_sizes=boxes_i)
+        assert np.array_equal(pinned, public), np.abs(pinned - public).max() / sigma
+
+
 def test_fft_box_keeps_the_wrapped_light_below_its_tolerance():
     """Each faint galaxy drawn on its box from fft_box_sizes against a 512-pixel box (copies
     40" away): every pixel differs by less than the tolerance (the bound is per copy; the

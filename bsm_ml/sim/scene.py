@@ -298,6 +298,12 @@ def draw_stars(shape, stars: pd.DataFrame, half_widths, psf, pixel_scale: float,
     return image.array
 
 
+#: _draw_stamp calls GalSim's FFT drawing steps, which are internals of GalSim 2.8 that
+#: tests/test_sim_scene.py pins bit for bit to its public drawImage; with any other GalSim the
+#: stamps are drawn through drawImage itself (the same pixels, without the shared k-images).
+GALSIM_DRAWING_STEPS_PINNED = tuple(int(v) for v in galsim.__version__.split(".")[:2]) == (2, 8)
+
+
 def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
                   pixel_scale: float, noise_sigma: float, shear=(0.0, 0.0),
                   fft_sizes=None) -> np.ndarray:
@@ -347,14 +353,16 @@ def draw_galaxies(shape, gals: pd.DataFrame, half_widths, psf: galsim.GSObject,
         p = psf_list[i].withGSParams(gs) if per_galaxy else psfs[tier]
         conv = galsim.Convolve(gal, p, gsparams=gs)
         box = None if fft_sizes is None else int(fft_sizes[i])
-        stamp = _draw_stamp(conv, pixels[tier], wcs, int(h), (x - ix, y - iy), box,
-                            None if k_cache is None else k_cache.setdefault(tier, {}))
+        stamp = None
+        if GALSIM_DRAWING_STEPS_PINNED:
+            stamp = _draw_stamp(conv, pixels[tier], wcs, int(h), (x - ix, y - iy), box,
+                                None if k_cache is None else k_cache.setdefault(tier, {}))
         if stamp is None:
-            # Non-finite pixels (the Airy's NaN ring on this grid): GalSim's drawing with
-            # draw_finite's nudges, on the same FFT box.
+            # Another GalSim, or non-finite pixels (the Airy's NaN ring on this grid): GalSim's
+            # public drawing with draw_finite's nudges, on the same FFT box.
             stamp = galsim.ImageD(bounds, scale=pixel_scale)
             if box is not None:
-                conv = conv.withGSParams(minimum_fft_size=box)
+                conv = conv.withGSParams(minimum_fft_size=galsim.Image.good_fft_size(box))
             draw_finite(conv, stamp, center=galsim.PositionD(x, y), method="auto")
         else:
             stamp.setOrigin(ix - h, iy - h)
