@@ -83,6 +83,27 @@ def test_rerun_skips_finished_exposures(run_dir, tmp_path):
     assert _run(other, "-o", out) == 2
 
 
+def test_directory_from_before_a_new_key_is_resumed_if_the_key_keeps_its_default(run_dir,
+                                                                                tmp_path):
+    """A config_resolved.yaml written before a key existed (here: the key removed from it)
+    matches a run that leaves the key at its default, and not one that sets it."""
+    import shutil
+
+    tmp, cfg = run_dir
+    out = tmp_path / "old"
+    shutil.copytree(tmp / "a", out)
+    resolved = yaml.safe_load((out / "config_resolved.yaml").read_text())
+    assert resolved["config"]["fft_wrap_tolerance"] is None
+    del resolved["config"]["fft_wrap_tolerance"]
+    for field in resolved["fields"]:
+        del field["fft_wrap_tolerance"]
+    (out / "config_resolved.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
+    before = {n: os.stat(out / n).st_mtime_ns for n in _files(out)}
+    assert _run(cfg, "-o", out) == 0
+    assert {n: os.stat(out / n).st_mtime_ns for n in _files(out)} == before
+    assert _run(_write_config(tmp_path, fft_wrap_tolerance=1e-4), "-o", out) == 2
+
+
 def test_same_seed_identical_different_seed_differs_jobs_independent(run_dir, tmp_path):
     tmp, cfg = run_dir
     assert _run(cfg, "-o", tmp_path / "b", "--jobs", "2") == 0

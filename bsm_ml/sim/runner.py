@@ -69,6 +69,25 @@ def _simulate_and_write(unit) -> list[str]:
     return written
 
 
+def _same_run(old, new, defaults: dict) -> bool:
+    """Whether a directory's ``config_resolved.yaml`` (``old``) describes the run ``new``.
+
+    A key that ``old`` lacks matches when ``new`` has its default there: a config key added to
+    the code with a default that keeps the old pixels must not orphan directories written
+    before it existed."""
+    def same(a, b):
+        if isinstance(a, dict) and isinstance(b, dict):
+            missing = b.keys() - a.keys()
+            return (a.keys() <= b.keys()
+                    and all(k in defaults and b[k] == defaults[k] for k in missing)
+                    and all(same(a[k], b[k]) for k in a))
+        if isinstance(a, list) and isinstance(b, list):
+            return len(a) == len(b) and all(map(same, a, b))
+        return a == b
+
+    return same(old, new)
+
+
 def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: str = "local",
                    scheduler: str | None = None, survey_products: bool = False) -> int:
     """Simulate every field of ``cfg`` (a SimConfig) into ``out_dir``; returns the number of
@@ -91,7 +110,8 @@ def run_simulation(cfg, out_dir, jobs: int = 1, progress: bool = True, backend: 
     text = yaml.safe_dump(resolved, sort_keys=False)
     cfg_path = out_dir / "config_resolved.yaml"
     if cfg_path.exists():
-        if yaml.safe_load(cfg_path.read_text()) != yaml.safe_load(text):
+        defaults = yaml.safe_load(yaml.safe_dump(type(cfg)().to_dict()))
+        if not _same_run(yaml.safe_load(cfg_path.read_text()), yaml.safe_load(text), defaults):
             raise ValueError(f"{out_dir}: holds a run with a different config "
                              f"({cfg_path}); use a new output directory")
     else:
