@@ -63,3 +63,22 @@ def test_shipped_model_has_its_training_table(path):
     assert len(table.X) == model.metrics_["n_train"]
     assert model.domain_["features"] is not None
     assert table_path.stat().st_size < 3_000_000
+
+
+@pytest.mark.parametrize("path", MODELS, ids=lambda p: p.name)
+def test_shipped_model_knows_its_training_selection(path):
+    """Every shipped model records the selection it was trained on, so that predict can tell the
+    rows it was made for from the rest of a MetaDetection catalogue: a network's b outside the
+    sane range on a flagged or far fainter detection is then NaN for that row, with a warning,
+    instead of a refusal of the whole catalogue."""
+    model = load(path)
+    selection = model.domain_["selection"]
+    assert (selection["mag_min"], selection["mag_max"]) == (20.0, 24.5)
+    assert (selection["snr_min"], selection["flags"]) == (10.0, 0)
+    cat = synthetic_catalogue(np.random.default_rng(2), n_fields=2, n_per_field=100)
+    outside = cat["mag_w"].to_numpy() > 24.5
+    cat.loc[outside, "chi1"] = 900.0                 # a detection the model was not made for
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        b = model.predict(cat)
+    assert np.isfinite(b[~outside & (cat["flags"].to_numpy() == 0)]).all()
