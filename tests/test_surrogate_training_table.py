@@ -91,6 +91,22 @@ def test_compare_on_the_table_equals_compare_on_the_catalogue(trained, data_mode
     assert not any("data hash" in n for n in got.notes + ref.notes)
 
 
+def test_a_truth_fitted_model_on_a_catalogue_points_to_its_table(trained):
+    """A catalogue without the truth columns cannot give the targets of a model fitted against
+    the simulation truth: the note that the data hash differs then says which file does."""
+    sim, _, root, _ = trained
+    model = load(root / "sim.json")
+    data = observed_catalogue(np.random.default_rng(8), 2000)
+    half = sim.iloc[: len(sim) // 2]
+    plain = compare_models(None, model, data, sim_catalogue=half, n_mc=200, n_boot=10)
+    no_truth = half.drop(columns=["chi_round1", "chi_round2"])
+    truth = compare_models(None, model, data, sim_catalogue=no_truth, n_mc=200, n_boot=10)
+    note = [n for n in truth.notes if "data hash" in n]
+    assert len(note) == 1 and "--training-table" in note[0]
+    assert any("data hash" in n for n in plain.notes)
+    assert not any("--training-table" in n for n in plain.notes)
+
+
 def test_another_models_table_is_refused(trained, tmp_path):
     sim, model, root, _ = trained
     other = quick_gbt("simulation", FEATURES + ("chi_par",), seed=1).fit_catalogue(sim)

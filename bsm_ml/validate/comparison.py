@@ -872,9 +872,17 @@ def _simulation_rows(sim, model_sim: BoostModel, names, selection: Selection, no
     ts = TrainingSet.from_catalogue(sim, model_sim.features_, selection=selection,
                                     as_data=False, source="simulation catalogue")
     if ts.hash() != getattr(model_sim, "data_hash_", None):
+        # A model fitted against the per-galaxy truth had targets that a catalogue without
+        # its truth columns cannot give: say which file does.
+        truth = ((getattr(model_sim, "metrics_", None) or {}).get("simulation_truth")
+                 and not set(TRUTH_COLUMNS) <= set(sim.columns))
         notes.append("the simulation catalogue does not reproduce the simulation model's "
                      "data hash (other rows or selection): its residuals are those of the "
-                     "catalogue given")
+                     "catalogue given" + ("; the model was fitted with the per-galaxy "
+                                          f"simulation truth ({', '.join(TRUTH_COLUMNS)}), "
+                                          "which this catalogue does not carry: pass the "
+                                          "model's training table (train --training-table) "
+                                          "instead" if truth else ""))
     sub, F, t, s, unit, n_units, by, _ = _rows(sim, names, selection, "simulation catalogue")
     return F, feature_table(sub, model_sim.features_), t, s, unit, n_units, by
 
