@@ -176,6 +176,8 @@ def test_data_mode_guard_and_truthless_chi_par_warning(small):
         GBTBoost(mode="simulation", max_iter=50).fit_catalogue(cat)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # nearly noise-free truth keeps improving for 50 iterations: that warning is expected
+        warnings.filterwarnings("ignore", message=".*the budget, not early stopping")
         GBTBoost(mode="simulation", max_iter=50, min_samples_leaf=100).fit_catalogue(
             boost_catalogue(np.random.default_rng(1), 5000, truth_noise=0.01)[0])
 
@@ -348,3 +350,18 @@ def test_gbt_subsample_fits_each_tree_on_a_fraction_of_the_training_split(small)
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="subsample must be in"):
             GBTBoost(subsample=bad).fit_catalogue(cat)
+
+
+def test_fit_says_when_its_budget_and_not_early_stopping_ended_it(small):
+    """Two boosting iterations at a small learning rate are both still gains on the held-out
+    split: the fit warns that the budget ended it; with room to stop early it does not."""
+    cat, _ = small
+    with pytest.warns(UserWarning, match="the budget, not early stopping, ended the fit; a "
+                                         "larger max_iter"):
+        short = GBTBoost(max_iter=2, learning_rate=0.05, min_samples_leaf=2000).fit_catalogue(cat)
+    assert short.metrics_["early_stopping"]["stopped_at"] == 2
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        long = GBTBoost(max_iter=400, min_samples_leaf=2000).fit_catalogue(cat)
+    assert long.metrics_["early_stopping"]["stopped_at"] < 400
+    assert not any("budget, not early stopping" in str(w.message) for w in caught)

@@ -120,7 +120,8 @@ class BoostModel(RegressorMixin, BaseEstimator):
     The fitted model is never worse than the scalar b_sm on the held-out split: when nothing
     beats it there, the model is the scalar (trees: no tree kept; network: its initial state)
     and fit warns; it also warns when early stopping ends in the first
-    ``EARLY_STOP_WARN_FRACTION`` of the budget.
+    ``EARLY_STOP_WARN_FRACTION`` of the budget, or when the budget ends the fit while the
+    held-out loss still falls.
 
     ``predict(catalogue or X)``: b for every row (any mcal_type: the model is applied in all
     five catalogues); NaN where a feature is not finite, never a guess. A boost model refuses
@@ -252,6 +253,12 @@ class BoostModel(RegressorMixin, BaseEstimator):
                           f"{stop['budget']} {stop['unit']} (< "
                           f"{EARLY_STOP_WARN_FRACTION:.0%} of the budget): little was learnt; "
                           "check the training rows and the leaf / batch size",
+                          UserWarning, stacklevel=3)
+        elif stop["stopped_at"] >= stop["budget"]:
+            limit = "max_iter" if stop["unit"] == "iterations" else "max_epochs"
+            warnings.warn(f"{type(self).__name__}: the held-out loss was still falling at the "
+                          f"last of its {stop['budget']} {stop['unit']}: the budget, not early "
+                          f"stopping, ended the fit; a larger {limit} may fit better",
                           UserWarning, stacklevel=3)
 
     def _split(self, n, groups=None):
