@@ -16,16 +16,15 @@ run can be committed field by field and continued on another machine.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from bsm_ml.atomic import atomic_path
 from bsm_ml.calibrate.response import QUANTITIES, CatalogueSums
 from bsm_ml.calibrate.selection import Selection
 from bsm_ml.catalog import MCAL_TYPES, CatalogueError
+from bsm_ml.parquet_header import open_parquet, read_header, write_with_header
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "READ_VERSIONS", "METADATA_KEY", "write_reduced",
            "read_reduced", "read_reduced_metadata", "reduced_files", "is_reduced", "stack_sums"]
@@ -63,8 +62,6 @@ def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) 
     ``provenance``: JSON-serialisable facts to keep with the table (e.g. the code version and
     settings an experiment made it with); read back by :func:`read_reduced_metadata`.
     """
-    import pyarrow.parquet as pq
-
     if sums.selection is None:
         raise ValueError("write_reduced: the sums do not record their selection")
     # The version fixes the layout, the quantities (QUANTITIES) and the mcal_type order
@@ -74,47 +71,23 @@ def write_reduced(sums: CatalogueSums, path, *, provenance: dict | None = None) 
             "classes": sums.classes[list(_CLASS_COLUMNS)].to_numpy(int).tolist(),
             "selection": sums.selection.to_dict(), "boost": sums.boost,
             "provenance": provenance or {}}
-    table = _table(sums)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        # No statistics, no dictionary pages and no copy of the Arrow schema (which would
-        # repeat the metadata): each costs bytes per column that a one-field table does not
-        # repay. Brotli: lossless, and a third smaller than the raw float64 sums (equal values
-        # recur: chi2 = chi_corr2 without PSF anisotropy, true_g2 = 0 on the g1 axis).
-        with pq.ParquetWriter(tmp, table.schema, compression="brotli", use_dictionary=False,
-                              write_statistics=False, store_schema=False) as writer:
-            writer.write_table(table)
-            writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta,
-                                                                    separators=(",", ":"))})
+    # No statistics, no dictionary pages and no copy of the Arrow schema (which would repeat
+    # the metadata): each costs bytes per column that a one-field table does not repay.
+    # Brotli: lossless, and a third smaller than the raw float64 sums (equal values recur:
+    # chi2 = chi_corr2 without PSF anisotropy, true_g2 = 0 on the g1 axis).
+    write_with_header(path, _table(sums), METADATA_KEY, meta, compression="brotli",
+                      use_dictionary=False, write_statistics=False, store_schema=False)
 
 
 def _open(path):
-    import pyarrow.parquet as pq
-
-    try:
-        return pq.ParquetFile(path)
-    except Exception as err:   # pyarrow raises several types for a file that is not Parquet
-        raise CatalogueError(f"{path}: not a readable Parquet file ({err})") from err
+    return open_parquet(path, CatalogueError)
 
 
 def read_reduced_metadata(path, parquet_file=None) -> dict:
     """The JSON metadata of a reduced table; CatalogueError if ``path`` is not one."""
     pf = parquet_file if parquet_file is not None else _open(path)
-    raw = (pf.metadata.metadata or {}).get(METADATA_KEY.encode())
-    if raw is None:
-        raise CatalogueError(f"{path}: not a reduced table (no {METADATA_KEY!r} metadata)")
-    try:
-        meta = json.loads(raw)
-    except ValueError as err:
-        raise CatalogueError(f"{path}: {METADATA_KEY!r} metadata is not JSON ({err})") from err
-    if (not isinstance(meta, dict) or meta.get("schema") != SCHEMA
-            or meta.get("version") not in READ_VERSIONS):
-        got = meta if not isinstance(meta, dict) else (meta.get("schema"), meta.get("version"))
-        raise CatalogueError(f"{path}: reduced-table schema and version {got!r}; this bsm_ml "
-                             f"reads {SCHEMA!r} versions "
-                             f"{', '.join(str(v) for v in READ_VERSIONS)}")
-    return meta
+    return read_header(path, pf, METADATA_KEY, SCHEMA, READ_VERSIONS, what="reduced table",
+                       error=CatalogueError)
 
 
 def reduced_files(path) -> list[Path]:

@@ -20,13 +20,12 @@ it; ``TrainingTable.check_model`` refuses a table that belongs to another model.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from bsm_ml.atomic import atomic_path
+from bsm_ml.parquet_header import has_header, open_parquet, read_header, write_with_header
 
 from ..calibrate.selection import Selection
 from .base import data_hash, training_sample
@@ -97,7 +96,6 @@ def write_training_table(path, model, catalogue: pd.DataFrame,
     are checked against the model's data hash, so a table is never written for other rows.
     """
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     content = getattr(model, "content_sha256_", None)
     if content is None:
@@ -126,31 +124,16 @@ def write_training_table(path, model, catalogue: pd.DataFrame,
     repeated = [c for c in [*features, TARGET, WEIGHT]
                 if len(np.unique(table.column(c).to_numpy())) <= len(X) // 10]
     galaxy = [c for c in [*features, TARGET, WEIGHT] if c not in repeated]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        with pq.ParquetWriter(tmp, table.schema, compression="zstd", compression_level=19,
-                              use_byte_stream_split=galaxy, use_dictionary=[*repeated, GROUP],
-                              write_statistics=False, store_schema=False) as writer:
-            writer.write_table(table)
-            writer.add_key_value_metadata({METADATA_KEY: json.dumps(meta,
-                                                                    separators=(",", ":"))})
+    write_with_header(path, table, METADATA_KEY, meta, compression="zstd",
+                      compression_level=19, use_byte_stream_split=galaxy,
+                      use_dictionary=[*repeated, GROUP], write_statistics=False,
+                      store_schema=False)
     return int(len(X))
 
 
 def _metadata(path, pf) -> dict:
-    raw = (pf.metadata.metadata or {}).get(METADATA_KEY.encode())
-    if raw is None:
-        raise TrainingTableError(f"{path}: not a training table (no {METADATA_KEY!r} metadata)")
-    try:
-        meta = json.loads(raw)
-    except ValueError as err:
-        raise TrainingTableError(f"{path}: {METADATA_KEY!r} metadata is not JSON ({err})") \
-            from err
-    got = (meta.get("schema"), meta.get("version")) if isinstance(meta, dict) else meta
-    if got != (SCHEMA, SCHEMA_VERSION):
-        raise TrainingTableError(f"{path}: training-table schema and version {got!r}; this "
-                                 f"bsm_ml reads {SCHEMA!r} version {SCHEMA_VERSION}")
+    meta = read_header(path, pf, METADATA_KEY, SCHEMA, (SCHEMA_VERSION,),
+                       what="training table", error=TrainingTableError)
     types = {"model_content_sha256": str, "data_hash": str, "kind": str, "features": list,
              "selection": dict, "n_rows": int}
     for key, typ in types.items():
@@ -170,12 +153,7 @@ def _metadata(path, pf) -> dict:
 
 
 def _open(path):
-    import pyarrow.parquet as pq
-
-    try:
-        return pq.ParquetFile(path)
-    except Exception as err:   # pyarrow raises several types for a file that is not Parquet
-        raise TrainingTableError(f"{path}: not a readable Parquet file ({err})") from err
+    return open_parquet(path, TrainingTableError)
 
 
 def is_training_table(path) -> bool:
@@ -188,7 +166,7 @@ def is_training_table(path) -> bool:
         pf = _open(path)
     except TrainingTableError:
         return False
-    return METADATA_KEY.encode() in (pf.metadata.metadata or {})
+    return has_header(pf, METADATA_KEY)
 
 
 def read_training_table(path) -> TrainingTable:
