@@ -223,3 +223,28 @@ def test_binned_plot_marks_unreliable_bins_instead_of_dropping_them(tmp_path, mo
     assert 0.0 in drawn                                    # the unreliable bin is on the plot
     lo, hi = ax.get_ylim()
     assert lo > -1 and hi < 1                              # clipped, the others stay visible
+
+
+def test_cli_prints_undefined_errors_as_undefined_with_the_reason(tiny, tmp_path, capsys):
+    """One field: the bootstrap errors of m and c are undefined; the printed summary says
+    "undefined" (never nan) and the report keeps the reason for each."""
+    import shutil
+
+    from bsm_ml.cli import main
+
+    _, _, run_tmp = tiny
+    fields = tmp_path / "fields" / "all"
+    fields.mkdir(parents=True)
+    shutil.copy(run_tmp / "run" / "reduced" / "tiny" / "all" / "f000000.parquet", fields)
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump({**TINY, "sim": {**TINY["sim"], "n_fields": 1}}))
+    assert main(["experiment", str(spec), "--no-catalogues", "--resume", "--run-dir",
+                 str(tmp_path / "run"), "--fields-dir", str(tmp_path / "fields"),
+                 "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    summary = out.split("CPU time of the fields")[0]
+    assert "undefined" in summary and "nan" not in summary.lower()
+    assert "0 s in this call (1 field(s) resumed" in out
+    row = json.loads((tmp_path / "out" / "tiny.json").read_text())["results"][0]
+    assert row["b0_m_err"] is None
+    assert "b0_m_err: one field" in row["reasons"]

@@ -86,7 +86,11 @@ def run(args) -> int:
     cols = [c for c in ("label", "b_sm", "b_sm_err", "b0_m", "b0_m_err", "b1_m", "b1_m_err",
                         "bsm_m", "bsm_m_err", "b0_c1", "b1_c1", "bsm_c1", "bsm_c1_err", "n")
             if c in table]
-    print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}",
+                                na_rep="undefined"))
+    if table[cols].isna().to_numpy().any():
+        print("undefined: too few fields for the estimate or its error (the reasons are in the "
+              "warnings above and under 'reasons' in the JSON report)")
     for note in result.notes:
         print(f"note: {note}")
     print(f"CPU time of the fields: {cpu:.0f} s recorded, {result.cpu_s:.0f} s in this call "

@@ -403,9 +403,11 @@ def analyse(exp: Experiment, run: ExperimentRun, *, seed: int = 0):
         row = {"label": label}
         if exp.scan is not None:
             row[exp.scan["key"]] = value
-        bst = boost(sums[label], n_boot=exp.n_boot, rng=rng, source=label)
-        row.update(_flatten("", bst.to_dict()))
-        corrections = [("b0", 0.0), ("b1", 1.0), ("bsm", bst.b_sm)]
+        bst = boost(sums[label], n_boot=exp.n_boot, rng=rng, source=label).to_dict()
+        row.update(_flatten("", bst))
+        # Why a value of the row is undefined (NaN in the table, null in the JSON).
+        reasons = dict(bst["reasons"])
+        corrections = [("b0", 0.0), ("b1", 1.0), ("bsm", bst["b_sm"])]
         if exp.baseline_b is not None:
             corrections.append(("bbase", float(exp.baseline_b)))
         for name, b in corrections:
@@ -416,6 +418,9 @@ def analyse(exp: Experiment, run: ExperimentRun, *, seed: int = 0):
             keep = ("m", "m1", "m2", "c1", "c2", "c_psf1", "c_psf2", "R", "N")
             row.update(_flatten(f"{name}_", {k: res[k] for k in res
                                             if k in keep or k.removesuffix("_err") in keep}))
+            reasons.update({f"{name}_{k}": why for k, why in res["reasons"].items()
+                            if k.removesuffix("_err") in keep})
+        row["reasons"] = "; ".join(f"{k}: {why}" for k, why in reasons.items())
         rows.append(row)
         if with_bins:
             d = run.catalogues[label]
