@@ -137,6 +137,25 @@ def test_empty_image_gives_empty_catalogue_with_full_schema():
     assert set(COLUMNS) | set(TRUTH_COLUMNS) <= set(cat.columns)
 
 
+def test_psf_stamp_too_small_for_the_weight_is_named_before_any_cell():
+    """A 25-pixel PSF stamp at 0.05" reaches 0.6" from its centre, 4 sigma_w for sigma_w =
+    0.15"; a wider weight is refused naming the PSF and the largest sigma_w that fits, instead
+    of failing later inside the PSF measurement."""
+    from bsm_ml.exposure import ExposureError
+    from bsm_ml.psfmodel import ConstantPSF
+
+    psf = _psf_image(galsim.Gaussian(fwhm=0.2), n=25, oversampling=2)
+    exp = Exposure(image=np.zeros((120, 120)), psf_image=psf, psf_pixel_scale=SCALE / 2,
+                   pixel_scale=SCALE, zero_point=30.0, variance=1.0,
+                   psf_model=ConstantPSF(psf, SCALE / 2, source="small.psf"),
+                   meta={"exposure_id": "small"})
+    with pytest.raises(ExposureError, match=r"small: the PSF stamp of small.psf \(25 x 25 pixels "
+                       r"of 0.05 arcsec\) is too small .* sigma_w <= 0.149 arcsec"):
+        run(exp, config={"sigma_w_arcsec": 0.2, "fixnoise": False})
+    # The largest width it names passes the check (an empty image: no rows).
+    assert len(run(exp, config={"sigma_w_arcsec": 0.149, "fixnoise": False})) == 0
+
+
 def test_masked_nan_pixels_flag_nearby_objects_and_keep_others():
     rng = np.random.default_rng(5)
     positions = np.array([[60.0, 60.0], [150.0, 150.0]])

@@ -33,11 +33,15 @@ import pandas as pd
 from bsm_ml.catalog import FLAGS
 
 __all__ = ["measure_stamps", "measure_stamp_arrays", "weighted_moments", "find_centroids", "ksb_tensors",
-           "SHAPE_FLAGS", "MEASURE_COLUMNS"]
+           "SHAPE_FLAGS", "MEASURE_COLUMNS", "MAX_SHIFT_PIX", "STAMP_EDGE_NSIGMA"]
 
 #: Flag bits that make the shape columns NaN (any of them set -> chi, T, P^sm, P^sh, flux_w NaN).
 #: Default largest centroid shift (pixels) from a stamp's starting position (CENTROID_SHIFT).
 MAX_SHIFT_PIX = 3.0
+#: Default reach of a stamp in weight widths s from the centroid (STAMP_EDGE below it;
+#: docs/method.md 3: at least 4-5 s). A PSF image must reach it too (its moments are measured
+#: the same way).
+STAMP_EDGE_NSIGMA = 4.0
 
 SHAPE_FLAGS = (FLAGS["CENTROID_NOT_CONVERGED"] | FLAGS["STAMP_EDGE"] | FLAGS["MASKED_CORE"]
                | FLAGS["NONPOSITIVE_T"] | FLAGS["NONPOSITIVE_PSM"] | FLAGS["CENTROID_SHIFT"])
@@ -204,7 +208,7 @@ def _as_stack(stamps, masks, centres):
 
 def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres=None,
                    masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
-                   max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
+                   max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = STAMP_EDGE_NSIGMA,
                    core_nsigma: float = 2.0) -> pd.DataFrame:
     """Fixed-weight KSB shape quantities of a stack of stamps (docs/method.md section 3).
 
@@ -218,7 +222,7 @@ def measure_stamps(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres
 
 def measure_stamp_arrays(stamps, *, pixel_scale: float, sigma_w_arcsec: float, centres=None,
                          masks=None, centroid_tol_pix: float = 0.01, max_iter: int = 200,
-                         max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = 4.0,
+                         max_shift_pix: float = MAX_SHIFT_PIX, edge_nsigma: float = STAMP_EDGE_NSIGMA,
                          core_nsigma: float = 2.0) -> dict:
     """Fixed-weight KSB shape quantities of a stack of stamps (docs/method.md section 3), as a dict
     of arrays (MetaDetection calls this per cell and type; small DataFrames cost more than the

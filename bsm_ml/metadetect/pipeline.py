@@ -38,9 +38,15 @@ from bsm_ml.catalog import (
     chi_out_of_range,
     empty_catalogue,
 )
-from bsm_ml.exposure import SKY_LEVEL_WARN_SIGMA, Exposure, ExposureError, psf_fwhm_arcsec
+from bsm_ml.exposure import (
+    PSF_CENTRE_TOLERANCE_PIX,
+    SKY_LEVEL_WARN_SIGMA,
+    Exposure,
+    ExposureError,
+    psf_fwhm_arcsec,
+)
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
-from bsm_ml.measure.moments import MAX_SHIFT_PIX
+from bsm_ml.measure.moments import MAX_SHIFT_PIX, STAMP_EDGE_NSIGMA
 from bsm_ml.metadetect.detection import DetectConfig, cut_stamps, detect_arrays, stamp_size
 from bsm_ml.metadetect.masks import fill_masked, mask_flag_radius, masked_neighbour
 from bsm_ml.metadetect.metacal import PSF_DFT_SERIES_TOL, MetacalOperator, metacalibrate_many
@@ -768,7 +774,8 @@ def check_sky_level(exposure: Exposure) -> None:
 
 def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     """ExposureError unless the weight width is plausible for the exposure's pixels and PSF
-    (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``)."""
+    (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``) and the PSF stamp reaches
+    ``STAMP_EDGE_NSIGMA`` weight widths from its centre."""
     s_pix = sigma_w_arcsec / exposure.pixel_scale
     fwhm = psf_fwhm_arcsec(exposure.psf_image, exposure.psf_pixel_scale)
     name = exposure.exposure_id or "exposure"
@@ -783,6 +790,20 @@ def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
         raise ExposureError(f"{name}: weight width sigma_w {sigma_w_arcsec:g} arcsec is below "
                             f"{WEIGHT_WIDTH_MIN_PSF_FWHM} x the PSF FWHM {fwhm:.3g} arcsec; "
                             f"give a wider sigma_w_arcsec (or check the PSF pixel scale)")
+    # The PSF's moments are measured like a galaxy's (STAMP_EDGE_NSIGMA weight widths on
+    # every side of its centre): a stamp too small for the weight would fail in the first
+    # cell with a message about the measurement, not about the PSF file.
+    psf_scale = exposure.psf_pixel_scale
+    reach = (min(exposure.psf_image.shape) - 1) / 2.0 - PSF_CENTRE_TOLERANCE_PIX
+    if not STAMP_EDGE_NSIGMA * sigma_w_arcsec / psf_scale <= reach:
+        ny, nx = exposure.psf_image.shape
+        raise ExposureError(f"{name}: the PSF stamp of {exposure.psf_model.source} ({ny} x {nx} "
+                            f"pixels of {psf_scale:g} arcsec) is too small for the weight width "
+                            f"sigma_w {sigma_w_arcsec:g} arcsec: its moments need "
+                            f"{STAMP_EDGE_NSIGMA:g} sigma_w on every side of the centre; give "
+                            f"sigma_w <= {np.floor(1e3 * reach * psf_scale / STAMP_EDGE_NSIGMA) / 1e3:g}"
+                            f" arcsec or a "
+                            f"PSF model with a larger stamp (PSFEx PSF_SIZE)")
 
 
 def flag_radius_pix(exposure: Exposure, cfg: MetadetectConfig, sigma_w_arcsec: float) -> float:
