@@ -297,6 +297,21 @@ def test_parts_without_a_settings_record_are_not_resumed(exposures, tmp_path, ca
     assert "no record of their settings" in capsys.readouterr().err
 
 
+def test_a_failed_first_run_does_not_lock_the_output_to_its_settings(tmp_path):
+    """A run that wrote its settings record but no part (its only exposure failed, e.g. a
+    sigma_w too wide for the PSF stamp) leaves nothing to mix with: the corrected re-run goes
+    ahead; once a part exists, other settings are refused."""
+    from bsm_ml.metadetect.catalogues import SETTINGS_FILE, prepare_output
+
+    out = tmp_path / "cat.parquet"
+    prepare_output(out, {"sigma_w": "0.5"})
+    prepare_output(out, {"sigma_w": "0.4"})
+    assert yaml.safe_load((out / SETTINGS_FILE).read_text()) == {"sigma_w": "0.4"}
+    write_catalogue(empty_catalogue(), out / "part-e1.parquet")
+    with pytest.raises(ValueError, match=r"other settings \(sigma_w: '0.4' -> '0.5'\)"):
+        prepare_output(out, {"sigma_w": "0.5"})
+
+
 def test_disk_full_is_one_line_and_leaves_no_temporary_file(exposures, tmp_path, capsys,
                                                             monkeypatch):
     files = sorted(exposures.glob("*.fits"))[:1]

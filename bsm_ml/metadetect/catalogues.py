@@ -70,10 +70,11 @@ def _differences(old: dict, new: dict) -> list[str]:
 def prepare_output(out: Path, settings: dict, overwrite: bool = False) -> None:
     """Create ``out`` and record ``settings`` there, or check them against the record of an
     earlier run into the same directory (a ValueError naming what differs, unless
-    ``overwrite``, which deletes that run's parts first)."""
+    ``overwrite``, which deletes that run's parts first). A record without parts (an earlier
+    run that failed before finishing an exposure) has nothing to mix with: it is replaced."""
     record = out / SETTINGS_FILE
     parts = sorted(out.glob("part-*.parquet")) if out.is_dir() else []
-    if record.exists() or parts:
+    if parts:
         old = yaml.safe_load(record.read_text()) if record.exists() else None
         if old != settings:
             if not overwrite:
