@@ -400,6 +400,16 @@ def hdu_array(hdul, hdu, source: str, dtype=np.float64) -> np.ndarray:
     if data is None or np.ndim(data) != 2:
         raise ExposureError(f"{source}[{hdu}]: expected a 2-d image, got "
                             f"{'no data' if data is None else f'shape {np.shape(data)}'}")
+    if np.issubdtype(dtype, np.integer) and not np.issubdtype(data.dtype, np.integer):
+        # A bit mask stored as floats is read exactly only if every value is an integer; a
+        # cast would truncate anything else (a weight map given as the mask: all good pixels).
+        bad = ~np.isfinite(data) | (data != np.round(data))
+        if bad.any():
+            yx = np.argwhere(bad)[0]
+            raise ExposureError(f"{source}[{hdu}]: a bit mask must hold integers; this "
+                                f"{data.dtype.name} HDU has {int(bad.sum())} non-integer or "
+                                f"non-finite values (first {float(data[tuple(yx)]):g} at row "
+                                f"{yx[0]}, column {yx[1]}): is it a weight or variance map?")
     return np.array(data, dtype=dtype)
 
 

@@ -183,6 +183,20 @@ def test_mask_of_another_shape_is_an_error(tmp_path):
         read_survey_exposure(inputs)
 
 
+def test_float_mask_is_read_only_if_it_holds_integers(tmp_path):
+    """A float mask of whole numbers is the bit mask it encodes; one with fractions (a weight
+    map given as the mask) is refused, never truncated to 'all good'."""
+    mask = np.zeros((60, 60), np.float32)
+    mask[:, 7] = 3.0
+    exposure, _ = read_survey_exposure(_files(tmp_path, mask=mask))
+    assert (exposure.mask != 0).sum() == 60 and (exposure.mask[:, 7] != 0).all()
+    weight_like = np.full((60, 60), 0.04, np.float32)
+    with pytest.raises(ExposureError, match=r"mask.fits\[0\]: a bit mask must hold integers; "
+                       r"this float32 HDU has 3600 non-integer .* \(first 0.04 at row 0, "
+                       r"column 0\): is it a weight or variance map\?"):
+        read_survey_exposure(_files(tmp_path, mask=weight_like))
+
+
 def test_one_bad_exposure_does_not_stop_the_others(sim, tmp_path, capsys):
     d = tmp_path / "exps"
     d.mkdir()
