@@ -337,6 +337,19 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
         notes.append(f"{inputs.psf}: PSF image rescaled to unit sum (its sum was "
                      f"{model.input_sum:.6g})")
     ny, nx = image.shape
+    box = model.validity
+    where = (f"{inputs.psf}: the PSF model's validity box x in [{box.xmin:g}, {box.xmax:g}], y in "
+             f"[{box.ymin:g}, {box.ymax:g}] (0-based pixels)")
+    if box.xmax < 0 or box.xmin > nx - 1 or box.ymax < 0 or box.ymin > ny - 1:
+        raise ExposureError(f"{where} does not overlap the image {label} ({nx} x {ny} pixels): "
+                            f"a model of another image or pixel frame (a cutout's PSFEx "
+                            f"positions are those of the full image)")
+    # PSFEx's box is the range of its stars, inside the image it was fitted on (1 pixel of
+    # slack for rounding): a larger box belongs to a larger image.
+    finite = np.all(np.isfinite([box.xmin, box.xmax, box.ymin, box.ymax]))
+    if finite and (box.xmin < -1 or box.xmax > nx or box.ymin < -1 or box.ymax > ny):
+        notes.append(f"{where} extends beyond the image {label} ({nx} x {ny} pixels): is it the "
+                     f"model of a larger image? It is evaluated at this image's pixel positions")
     psf_image = np.array(model.image_at((nx - 1) / 2.0, (ny - 1) / 2.0))
     notes.append(f"{inputs.psf}: {type(model).__name__} at {model.pixel_scale:g} arcsec per "
                  f"pixel, FWHM {psf_fwhm_arcsec(psf_image, model.pixel_scale):.3g} arcsec at "

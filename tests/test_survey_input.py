@@ -118,6 +118,28 @@ def test_psf_as_psfex_file_or_table(tmp_path):
     assert isinstance(read_survey_exposure(inputs)[0].psf_model, PSFTable)
 
 
+def test_psfex_model_of_another_image_is_refused_or_noted(tmp_path):
+    """PSFEx's POLZERO +- POLSCAL / 2 is the range of its stars, inside the image it was
+    fitted on: a box beside this 60 x 60 image (another chip, a cutout's full-image frame) is
+    an error; a box much larger than the image is printed, not silent."""
+    from bsm_ml.psfmodel import write_psfex
+    inputs = _files(tmp_path)
+    basis = read_survey_exposure(inputs)[0].psf_image[None]
+    inputs.psf = str(tmp_path / "m.psf")
+    for zero, scale, outcome in (((30.5, 30.5), (60.0, 60.0), None),
+                                 ((1030.5, 30.5), (60.0, 60.0), "error"),
+                                 ((1024.5, 2048.5), (2048.0, 4096.0), "note")):
+        write_psfex(inputs.psf, basis, poly_zero=zero, poly_scale=scale, psf_samp=0.2, degree=0)
+        if outcome == "error":
+            with pytest.raises(ExposureError, match=r"m.psf: the PSF model's validity box x in "
+                               r"\[999.5, 1059.5\], y in \[-0.5, 59.5\] .* does not overlap the image "
+                               r".*sci.fits\[0\] \(60 x 60 pixels\)"):
+                read_survey_exposure(inputs)
+            continue
+        beyond = [n for n in read_survey_exposure(inputs)[1] if "extends beyond" in n]
+        assert len(beyond) == (outcome == "note")
+
+
 @pytest.mark.parametrize("change, match", [
     (dict(zp_key=None), "--zero-point and --zp-key"),
     (dict(zp_key="NOPE"), r"sci.fits\[0\] \(--zp-key\): header has no NOPE"),
