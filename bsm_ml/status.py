@@ -5,7 +5,7 @@ It recognises the three resumable outputs:
 - a ``bsm-ml simulate`` directory (it holds ``config_resolved.yaml``): exposures on disk against
   those the resolved config names, and whether ``truth.parquet`` was written;
 - a ``bsm-ml metadetect`` catalogue directory (``part-*.parquet``): parts and rows; with
-  ``--inputs EXPOSURES`` also how many exposures still lack a part;
+  ``--inputs EXPOSURES`` (or the run's manifest) also how many exposures still lack a part;
 - a ``bsm-ml experiment`` run directory (one sub-directory of ``part-<field>.parquet`` per scan
   point, and reduced tables under ``reduced/NAME/``): fields done per scan point; with the experiment
   (``--experiment YAML``, or the ``experiment.yaml`` the run wrote into the directory) also
@@ -124,16 +124,28 @@ def simulate_status(directory: Path) -> Progress:
     return prog
 
 
+#: Suffixes of an exposure manifest (``bsm-ml metadetect --manifest``) among ``--inputs``.
+_MANIFEST_SUFFIXES = (".csv", ".yaml", ".yml")
+
+
 def metadetect_status(directory: Path, inputs=None) -> Progress:
     """Parts of a ``bsm-ml metadetect`` catalogue; with ``inputs`` (exposure files or
-    directories, as given to metadetect) also the exposures that still lack a part."""
+    directories, or the manifest, as given to metadetect) also the exposures that still lack a
+    part."""
     from bsm_ml.metadetect.catalogues import find_exposures, part_path
 
     parts = _parts(directory)
     prog = Progress("metadetect", directory, len(parts), None, "part", rows=_n_rows(parts),
                     leftover_tmp=_n_tmp(directory))
     if inputs:
-        files = find_exposures(inputs)
+        manifests = [Path(i) for i in inputs if Path(i).suffix.lower() in _MANIFEST_SUFFIXES]
+        others = [i for i in inputs if Path(i).suffix.lower() not in _MANIFEST_SUFFIXES]
+        files = find_exposures(others) if others else []
+        if manifests:
+            from bsm_ml.survey import read_manifest
+
+            # A manifest row's part is named by its exposure id, not by a file.
+            files += [Path(row.exposure_id) for m in manifests for row in read_manifest(m)]
         todo = [f for f in files if not part_path(directory, f).exists()]
         prog.expected, prog.done = len(files), len(files) - len(todo)
         if todo:

@@ -297,6 +297,21 @@ def test_parts_without_a_settings_record_are_not_resumed(exposures, tmp_path, ca
     assert "no record of their settings" in capsys.readouterr().err
 
 
+def test_status_counts_the_exposures_of_a_manifest(tmp_path, capsys):
+    """``--inputs`` given the manifest of a ``--manifest`` run: its rows' exposure ids name
+    the parts (it was read as one exposure file, "0 of 1 done")."""
+    manifest = tmp_path / "night.csv"
+    manifest.write_text("image,weight,psf,zp_key,exposure_id\n"
+                        "a.fits[1],a_wht.fits,a.psf,MAGZP,v1\nb.fits[1],b_wht.fits,b.psf,MAGZP,v2\n")
+    out = tmp_path / "night.parquet"
+    out.mkdir()
+    write_catalogue(empty_catalogue(), out / "part-v1.parquet")
+    prog = status(out, inputs=[manifest])
+    assert (prog.done, prog.expected) == (1, 2) and prog.notes == ["to do: v2"]
+    assert main(["status", str(out), "--inputs", str(manifest)]) == 0
+    assert "1 of 2 parts done, 1 remaining" in capsys.readouterr().out
+
+
 def test_a_failed_first_run_does_not_lock_the_output_to_its_settings(tmp_path):
     """A run that wrote its settings record but no part (its only exposure failed, e.g. a
     sigma_w too wide for the PSF stamp) leaves nothing to mix with: the corrected re-run goes

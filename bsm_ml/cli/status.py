@@ -15,8 +15,8 @@ def add_arguments(p) -> None:
     p.add_argument("directory", type=Path,
                    help="a simulate output, metadetect catalogue or experiment run directory")
     p.add_argument("--inputs", nargs="+", type=Path, default=None,
-                   help="metadetect: the exposure files/directories of the run, to count those "
-                        "remaining")
+                   help="metadetect: the exposure files/directories or the --manifest of the "
+                        "run, to count the exposures remaining")
     p.add_argument("--experiment", default=None,
                    help="experiment: YAML of the run (default: the experiment.yaml in the "
                         "directory)")
