@@ -118,6 +118,31 @@ def test_evaluate_command_writes_tables_and_figure(tmp_path, capsys):
     assert "COLUMN:N_BINS" in capsys.readouterr().err
 
 
+def test_evaluate_on_an_observed_catalogue_prints_undefined_with_reasons(tmp_path, capsys):
+    """Without shear-sign and PSF-sign variants (observed data) m, c_psf and the response
+    columns are undefined: printed so, with the reason, never as NaN; c_par is defined."""
+    from bsm_ml.catalog import write_catalogue
+    from bsm_ml.cli import main
+    cat = synthetic_catalogue(np.random.default_rng(23), n_fields=4, n_per_field=120,
+                              b_true=_b_true, psf_e=(0.08, -0.04))
+    write_catalogue(cat, tmp_path / "train.parquet")
+    observed = cat[(cat["true_g1"] > 0) & (cat["psf_sign"] == 1) & ~cat["rotated"]].copy()
+    observed[["true_g1", "true_g2"]] = np.nan
+    observed["psf_sign"] = pd.NA
+    write_catalogue(observed, tmp_path / "observed.parquet")
+    model = tmp_path / "gbt.json"
+    assert main(["train", str(tmp_path / "train.parquet"), "--model", "gbt", "--features",
+                 "mag_w,r_half_arcsec", "-o", str(model)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "observed.parquet"), str(model), "--bins",
+                 "mag_w:2", "--n-boot", "10"]) == 0
+    printed = capsys.readouterr().out
+    assert "nan" not in printed.lower()
+    assert "undefined: m, m_err, d_m, d_m_err (no shear-sign variants" in printed
+    assert "c_psf1, c_psf1_err, c_psf2, c_psf2_err (no PSF-sign variants)" in printed
+    assert "T1, T1_err" in printed and "(no +g/-g variants along g1)" in printed
+
+
 def test_clustered_errors_reduce_to_the_row_errors_for_one_row_per_cluster():
     from bsm_ml.surrogate.loss import binned_null_chi2
     from bsm_ml.validate.evaluate import _clustered_bins

@@ -55,6 +55,27 @@ def parse_bins(text: str) -> dict:
     return out
 
 
+def undefined_note(table, reasons: dict) -> str | None:
+    """'undefined: m, m_err, ... (why); ...' for the columns of ``table`` holding NaN, which
+    print as "undefined": the reason of an estimate (``reasons``, e.g. no shear-sign variants
+    for m) also explains its error, its change (d_) and, for a component a, the response
+    columns of a (T1, M1, dm1_pred, ...); None if nothing is undefined."""
+    import re
+
+    by_reason = {}
+    for column in table.columns:
+        if not table[column].isna().any():
+            continue
+        base = column.removeprefix("d_").removesuffix("_err")
+        digit = re.search(r"[12]", base)
+        why = reasons.get(base) or (reasons.get(f"m{digit.group()}") if digit else None)
+        by_reason.setdefault(why or "not finite", []).append(column)
+    if not by_reason:
+        return None
+    return "undefined: " + "; ".join(f"{', '.join(cols)} ({why})"
+                                     for why, cols in by_reason.items())
+
+
 def run(args) -> int:
     import numpy as np
     import pandas as pd
@@ -83,16 +104,25 @@ def run(args) -> int:
         truth = truth_residuals(cat, boosts, bins=parse_bins(args.bins), response=R,
                                 selection=selection_from_args(args), source=args.catalogue,
                                 rng=np.random.default_rng(args.seed))
+    reasons = overall.attrs.get("reasons", {})
+
+    def show(table, **kwargs):
+        # An undefined statistic prints as "undefined", with its reason below, never as NaN.
+        print(table.to_string(na_rep="undefined", **kwargs))
+        note = undefined_note(table, reasons)
+        if note:
+            print(note)
+
     with pd.option_context("display.width", 160, "display.float_format", "{:.3g}".format):
-        print(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
-                       "c_psf2_err", "c_par", "c_par_err", "d_c_par", "d_c_par_err",
-                       "c_perp", "c_perp_err"]].to_string(index=False))
+        show(overall[["b", "m", "m_err", "d_m", "d_m_err", "c_psf1", "c_psf1_err", "c_psf2",
+                      "c_psf2_err", "c_par", "c_par_err", "d_c_par", "d_c_par_err",
+                      "c_perp", "c_perp_err"]], index=False)
         print("\nshear response of each model's change D to the correction (/ R), true (T) and "
               "MetaCalibration's (M, Mbar = mean of the components); dm_pred = Mbar - T:")
-        print(response.to_string(index=False))
+        show(response, index=False)
         chi = binned.groupby(["column", "b"], sort=False)[["chi2", "dof", "p_chi2"]].first()
         print("\nc_par over the bins of each column (chi2 = sum (c_par / err)^2):")
-        print(chi.to_string())
+        show(chi)
         if truth is not None:
             print("\nper-galaxy residual with the PSF-sign truth, c_truth = <t - b s> / R:")
             print(truth[0].to_string(index=False))

@@ -43,7 +43,7 @@ from ..calibrate.response import (
     shear_from_sums,
 )
 from ..calibrate.selection import Selection, select
-from ..calibrate.shear_bias import bias_from_sums
+from ..calibrate.shear_bias import bias_from_sums, estimate_reasons
 from ..catalog import with_derived_columns
 from ..surrogate.features import psf_frame_view
 from ..surrogate.loss import quantile_bins
@@ -94,7 +94,9 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
     ``d_<est>``, ``d_<est>_err`` (change against the first boost, paired errors); ``binned``
     one row per (column, bin, boost) with ``lo``, ``hi``, ``mean``, ``n`` and the same
     quantities, plus per (column, boost) ``chi2`` and ``dof`` of c_par over the bins and its
-    ``p_chi2`` (repeated on the column's rows).
+    ``p_chi2`` (repeated on the column's rows). ``overall.attrs["reasons"]``: {estimate: why}
+    for the estimates the catalogue's variants leave undefined (NaN), e.g. m without
+    shear-sign variants (``bsm_ml.calibrate.shear_bias.estimate_reasons``).
     """
     if not b_rows:
         raise ValueError("evaluate_boosts: no boosts given")
@@ -130,6 +132,8 @@ def evaluate_boosts(cat: pd.DataFrame, b_rows: dict, *, bins: dict,
         cat, view, b, selection, weights, first.fields, source=source).items()}
         for name, b in b_rows.items()}
     overall = pd.DataFrame(table(overall, {}))
+    overall.attrs["reasons"] = estimate_reasons(bias_from_sums(first.data[None], first.classes,
+                                                               first.step))
 
     binned = []
     for column, n in bins.items():
