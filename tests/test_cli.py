@@ -37,3 +37,24 @@ def test_bad_metadetect_config_is_a_one_line_error(tmp_path, capsys, text, messa
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_warnings_print_as_one_line_without_the_library_source(tmp_path, monkeypatch, capsys):
+    """A verb's warning (e.g. an image that is not sky-subtracted) is one "warning: ..." line,
+    not Python's "file.py:49: UserWarning: ..." plus the library's source line."""
+    import warnings
+
+    from bsm_ml import cli
+
+    (tmp_path / "warning_verb.py").write_text(
+        "import warnings\n"
+        "def add_arguments(p):\n    pass\n"
+        "def run(args):\n"
+        "    warnings.warn('e1: the image does not\\n   look sky-subtracted', UserWarning)\n"
+        "    return 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(cli.COMMANDS, "warner", ("warning_verb", "warns"))
+    before = warnings.showwarning
+    assert main(["warner"]) == 0
+    assert capsys.readouterr().err == "warning: e1: the image does not look sky-subtracted\n"
+    assert warnings.showwarning is before

@@ -14,6 +14,7 @@ import importlib
 import signal
 import sys
 import threading
+import warnings
 
 #: verb -> (module, one-line help). Order is the order of the data flow.
 COMMANDS = {
@@ -64,7 +65,9 @@ def main(argv=None) -> int:
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminated) if in_main_thread else None
     try:
-        return int(module.run(args) or 0)
+        with warnings.catch_warnings():   # restores the library's showwarning on return
+            warnings.showwarning = _show_warning
+            return int(module.run(args) or 0)
     except (ValueError, FileNotFoundError) as err:
         # Bad input: a clear one-line message naming the file/column/parameter, no traceback.
         print(f"bsm-ml {args.command}: error: {err}", file=sys.stderr)
@@ -83,6 +86,12 @@ def main(argv=None) -> int:
     finally:
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    # A warning as one "warning: ..." line on stderr: the library file and source line that
+    # Python prints with it look like a traceback and mean nothing to a user of the command.
+    print(f"warning: {' '.join(str(message).split())}", file=sys.stderr if file is None else file)
 
 
 def _terminated(signum, frame):
