@@ -22,8 +22,8 @@ them, so a re-run retries them.
 
 The output is a partitioned Parquet dataset: a directory with one ``part-<exposure>.parquet``
 per exposure, each written atomically. A re-run skips exposures whose part exists, so an
-interrupted run resumes where it stopped and loses nothing finished. ``pandas.read_parquet``
-and ``bsm_ml.catalog.read_catalogue`` read the directory as one table.
+interrupted run resumes where it stopped and loses nothing finished.
+``bsm_ml.catalog.read_catalogue`` reads the directory as one table (docs/formats.md 2).
 """
 
 from __future__ import annotations
