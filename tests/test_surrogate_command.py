@@ -101,6 +101,23 @@ def test_train_passes_estimator_parameters(tmp_path, cat_path, capsys):
     assert "min_leaf" in capsys.readouterr().err
 
 
+def test_predict_on_rows_without_finite_features_prints_undefined(tmp_path, cat_path, capsys):
+    """A catalogue whose rows are all flagged (no finite features, e.g. an image that was not
+    sky-subtracted): the mean b is undefined with the reason, not "nan"."""
+    model_path = tmp_path / "model"
+    assert main(["train", str(cat_path), "--model", "gbt", "--param", "max_iter=3",
+                 "-o", str(model_path)]) == 0
+    cat = read_catalogue(cat_path).iloc[:50].copy()
+    cat["T_pix2"] = np.nan
+    write_catalogue(cat, tmp_path / "flagged.parquet")
+    capsys.readouterr()
+    assert main(["predict", str(model_path), str(tmp_path / "flagged.parquet"), "-o",
+                 str(tmp_path / "out.parquet")]) == 0
+    printed = capsys.readouterr()
+    assert "b mean undefined (no row has finite features); 50 rows NaN" in printed.out
+    assert "nan" not in printed.out.replace("NaN", "") and "Mean of empty" not in printed.err
+
+
 def test_predict_flags_corrected_chi_out_of_range(tmp_path, cat_path):
     """Rows the model's b takes beyond |chi_corr| = 1 get CHI_OUT_OF_RANGE; rows flagged only
     for an earlier chi_corr that the new b brings back within 1 lose it (docs/formats.md)."""

@@ -38,7 +38,9 @@ def run(args) -> int:
               "(docs/method.md 8)", file=sys.stderr)
     out = apply_model(model, cat)
     write_catalogue(out, args.output)
-    n_nan = int(np.sum(~np.isfinite(out["b_sm_pred"])))
-    print(f"b_sm for {len(out)} rows -> {args.output} (b mean {np.nanmean(out['b_sm_pred']):.4f}"
-          f"; {n_nan} rows NaN: non-finite features)", file=sys.stdout)
+    finite = np.isfinite(out["b_sm_pred"].to_numpy(np.float64))
+    mean = (f"{out['b_sm_pred'][finite].mean():.4f}" if finite.any() else
+            "undefined (no row has finite features)")
+    print(f"b_sm for {len(out)} rows -> {args.output} (b mean {mean}; {int((~finite).sum())} "
+          f"rows NaN: non-finite features)", file=sys.stdout)
     return 0
