@@ -382,8 +382,13 @@ class PSFExModel(PSFModel):
                 raise PSFModelError(f"{where}: PSF has zero or negative flux ({total:.6g})")
             n = self._draw_size
             scale = self.pixel_scale / self.image_pixel_scale    # image coordinates
-            image = self.psfex.getPSF(pos).drawImage(nx=n, ny=n, scale=scale,
-                                                     method="no_pixel").array
+            # PSFEx centres its model on sample w // 2 of each axis (SExtractor's and PSFEx's
+            # vignet_resample: xc = w / 2), half a sample past the true centre of an even
+            # axis, where GalSim's InterpolatedImage puts the profile's origin.
+            ny, nx = self.shape
+            half = 0.5 * self.psf_samp                            # image pixels
+            profile = self.psfex.getPSF(pos).shift(-half * (1 - nx % 2), -half * (1 - ny % 2))
+            image = profile.drawImage(nx=n, ny=n, scale=scale, method="no_pixel").array
         return check_psf_image(image, where, normalise=True)
 
 

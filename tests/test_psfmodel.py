@@ -93,10 +93,17 @@ def test_psfex_oversampled_pixel_scale(tmp_path):
     assert model.pixel_scale == pytest.approx(0.05)
 
 
-def test_psfex_even_stamp_is_drawn_on_an_odd_centred_grid(tmp_path):
+@pytest.mark.parametrize("samp", [1.0, 0.5])
+def test_psfex_even_stamp_is_drawn_on_an_odd_centred_grid(tmp_path, samp):
+    """PSFEx centres a model of an even PSF_SIZE on sample n // 2 (SExtractor's and PSFEx's
+    vignet_resample: xc = w / 2), not on the array's true centre (n - 1) / 2: such a model
+    is drawn centred on an odd grid (it was half a sample off, and refused as off-centre)."""
     n = 24
-    basis = np.stack([_gauss(n, 2.0), 0 * _gauss(n, 2.0), 0 * _gauss(n, 2.0)])
-    model = read_psf_model(_write(tmp_path / "m.psf", basis=basis), image_pixel_scale=0.2)
+    y, x = np.mgrid[0:n, 0:n] - n // 2
+    g = np.exp(-(x**2 + y**2) / (2 * 2.0**2))
+    basis = np.stack([g, 0 * g, 0 * g])
+    model = read_psf_model(_write(tmp_path / "m.psf", basis=basis, samp=samp),
+                           image_pixel_scale=0.2)
     img = model.image_at(300.0, 300.0)
     assert img.shape[0] % 2 == 1 and abs(img.sum() - 1) < 1e-9
     from bsm_ml.exposure import psf_centroid_offset
