@@ -273,7 +273,8 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
     notes = []
     image, header, primary, label = _read_image(inputs.image, "--image")
     if (inputs.weight is None) == (inputs.variance is None):
-        raise ExposureError("give exactly one of --weight (inverse variance) and --variance")
+        raise ExposureError("give exactly one of --weight (inverse variance) and --variance "
+                            "(a manifest's columns weight, variance)")
     noise_spec = inputs.weight if inputs.weight is not None else inputs.variance
     kind = "WEIGHT" if inputs.weight is not None else "VARIANCE"
     noise_map, _, _, noise_label = _read_image(noise_spec, f"--{kind.lower()}")
@@ -315,8 +316,9 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
     notes.append(f"{label}: pixel scale {pixel_scale:.6g} arcsec (from {origin})")
 
     if (inputs.zero_point is None) == (inputs.zp_key is None):
-        raise ExposureError("give exactly one of --zero-point and --zp-key (the magnitude zero "
-                            "point has no default for survey data)")
+        raise ExposureError("give exactly one of --zero-point and --zp-key (a manifest's columns "
+                            "zero_point, zp_key; the magnitude zero point has no default for "
+                            "survey data)")
     if inputs.zero_point is not None:
         zero_point = float(inputs.zero_point)
     else:
@@ -325,8 +327,8 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
         zero_point = header_number(src, key, f"{label} (--zp-key)")
 
     if inputs.psf is None:
-        raise ExposureError("--psf is required: a PSFEx .psf file, a PSF image FILE[HDU] or a "
-                            "PSF table file")
+        raise ExposureError("--psf (a manifest's column psf) is required: a PSFEx .psf file, a "
+                            "PSF image FILE[HDU] or a PSF table file")
     model = read_psf_model(inputs.psf, image_pixel_scale=pixel_scale,
                            psf_pixel_scale=inputs.psf_pixel_scale)
     if inputs.psf_pixel_scale is not None and \

@@ -141,10 +141,10 @@ def test_psfex_model_of_another_image_is_refused_or_noted(tmp_path):
 
 
 @pytest.mark.parametrize("change, match", [
-    (dict(zp_key=None), "--zero-point and --zp-key"),
+    (dict(zp_key=None), r"--zero-point and --zp-key \(a manifest's columns zero_point, zp_key"),
     (dict(zp_key="NOPE"), r"sci.fits\[0\] \(--zp-key\): header has no NOPE"),
-    (dict(weight=None), "--weight .* --variance"),
-    (dict(psf=None), "--psf is required"),
+    (dict(weight=None), r"--weight .* --variance \(a manifest's columns weight, variance\)"),
+    (dict(psf=None), r"--psf \(a manifest's column psf\) is required"),
     (dict(psf="nowhere.psf"), "nowhere.psf: no such PSF file"),
     (dict(bad_bits=4), "--bad-bits needs --mask"),
     (dict(image="nowhere.fits"), "nowhere.fits: no such file"),
