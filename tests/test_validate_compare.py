@@ -407,6 +407,8 @@ def test_cli_end_to_end(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "errors: catalogues" in printed and "c_par" in printed and "r_half_arcsec" in printed
     assert "data hash" not in printed        # the training catalogue is the model's own
+    assert "nan" not in printed.lower() and "undefined" in printed   # the "all" row's mean
+    assert "nan" not in (out / "compare_report.md").read_text().lower()
     for name in ("compare_report.md", "compare_table.csv", "compare_b.png",
                  "compare_significance.png"):
         assert (out / name).stat().st_size > 0

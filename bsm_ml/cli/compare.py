@@ -68,7 +68,9 @@ def run(args) -> int:
     print(report.summary())
     cols = ["feature", "bin", "mean", "n", "b_data", "b_data_err", "b_sim", "b_sim_err",
             "delta", "delta_err", "significance", "p_adj", "mde"]
-    print(report.table[cols].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    # The "all" row has no bin edges or feature mean: printed as undefined, never NaN.
+    print(report.table[cols].to_string(index=False, na_rep="undefined",
+                                       float_format=lambda v: f"{v:.4g}"))
     if args.output:
         print(f"report -> {write_compare_report(report, args.output)}")
     return 0

@@ -693,8 +693,8 @@ class CompareReport:
 
 
 def fmt(x, spec=".4f"):
-    """``format(x, spec)``, or "nan" for a non-finite x."""
-    return "nan" if not np.isfinite(x) else format(x, spec)
+    """``format(x, spec)``, or "undefined" for a non-finite x (never "nan")."""
+    return "undefined" if not np.isfinite(x) else format(x, spec)
 
 
 def _summary_lines(rep: CompareReport) -> list:
