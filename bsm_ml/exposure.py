@@ -428,13 +428,16 @@ def open_fits(path):
     return hdul
 
 
-def variance_from_maps(image_shape, variance=None, weight=None, source: str = "exposure"):
+def variance_from_maps(image_shape, variance=None, weight=None, source: str = "exposure",
+                       masked=None):
     """Per-pixel variance and the no-data map from a VARIANCE or a WEIGHT (inverse variance) map.
 
     Both must have the image's shape. WEIGHT: w > 0 gives 1 / w, w == 0 marks a pixel without
     data, w < 0 is an error. VARIANCE: v > 0 (finite) is used, v == 0 or +inf marks a pixel
-    without data, v < 0 or NaN is an error. Returns (variance map with 1.0 on no-data pixels,
-    boolean no-data map).
+    without data, v < 0 or NaN is an error. ``masked`` (optional boolean map of the pixels the
+    mask marks bad): a non-finite value there marks a pixel without data, as a NaN science
+    pixel under the mask does (LSST-style NO_DATA pixels are NaN in both). Returns (variance
+    map with 1.0 on no-data pixels, boolean no-data map).
     """
     name, arr = ("WEIGHT", weight) if variance is None else ("VARIANCE", variance)
     if arr.shape != tuple(image_shape):
@@ -446,10 +449,13 @@ def variance_from_maps(image_shape, variance=None, weight=None, source: str = "e
     else:
         bad = np.isnan(arr) | (arr < 0)
         no_data = (arr == 0) | np.isposinf(arr)
+    if masked is not None:
+        under_mask = ~np.isfinite(arr) & masked
+        no_data, bad = no_data | under_mask, bad & ~under_mask
     if bad.any():
         yx = np.argwhere(bad)[0]
         raise ExposureError(f"{source}: {name} has {int(bad.sum())} negative or non-finite "
-                            f"pixels (first at row {yx[0]}, column {yx[1]})")
+                            f"pixels outside the mask (first at row {yx[0]}, column {yx[1]})")
     with np.errstate(divide="ignore"):
         var = 1.0 / arr if name == "WEIGHT" else arr
     # A copy only when needed: a large exposure's maps dominate MetaDetection's peak memory.
@@ -481,22 +487,23 @@ def read_exposure(path) -> Exposure:
         pixel_scale = header_number(h, "PIXSCALE", key_source)
         zero_point = header_number(hdul[0].header, "ZP", f"{path} (primary HDU)")
         image = hdu_array(hdul, "IMAGE", str(path))
-        if "VARIANCE" in names or "WEIGHT" in names:
-            which = "VARIANCE" if "VARIANCE" in names else "WEIGHT"
-            arr = hdu_array(hdul, which, str(path))
-            variance, no_data = variance_from_maps(
-                image.shape, **{which.lower(): arr}, source=f"{path}[{which}]")
-        elif "NOISESIG" in hdul[0].header:
-            variance = header_number(hdul[0].header, "NOISESIG", f"{path} (primary HDU)") ** 2
-            no_data = None
-        else:
-            raise ExposureError(f"{path}: no VARIANCE or WEIGHT HDU and no NOISESIG header")
         mask = None
         if "MASK" in names:
             mask = hdu_array(hdul, "MASK", str(path), dtype=np.int64).astype(np.int32)
             if mask.shape != image.shape:
                 raise ExposureError(f"{path}[MASK]: shape {mask.shape} differs from IMAGE "
                                     f"shape {image.shape}")
+        if "VARIANCE" in names or "WEIGHT" in names:
+            which = "VARIANCE" if "VARIANCE" in names else "WEIGHT"
+            arr = hdu_array(hdul, which, str(path))
+            variance, no_data = variance_from_maps(
+                image.shape, **{which.lower(): arr}, source=f"{path}[{which}]",
+                masked=None if mask is None else mask != 0)
+        elif "NOISESIG" in hdul[0].header:
+            variance = header_number(hdul[0].header, "NOISESIG", f"{path} (primary HDU)") ** 2
+            no_data = None
+        else:
+            raise ExposureError(f"{path}: no VARIANCE or WEIGHT HDU and no NOISESIG header")
         if no_data is not None:
             # Zero-weight pixels carry no data: mask them rather than reject the file.
             if no_data.any():

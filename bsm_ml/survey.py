@@ -275,22 +275,22 @@ def read_survey_exposure(inputs: SurveyInputs) -> tuple[Exposure, list[str]]:
     if (inputs.weight is None) == (inputs.variance is None):
         raise ExposureError("give exactly one of --weight (inverse variance) and --variance "
                             "(a manifest's columns weight, variance)")
-    noise_spec = inputs.weight if inputs.weight is not None else inputs.variance
-    kind = "WEIGHT" if inputs.weight is not None else "VARIANCE"
-    noise_map, _, _, noise_label = _read_image(noise_spec, f"--{kind.lower()}")
-    variance, no_data = variance_from_maps(image.shape, **{kind.lower(): noise_map},
-                                           source=noise_label)
-    bad = no_data.copy()
+    masked = None
     if inputs.mask is not None:
         mask_map, mask_header, _, mask_label = _read_image(inputs.mask, "--mask", np.int64)
         if mask_map.shape != image.shape:
             raise ExposureError(f"{mask_label}: MASK shape {mask_map.shape} differs from IMAGE "
                                 f"shape {image.shape} ({label})")
         masked, note = bad_pixel_mask(mask_map, mask_header, inputs.bad_bits, mask_label)
-        bad |= masked
         notes.append(note)
     elif inputs.bad_bits is not None:
         raise ExposureError("--bad-bits needs --mask")
+    noise_spec = inputs.weight if inputs.weight is not None else inputs.variance
+    kind = "WEIGHT" if inputs.weight is not None else "VARIANCE"
+    noise_map, _, _, noise_label = _read_image(noise_spec, f"--{kind.lower()}")
+    variance, no_data = variance_from_maps(image.shape, **{kind.lower(): noise_map},
+                                           source=noise_label, masked=masked)
+    bad = no_data if masked is None else no_data | masked
 
     wcs = read_header_wcs(header, image.shape, label) if "CTYPE1" in header else None
     # Pixel scale: --pixel-scale, else the header's PIXSCALE, else the WCS's local scale at

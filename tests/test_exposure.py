@@ -189,6 +189,19 @@ def test_image_nan_where_weight_positive_is_an_error(tmp_path):
         read_exposure(path)
 
 
+def test_nan_image_and_weight_under_the_mask_are_no_data(tmp_path):
+    """A masked pixel that is NaN in the image and in the WEIGHT (an LSST-style NO_DATA pixel)
+    is a pixel without data; the same NaN weight without the mask is an error."""
+    img, weight, mask = np.zeros((40, 50)), np.ones((40, 50)), np.zeros((40, 50), np.int32)
+    img[:, 9] = weight[:, 9] = np.nan
+    mask[:, 9] = 4
+    e = read_exposure(_write_layout(tmp_path / "ok.fits", image=img, weight=weight, mask=mask))
+    assert (e.mask != 0).sum() == 40 and np.all(np.isfinite(e.variance_map()))
+    with pytest.raises(ExposureError, match=r"\[WEIGHT\]: WEIGHT has 40 negative or non-finite "
+                       r"pixels outside the mask"):
+        read_exposure(_write_layout(tmp_path / "bad.fits", image=img, weight=weight))
+
+
 def test_truncated_file_names_the_file_and_hdu(tmp_path):
     path = _write_layout(tmp_path / "cut.fits", variance=np.ones((40, 50)))
     data = path.read_bytes()

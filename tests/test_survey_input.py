@@ -219,6 +219,24 @@ def test_float_mask_is_read_only_if_it_holds_integers(tmp_path):
         read_survey_exposure(_files(tmp_path, mask=weight_like))
 
 
+def test_nan_variance_under_the_mask_is_no_data_and_outside_it_an_error(tmp_path):
+    """LSST-style NO_DATA pixels are NaN in the image and the variance: under the mask they
+    are pixels without data (like a NaN science pixel there); outside it, an error."""
+    mask = np.zeros((60, 60), np.int32)
+    mask[:, 7] = 1
+    inputs = _files(tmp_path, mask=mask)
+    variance = np.ones((60, 60))
+    variance[:, 7] = np.nan
+    fits.PrimaryHDU(variance).writeto(tmp_path / "var.fits")
+    inputs.weight, inputs.variance = None, str(tmp_path / "var.fits")
+    exposure, _ = read_survey_exposure(inputs)
+    assert (exposure.mask != 0).sum() == 60 and np.all(np.isfinite(exposure.variance))
+    inputs.mask = None
+    with pytest.raises(ExposureError, match=r"var.fits\[0\]: VARIANCE has 60 negative or "
+                       r"non-finite pixels outside the mask \(first at row 0, column 7\)"):
+        read_survey_exposure(inputs)
+
+
 def test_one_bad_exposure_does_not_stop_the_others(sim, tmp_path, capsys):
     d = tmp_path / "exps"
     d.mkdir()
