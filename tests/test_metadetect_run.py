@@ -150,10 +150,10 @@ def test_psf_stamp_too_small_for_the_weight_is_named_before_any_cell():
                    psf_model=ConstantPSF(psf, SCALE / 2, source="small.psf"),
                    meta={"exposure_id": "small"})
     with pytest.raises(ExposureError, match=r"small: the PSF stamp of small.psf \(25 x 25 pixels "
-                       r"of 0.05 arcsec\) is too small .* sigma_w <= 0.149 arcsec"):
+                       r"of 0.05 arcsec\) is too small .* sigma_w <= 0.15 arcsec"):
         run(exp, config={"sigma_w_arcsec": 0.2, "fixnoise": False})
     # The largest width it names passes the check (an empty image: no rows).
-    assert len(run(exp, config={"sigma_w_arcsec": 0.149, "fixnoise": False})) == 0
+    assert len(run(exp, config={"sigma_w_arcsec": 0.15, "fixnoise": False})) == 0
 
 
 def test_masked_nan_pixels_flag_nearby_objects_and_keep_others():

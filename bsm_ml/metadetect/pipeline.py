@@ -38,13 +38,7 @@ from bsm_ml.catalog import (
     chi_out_of_range,
     empty_catalogue,
 )
-from bsm_ml.exposure import (
-    PSF_CENTRE_TOLERANCE_PIX,
-    SKY_LEVEL_WARN_SIGMA,
-    Exposure,
-    ExposureError,
-    psf_fwhm_arcsec,
-)
+from bsm_ml.exposure import SKY_LEVEL_WARN_SIGMA, Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
 from bsm_ml.measure.moments import MAX_SHIFT_PIX, STAMP_EDGE_NSIGMA
 from bsm_ml.metadetect.detection import DetectConfig, cut_stamps, detect_arrays, stamp_size
@@ -794,8 +788,8 @@ def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     # every side of its centre): a stamp too small for the weight would fail in the first
     # cell with a message about the measurement, not about the PSF file.
     psf_scale = exposure.psf_pixel_scale
-    reach = (min(exposure.psf_image.shape) - 1) / 2.0 - PSF_CENTRE_TOLERANCE_PIX
-    if not STAMP_EDGE_NSIGMA * sigma_w_arcsec / psf_scale <= reach:
+    reach = (min(exposure.psf_image.shape) - 1) / 2.0        # PSF pixels, from the centre
+    if not STAMP_EDGE_NSIGMA * sigma_w_arcsec / psf_scale <= reach * (1 + 1e-9):
         ny, nx = exposure.psf_image.shape
         raise ExposureError(f"{name}: the PSF stamp of {exposure.psf_model.source} ({ny} x {nx} "
                             f"pixels of {psf_scale:g} arcsec) is too small for the weight width "
