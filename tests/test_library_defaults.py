@@ -86,6 +86,25 @@ def test_image_that_is_not_sky_subtracted_is_warned_about():
     assert abs(_exposure().sky_level_sigma()) < SKY_LEVEL_WARN_SIGMA / 2  # sky-subtracted
 
 
+def test_variance_that_does_not_match_the_pixels_is_warned_about():
+    """Pixels of unit noise with the stated variance: no warning; with a variance 25 times too
+    small (a weight given as --variance, or a weight in other units) the pixels scatter by 5
+    times the stated noise, and the run warns (the noise fix and snr_w would use it)."""
+    import warnings
+
+    from bsm_ml.metadetect.pipeline import check_noise_level
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_noise_level(_exposure(shape=(96, 96)))
+        check_noise_level(_exposure(shape=(96, 96), variance=np.full((96, 96), 1.0)))
+    with pytest.warns(UserWarning, match=r"obs: the unmasked pixels scatter by [56]\.\d+ times the "
+                      r"noise the weight or variance map states"):
+        run(_exposure(meta={"sigma_w_arcsec": 0.25}, variance=1 / 25.0),
+            config={"cells": "tiles", "cell_size": 48, "cell_buffer": 0},
+            rng=np.random.default_rng(0))
+
+
 def test_infinite_weight_width_is_an_error_not_a_traceback():
     # Before: an infinite width from the exposure (or --sigma-w inf) passed every check and
     # ended in an OverflowError inside the cell layout.

@@ -51,7 +51,8 @@ __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "e
            "PSF_EVALUATIONS",
            "check_weight_width", "flag_radius_pix", "WEIGHT_WIDTH_MIN_PIX",
            "WEIGHT_WIDTH_MIN_PSF_FWHM", "weight_width", "SIGMA_W_AUTO_FACTOR",
-           "SIGMA_W_AUTO_RULE", "check_sky_level"]
+           "SIGMA_W_AUTO_RULE", "check_sky_level", "check_noise_level",
+           "NOISE_RATIO_WARN"]
 
 #: Messages of the rules :func:`run` applies (the weight width's ``auto`` rule), at INFO
 #: level: the command prints its own notes; a library user enables this logger to see them.
@@ -766,6 +767,34 @@ def check_sky_level(exposure: Exposure) -> None:
                       f"bsm_ml.survey.subtract_background)", UserWarning, stacklevel=3)
 
 
+#: An observed image whose pixels scatter by more than this factor above or below the noise
+#: its weight or variance map states (robust rms of image / sqrt(variance) outside [1/f, f])
+#: gets a warning: a variance given as a weight, a weight of 1 / sigma instead of 1 / sigma^2,
+#: or a map in other units. The correlated noise of a resampled coadd lowers the pixels'
+#: scatter by tens of per cent, well inside the band; the noise fix and snr_w use the map.
+NOISE_RATIO_WARN = 2.0
+
+
+def check_noise_level(exposure: Exposure) -> None:
+    """Warn when an observed exposure's (no truth) pixels do not scatter as its variance says:
+    the robust rms (1.4826 x the median absolute deviation) of image / sqrt(variance) over the
+    unmasked pixels is outside [1 / NOISE_RATIO_WARN, NOISE_RATIO_WARN]."""
+    if exposure.truth is not None:
+        return      # a simulation: the variance is the one its noise was drawn with
+    good = exposure.good_pixels()
+    if not good.any():
+        return
+    var = exposure.variance if np.ndim(exposure.variance) == 0 else exposure.variance[good]
+    r = exposure.image[good] / np.sqrt(var)
+    rms = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    if not 1.0 / NOISE_RATIO_WARN <= rms <= NOISE_RATIO_WARN:
+        warnings.warn(f"{exposure.exposure_id or 'exposure'}: the unmasked pixels scatter by "
+                      f"{rms:.3g} times the noise the weight or variance map states (robust rms "
+                      f"of image / sqrt(variance)); check that the map is an inverse variance "
+                      f"(--weight) or a variance (--variance) in the image's counts",
+                      UserWarning, stacklevel=3)
+
+
 def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     """ExposureError unless the weight width is plausible for the exposure's pixels and PSF
     (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``) and the PSF stamp reaches
@@ -862,6 +891,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     if note:
         logger.info(note)
     check_sky_level(exposure)
+    check_noise_level(exposure)
     check_weight_width(sigma_w, exposure)
     layout = cell_layout(exposure, cfg, sigma_w)
     # One noise-fix field for the whole exposure: a pixel gets the same noise in every cell
