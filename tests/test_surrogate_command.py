@@ -118,6 +118,21 @@ def test_predict_on_rows_without_finite_features_prints_undefined(tmp_path, cat_
     assert "nan" not in printed.out.replace("NaN", "") and "Mean of empty" not in printed.err
 
 
+def test_train_on_a_catalogue_the_selection_empties_is_a_one_line_error(tmp_path, cat_path,
+                                                                         capsys):
+    """All rows flagged (e.g. an image that was not sky-subtracted): the error names the
+    catalogue and the selection, not the estimator's "Found array with 0 sample(s)"."""
+    cat = read_catalogue(cat_path).iloc[:200].copy()
+    cat["flags"] = 1
+    write_catalogue(cat, tmp_path / "flagged.parquet")
+    assert main(["train", str(tmp_path / "flagged.parquet"), "--model", "gbt", "-o",
+                 str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("bsm-ml train: error: ") and "flagged.parquet: the selection" in err
+    assert "keeps no 'noshear' row" in err and "\n" not in err
+    assert not (tmp_path / "m.json").exists()
+
+
 def test_predict_flags_corrected_chi_out_of_range(tmp_path, cat_path):
     """Rows the model's b takes beyond |chi_corr| = 1 get CHI_OUT_OF_RANGE; rows flagged only
     for an earlier chi_corr that the new b brings back within 1 lose it (docs/formats.md)."""

@@ -140,10 +140,18 @@ def run(args) -> int:
         from bsm_ml.surrogate.gbt import GBTBoost as Model
     else:
         from bsm_ml.surrogate.nn import NNBoost as Model
+    from bsm_ml.calibrate import select
+
+    selection = selection_from_args(args)
+    noshear = (cat["mcal_type"] == "noshear").to_numpy()
+    if not (select(cat, selection) & noshear).any():
+        # Said here, naming the input: the estimator's own message names neither.
+        raise ValueError(f"{', '.join(map(str, args.catalogue))}: the selection "
+                         f"{selection.to_dict()} keeps no 'noshear' row (of "
+                         f"{int(noshear.sum())}): nothing to train on")
     t0 = time.process_time()
     model = Model(mode=args.mode, features=features, random_state=args.seed,
-                  **parse_params(args.param, Model)).fit_catalogue(
-                      cat, selection=selection_from_args(args))
+                  **parse_params(args.param, Model)).fit_catalogue(cat, selection=selection)
     cpu_s = time.process_time() - t0
     save(model, args.output)
     print(f"{args.model} model ({args.mode} mode, features {list(model.features_)}) "
