@@ -279,3 +279,21 @@ def test_a_file_from_before_subsample_loads(gbt_file, cat):
     m = load(gbt_file)
     assert m.subsample == 1.0
     np.testing.assert_array_equal(m.predict(cat), before)
+
+
+def test_trees_whose_extreme_leaves_are_not_reached_together_load(gbt_file, cat):
+    """Pairs of stumps on one split with opposite leaves (+3 / -3 and -3 / +3): every row gets
+    the baseline exactly, although the trees' extreme leaves sum to +-18, beyond the sane
+    range. Such a file (a long boosting run's is alike) loads and predicts the baseline."""
+    def stumps(h):
+        f = h["features"].index("mag_w")
+        pair = [{"feature": [f, -1, -1], "threshold": [23.0, 0.0, 0.0], "left": [1, -1, -1],
+                 "right": [2, -1, -1], "value": [0.0, s * 3.0, -s * 3.0]} for s in (1, -1)]
+        h["trees"] = pair * 3
+        h["n_trees"] = h["n_iter"] = len(h["trees"])
+    _rewrite(gbt_file, header=stumps)
+    model = load(gbt_file)
+    baseline = json.loads(gbt_file.read_text())["baseline"]
+    b = model.predict(cat)
+    assert np.isfinite(b).any()
+    np.testing.assert_allclose(b[np.isfinite(b)], baseline, rtol=0, atol=1e-12)

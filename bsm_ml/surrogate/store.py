@@ -18,8 +18,9 @@ name, dtype, shape and bytes. The hash catches a modified or damaged file; it is
 - header: every key present with the right type; features known to the schema, without
   repeats, and allowed in the model's mode; the schema version this bsm-ml computes;
 - trees: ``trees.check_tree`` (indices in range, acyclic, every node reachable, feature indices
-  within the features, finite values, integer / float arrays of one length), and the b any row
-  can reach within the sane range ``|b| <= base.B_ABS_MAX``;
+  within the features, finite values, integer / float arrays of one length), and the baseline
+  and every leaf value within the sane range ``|b| <= base.B_ABS_MAX`` (the b of a row is
+  checked by ``predict``);
 - network: exactly the tensors of the architecture in ``config`` (names, float32, shapes),
   all finite, a positive feature scale.
 
@@ -209,10 +210,14 @@ def _rebuild_gbt(header):
         raise ValueError(f"n_iter {header.get('n_iter')!r}: expected an integer >= the number "
                          "of trees (and >= 1)")
     ensemble = TreeEnsemble(header["baseline"], trees, n_features)   # checks every tree
-    lo, hi = ensemble.value_range()
-    if not (-B_ABS_MAX <= lo and hi <= B_ABS_MAX):
-        raise ValueError(f"the trees reach b in [{lo:.4g}, {hi:.4g}], outside the sane range "
-                         f"|b| <= {B_ABS_MAX:g}")
+    # The baseline and every leaf within the sane range. Not the sum of the trees' extreme
+    # leaves: leaves of different trees are not reached together, and that loose bound leaves
+    # the range for a sound model (the Euclid-like trees of 2026-12-17: [-6.8, 17.1] over 419
+    # trees). The b a row gets is checked by predict (base.BoostModel).
+    lo, hi = ensemble.leaf_range()
+    if not (abs(ensemble.baseline) <= B_ABS_MAX and -B_ABS_MAX <= lo and hi <= B_ABS_MAX):
+        raise ValueError(f"baseline {ensemble.baseline:.4g} and leaves in [{lo:.4g}, {hi:.4g}]: "
+                         f"outside the sane range |b| <= {B_ABS_MAX:g}")
     model.ensemble_ = ensemble
     model.n_iter_ = header["n_iter"]
     model.n_trees_ = len(ensemble.trees)

@@ -294,11 +294,13 @@ class TreeEnsemble:
                 raise ValueError(f"tree {k}: {err}") from err
         self._packed = _pack(self.trees)
 
-    def value_range(self):
-        """(lowest, highest) b any row can get: the baseline plus each tree's extreme leaves."""
-        lo = self.baseline + sum(float(np.min(t.value[t.feature < 0])) for t in self.trees)
-        hi = self.baseline + sum(float(np.max(t.value[t.feature < 0])) for t in self.trees)
-        return lo, hi
+    def leaf_range(self):
+        """(lowest, highest) value of a leaf in any tree (0, 0 without trees): the largest step
+        one tree adds to the baseline."""
+        if not self.trees:
+            return 0.0, 0.0
+        leaves = np.concatenate([t.value[t.feature < 0] for t in self.trees])
+        return float(leaves.min()), float(leaves.max())
 
     def predict(self, X) -> np.ndarray:
         """b for every row of X (n, n_features), float64; a NaN feature compares as false (the
