@@ -47,12 +47,7 @@ def test_shipped_model_predicts(path):
     assert 0.3 < np.median(b) < 2.5
 
 
-#: The models retrained on the regenerated catalogues of 2026-12-17, with their training tables
-#: (the Euclid-like ones follow when their training catalogue is complete).
-WITH_TABLES = [p for p in MODELS if p.name.startswith("ground_")]
-
-
-@pytest.mark.parametrize("path", WITH_TABLES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", MODELS, ids=lambda p: p.name)
 def test_shipped_model_has_its_training_table(path):
     """models/NAME.train.parquet is the training table of models/NAME.json|safetensors (content
     and data hash), holds every row of its fit, and stays small enough to ship."""
