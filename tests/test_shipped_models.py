@@ -36,7 +36,7 @@ def test_shipped_model_predicts(path):
         b = model.predict(cat)[good]
     said = " ".join(str(w.message) for w in caught)
     if path.name.startswith("ground"):
-        assert "100.0% of 8000 rows have sigma_w_arcsec ['0.2']" in said
+        assert "8000 of 8000 rows (100%) have sigma_w_arcsec ['0.2']" in said
         assert "pixel_scale" in said
     else:
         # the set-up matches; the synthetic galaxies may lie outside the training ranges

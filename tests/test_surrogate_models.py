@@ -274,13 +274,15 @@ def test_training_domain_is_recorded_and_checked(small):
     big, _ = boost_catalogue(np.random.default_rng(301), 20_000, size_scale=3.0)
     big_rows = big[training_rows(big)]
     r_max = m.domain_["features"]["r_half_arcsec"][1]
-    frac = np.mean(big_rows["r_half_arcsec"] > r_max)
-    assert 0.1 < frac < 1
-    with pytest.warns(UserWarning, match=r"of \d+ rows outside the training range") as rec:
+    n_out = int(np.sum(big_rows["r_half_arcsec"].to_numpy() > r_max))
+    assert 0.1 < np.mean(big_rows["r_half_arcsec"] > r_max) < 1
+    with pytest.warns(UserWarning, match=r"\d+ of \d+ rows \([\d.e-]+%\) outside the "
+                      "training range") as rec:
         m.predict(big)
-    assert f"'r_half_arcsec': '{frac:.1%}'" in str(rec[0].message)
+    assert f"r_half_arcsec {n_out}" in str(rec[0].message)
     other = cat.assign(sigma_w_arcsec=0.3)
-    with pytest.warns(UserWarning, match=r"100.0% of \d+ rows have sigma_w_arcsec \['0.3'\]"):
+    with pytest.warns(UserWarning, match=rf"{len(cat)} of {len(cat)} rows \(100%\) have "
+                      r"sigma_w_arcsec \['0.3'\]"):
         m.predict(other)
 
 

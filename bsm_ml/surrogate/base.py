@@ -47,6 +47,12 @@ SETUP_COLUMNS = ("setup", "sigma_w_arcsec", "pixel_scale")
 EARLY_STOP_WARN_FRACTION = 0.02
 
 
+def _rows(n: int, total: int) -> str:
+    """"n of total rows (share)", the share with three significant digits: a handful of rows
+    out of 1e5 is not "0.0%"."""
+    return f"{int(n)} of {int(total)} rows ({100 * n / total:.3g}%)"
+
+
 class ModelOutputError(ValueError):
     """A boost model gave b outside the sane range (``B_ABS_MAX``)."""
 
@@ -375,11 +381,11 @@ class BoostModel(RegressorMixin, BaseEstimator):
         hi = np.array([ranges[f][1] for f in self.features_])
         out = (F < lo) | (F > hi)
         if out.any():
-            per = {f: f"{np.mean(out[:, j]):.1%}" for j, f in enumerate(self.features_)
-                   if out[:, j].any()}
-            warnings.warn(f"{type(self).__name__}: {np.mean(out.any(axis=1)):.1%} of "
-                          f"{len(F)} rows outside the training range of its features "
-                          f"({per}): b there is an extrapolation", UserWarning, stacklevel=3)
+            per = ", ".join(f"{f} {int(out[:, j].sum())}" for j, f in enumerate(self.features_)
+                            if out[:, j].any())
+            warnings.warn(f"{type(self).__name__}: {_rows(out.any(axis=1).sum(), len(F))} "
+                          f"outside the training range of its features ({per}): b there is an "
+                          "extrapolation", UserWarning, stacklevel=3)
 
     def _check_setup(self, cat):
         setup = (getattr(self, "domain_", None) or {}).get("setup") or {}
@@ -392,9 +398,9 @@ class BoostModel(RegressorMixin, BaseEstimator):
                          axis=1)
             if off.any():
                 seen = sorted({str(x) for x in v[off]})[:3]
-                warnings.warn(f"{type(self).__name__}: {np.mean(off):.1%} of {len(v)} rows "
-                              f"have {col} {seen}, the model was trained on {values}: b there "
-                              "is an extrapolation", UserWarning, stacklevel=3)
+                warnings.warn(f"{type(self).__name__}: {_rows(off.sum(), len(v))} have {col} "
+                              f"{seen}, the model was trained on {values}: b there is an "
+                              "extrapolation", UserWarning, stacklevel=3)
 
     def score(self, X, y, sample_weight=None):
         """The weighted null residual relative to the scored sample's scalar b_sm (class
