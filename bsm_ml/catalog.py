@@ -175,12 +175,27 @@ def validate_catalogue(df: pd.DataFrame, source: str = "catalogue") -> pd.DataFr
     return df
 
 
-def write_catalogue(df: pd.DataFrame, path) -> None:
-    """Write a catalogue to Parquet atomically (temporary file, then rename)."""
+def write_catalogue(df: pd.DataFrame, path, metadata: dict | None = None) -> None:
+    """Write a catalogue to Parquet atomically (temporary file, then rename).
+
+    ``metadata``: key -> JSON-serialisable value, stored as JSON in the file's key-value
+    metadata with the rows (e.g. the record of a catalogue part's inputs, docs/formats.md 2).
+    Without it the file is byte for byte what ``df.to_parquet(path, index=False)`` writes.
+    """
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     path = Path(path)
     df = validate_catalogue(df, str(path))
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if metadata:
+        table = table.replace_schema_metadata({
+            **(table.schema.metadata or {}),
+            **{k: json.dumps(v, sort_keys=True, separators=(",", ":")) for k, v in metadata.items()}})
     with atomic_path(path) as tmp:
-        df.to_parquet(tmp, index=False)
+        pq.write_table(table, tmp)
 
 
 def catalogue_parts(path) -> list[Path]:

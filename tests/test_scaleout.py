@@ -3,6 +3,7 @@ catalogue, ``bsm-ml status`` counts correctly, and metadetect memory does not gr
 image (cells are processed one at a time)."""
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -288,6 +289,36 @@ def test_resume_with_other_settings_is_refused(exposures, tmp_path, capsys, chan
     assert main(["metadetect", *map(str, files), "-o", str(out), *change]) == 0
 
 
+def test_a_changed_exposure_file_is_refused_then_redone_on_request(exposures, reference,
+                                                                    tmp_path, capsys):
+    """A simulate directory re-run after one exposure file changed: the run stops before any
+    work, naming the exposure; --redo-changed redoes that exposure alone."""
+    files = sorted(exposures.glob("*.fits"))[:2]
+    d, out = tmp_path / "sims", tmp_path / "cat.parquet"
+    d.mkdir()
+    for f in files:
+        shutil.copy2(f, d / f.name)
+    shutil.copytree(reference, out, ignore=lambda _, names: [
+        n for n in names if n.startswith("part-") and n[5:-8] not in {f.stem for f in files}])
+    assert main(["metadetect", str(d), "-o", str(out), "--no-progress"]) == 0   # resumed
+    assert "2 of 2 exposures already done" in capsys.readouterr().err
+    mtimes = {p.name: os.stat(p).st_mtime_ns for p in out.glob("part-*.parquet")}
+    from astropy.io import fits
+    with fits.open(d / files[0].name, mode="update") as h:
+        h[0].header["REPROC"] = 2                       # other bytes, the same pixels
+    assert main(["metadetect", str(d), "-o", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{files[0].stem}: exposure file {files[0].name} changed (sha256 " in err
+    assert "--redo-changed" in err and files[1].stem not in err
+    assert {p.name: os.stat(p).st_mtime_ns for p in out.glob("part-*.parquet")} == mtimes
+    assert main(["metadetect", str(d), "-o", str(out), "--no-progress", "--redo-changed"]) == 0
+    now = {p.name: os.stat(p).st_mtime_ns for p in out.glob("part-*.parquet")}
+    first, second = (f"part-{f.stem}.parquet" for f in files)
+    assert now[second] == mtimes[second] and now[first] != mtimes[first]
+    pd.testing.assert_frame_equal(read_catalogue(out / first), read_catalogue(reference / first),
+                                  check_exact=True)
+
+
 def test_parts_without_a_settings_record_are_not_resumed(exposures, tmp_path, capsys):
     files = sorted(exposures.glob("*.fits"))[:1]
     out = tmp_path / "cat.parquet"
@@ -332,11 +363,12 @@ def test_disk_full_is_one_line_and_leaves_no_temporary_file(exposures, tmp_path,
     files = sorted(exposures.glob("*.fits"))[:1]
     out = tmp_path / "cat.parquet"
 
-    def full(self, path, *args, **kwargs):
+    def full(table, path, *args, **kwargs):
         Path(path).write_bytes(b"half a file")
         raise OSError(28, "No space left on device", str(path))
 
-    monkeypatch.setattr(pd.DataFrame, "to_parquet", full)
+    import pyarrow.parquet as pq
+    monkeypatch.setattr(pq, "write_table", full)
     assert main(["metadetect", *map(str, files), "-o", str(out), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err

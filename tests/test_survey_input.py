@@ -59,6 +59,34 @@ def test_survey_files_give_the_project_layout_catalogue(both):
     assert b.true_g1.isna().all() and np.isfinite(b.ra).all()
 
 
+def test_image_run_resumes_only_the_same_inputs(sim, tmp_path, capsys):
+    """``--image`` re-runs into one catalogue: the same files and options resume; a changed
+    PSF file or zero point is refused naming the exposure; --redo-changed redoes it."""
+    import shutil
+
+    eid = "f000000_gp_r0_pp"
+    shutil.copytree(sim / "sim" / "survey", tmp_path / "sim" / "survey")
+    args = [*_survey_args(tmp_path, eid), "-o", str(tmp_path / "cat"), "--no-progress"]
+    part = tmp_path / "cat" / f"part-{eid}_sci.parquet"
+    assert main(["metadetect", *args]) == 0
+    first = part.read_bytes()
+    assert main(["metadetect", *args]) == 0 and part.read_bytes() == first
+    assert "already done" in capsys.readouterr().err
+    with fits.open(tmp_path / "sim" / "survey" / f"{eid}_psf.fits", mode="update") as h:
+        h[0].header["REPROC"] = 2
+    assert main(["metadetect", *args]) == 2
+    err = capsys.readouterr().err
+    assert f"{eid}_sci: PSF file {eid}_psf.fits changed (sha256 " in err
+    assert f"remove {part} to redo it, or pass --redo-changed" in err
+    zp = args.index("--zp-key")
+    other_zp = args[:zp] + ["--zero-point", "30"] + args[zp + 2:]
+    assert main(["metadetect", *other_zp, "--redo-changed"]) == 0
+    err = capsys.readouterr().err
+    assert "zero_point None -> 30.0; zp_key 'ZP' -> None" in err and "redoing it" in err
+    assert part.read_bytes() != first
+    assert main(["metadetect", *other_zp]) == 0                      # recorded: resumed
+
+
 def test_sky_columns_rotate_with_the_wcs(both):
     cat = both[0]
     ok = cat[(cat["flags"] == 0) & (cat.mcal_type == "noshear")]

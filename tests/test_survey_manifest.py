@@ -1,11 +1,17 @@
 """Several survey exposures per invocation: ``bsm-ml metadetect --manifest`` (CSV or YAML, one
 row per exposure; bsm_ml.survey.read_manifest), end to end on two exposures written by
 ``bsm-ml simulate --survey-products``; a bad exposure is reported at the end without stopping
-the other, and a re-run resumes with the same settings only."""
+the other, and a re-run resumes with the same settings only, and only the exposures whose
+inputs (files' bytes, a row's values) are the ones their parts were made from."""
+
+import os
+import shutil
 
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
+from astropy.io import fits
 
 from bsm_ml.catalog import read_catalogue
 from bsm_ml.cli import main
@@ -124,3 +130,140 @@ def test_manifest_with_per_exposure_options_on_the_command_line_is_refused(sim, 
     assert main(["metadetect", "--manifest", str(manifest), "--psf", "p.fits",
                  "-o", str(sim / "x")]) == 2
     assert "--psf: give them per exposure in the manifest" in capsys.readouterr().err
+
+
+# Re-runs check each exposure's inputs against the record in its part (bsm_ml.metadetect
+# .fingerprint): a part made from other files or values is not resumed silently.
+
+@pytest.fixture(scope="module")
+def night(sim, tmp_path_factory):
+    """The two exposures' survey files, a manifest with a zero point per row, and the
+    catalogue of a first run; each test works on a copy (which moves the files: the record
+    compares bytes, not paths)."""
+    d = tmp_path_factory.mktemp("night")
+    shutil.copytree(sim / "sim" / "survey", d / "survey")
+    (d / "night.csv").write_text(_night_csv([30.0, 30.0]))
+    assert _run_night(d) == 0
+    return d
+
+
+def _night_csv(zero_points):
+    return (HEADER + ",zero_point\n"
+            + "\n".join(f"{_row(e)},{zp}" for e, zp in zip(EIDS, zero_points)) + "\n")
+
+
+def _run_night(d, *extra):
+    return main(["metadetect", "--manifest", str(d / "night.csv"), "--sigma-w", "0.2",
+                 "-o", str(d / "cat"), "--no-progress", *extra])
+
+
+def _copy(night, tmp_path):
+    d = tmp_path / "copy"
+    shutil.copytree(night, d)
+    return d
+
+
+def _snapshot(d):
+    """(bytes, mtime) of every part."""
+    return {p.name: (p.read_bytes(), os.stat(p).st_mtime_ns)
+            for p in sorted((d / "cat").glob("part-*.parquet"))}
+
+
+def _touch_header(path, hdu=0):
+    """Change a FITS file's bytes, not its pixels (a new header card)."""
+    with fits.open(path, mode="update") as h:
+        h[hdu].header["REPROC"] = (2, "a new version of this file")
+
+
+def test_unchanged_inputs_resume_with_no_work_and_identical_parts(night, tmp_path, capsys):
+    """Each part records its inputs (docs/formats.md 2); the copied files have the recorded
+    bytes under other paths, so the re-run does nothing and the parts stay as they were."""
+    import hashlib
+    import json
+
+    import pyarrow.parquet as pq
+
+    d = _copy(night, tmp_path)
+    record = json.loads(pq.read_metadata(d / "cat" / f"part-{EIDS[0]}.parquet")
+                        .metadata[b"bsm_ml.inputs"])
+    psf = d / "survey" / f"{EIDS[0]}_psf.fits"
+    assert record["files"]["psf"]["sha256"] == hashlib.sha256(psf.read_bytes()).hexdigest()
+    assert record["files"]["psf"]["size"] == psf.stat().st_size
+    assert record["files"]["psf"]["path"] == str(night.resolve() / "survey" / psf.name)
+    assert record["files"]["weight"]["hdu"] == 0 and record["values"]["zero_point"] == 30.0
+    before = _snapshot(d)
+    capsys.readouterr()
+    assert _run_night(d) == 0
+    out = capsys.readouterr()
+    assert "2 of 2 exposures already done" in out.err and "wrote 0 exposure" in out.out
+    assert _snapshot(d) == before
+
+
+@pytest.mark.parametrize("suffix, role", [("psf", "PSF file"), ("wht", "weight file"),
+                                          ("sci", "image file"), ("mask", "mask file")])
+def test_a_changed_file_is_refused_naming_the_exposure(night, tmp_path, capsys, suffix, role):
+    d = _copy(night, tmp_path)
+    before = _snapshot(d)
+    _touch_header(d / "survey" / f"{EIDS[0]}_{suffix}.fits")
+    capsys.readouterr()
+    assert _run_night(d) == 2
+    (line,) = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert f"{EIDS[0]}: {role} {EIDS[0]}_{suffix}.fits changed (sha256 " in line
+    assert f"remove {d / 'cat' / f'part-{EIDS[0]}.parquet'} to redo it" in line
+    assert "--redo-changed" in line and EIDS[1] not in line
+    assert _snapshot(d) == before                                   # nothing mixed in
+
+
+def test_a_changed_zero_point_in_a_row_is_refused(night, tmp_path, capsys):
+    d = _copy(night, tmp_path)
+    (d / "night.csv").write_text(_night_csv([30.0, 29.0]))
+    capsys.readouterr()
+    assert _run_night(d) == 2
+    err = capsys.readouterr().err
+    assert f"{EIDS[1]}: zero_point 30.0 -> 29.0 since its part was written" in err
+    assert EIDS[0] not in err
+
+
+def test_redo_changed_replaces_exactly_the_changed_part(night, tmp_path, capsys):
+    d = _copy(night, tmp_path)
+    before = _snapshot(d)
+    old = read_catalogue(d / "cat" / f"part-{EIDS[1]}.parquet")
+    (d / "night.csv").write_text(_night_csv([30.0, 29.0]))
+    capsys.readouterr()
+    assert _run_night(d, "--redo-changed") == 0
+    err = capsys.readouterr().err
+    assert f"{EIDS[1]}: zero_point 30.0 -> 29.0 since its part was written; redoing it" in err
+    after = _snapshot(d)
+    assert after[f"part-{EIDS[0]}.parquet"] == before[f"part-{EIDS[0]}.parquet"]
+    assert after[f"part-{EIDS[1]}.parquet"] != before[f"part-{EIDS[1]}.parquet"]
+    assert not list((d / "cat").glob(".*.tmp"))
+    new = read_catalogue(d / "cat" / f"part-{EIDS[1]}.parquet")
+    # mag = ZP - 2.5 log10(flux): the same rows, 1 mag brighter zero point -> 1 mag fainter.
+    assert len(new) == len(old) > 0 and (new.zero_point == 29.0).all()
+    zp_columns = ["mag", "mag_w", "zero_point"]
+    for col in ("mag", "mag_w"):
+        np.testing.assert_allclose(new[col], old[col] - 1.0, rtol=0, atol=1e-12, err_msg=col)
+    pd.testing.assert_frame_equal(new.drop(columns=zp_columns), old.drop(columns=zp_columns),
+                                  check_exact=True)
+    assert _run_night(d) == 0                      # the new record: resumed, nothing redone
+    assert _snapshot(d) == after
+
+
+def test_parts_without_an_inputs_record_are_resumed_with_a_note(night, tmp_path, capsys):
+    """A part written before parts recorded their inputs cannot be checked: it is resumed
+    (not redone, not refused), and one line says so."""
+    import pyarrow.parquet as pq
+
+    d = _copy(night, tmp_path)
+    part = d / "cat" / f"part-{EIDS[0]}.parquet"
+    table = pq.read_table(part)
+    meta = {k: v for k, v in table.schema.metadata.items() if k != b"bsm_ml.inputs"}
+    pq.write_table(table.replace_schema_metadata(meta), part)     # as the older code wrote it
+    _touch_header(d / "survey" / f"{EIDS[0]}_psf.fits")          # cannot be seen
+    before = _snapshot(d)
+    capsys.readouterr()
+    assert _run_night(d) == 0
+    err = capsys.readouterr().err
+    assert (f"1 part(s) (part-{EIDS[0]}.parquet) were written without a record of their "
+            f"inputs") in err and "cannot be checked; resuming them as they are" in err
+    assert _snapshot(d) == before

@@ -21,8 +21,11 @@ others: the failures are listed at the end, the command exits 1, and no part is 
 them, so a re-run retries them.
 
 The output is a partitioned Parquet dataset: a directory with one ``part-<exposure>.parquet``
-per exposure, each written atomically. A re-run skips exposures whose part exists, so an
-interrupted run resumes where it stopped and loses nothing finished.
+per exposure, each written atomically with the record of the exposure's inputs (its files'
+sizes and SHA-256, its zero point, ...; ``bsm_ml.metadetect.fingerprint``). A re-run skips
+exposures whose part exists and was made from the same inputs, so an interrupted run resumes
+where it stopped and loses nothing finished; an exposure whose inputs changed is an error
+naming it and what changed, unless ``--redo-changed`` (``catalogues.resume_plan``).
 ``bsm_ml.catalog.read_catalogue`` reads the directory as one table (docs/formats.md 2).
 """
 
@@ -44,7 +47,9 @@ from bsm_ml.metadetect.catalogues import (
     prepare_output,
     process_exposure_file,
     process_survey_inputs,
+    resume_plan,
 )
+from bsm_ml.metadetect.fingerprint import exposure_file_inputs, survey_inputs_record
 from bsm_ml.metadetect.pipeline import SIGMA_W_AUTO_FACTOR, MetadetectConfig
 from bsm_ml.parallel import map_units
 
@@ -68,6 +73,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="delete a finished or partial catalogue in OUTPUT made with other "
                         "settings, instead of refusing to mix them")
+    p.add_argument("--redo-changed", action="store_true",
+                   help="redo the exposures whose inputs (files' bytes, HDU, zero point, "
+                        "pixel scales, field id) changed since their part was written, "
+                        "replacing those parts, instead of refusing to mix the versions")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--sigma-w", default=None, metavar="ARCSEC|auto",
                    help=f"weight width in arcsec, or 'auto' ({SIGMA_W_AUTO_FACTOR:g} x the "
@@ -153,14 +162,24 @@ def _manifest_run(args, config, out: Path) -> int:
                                               "pixel_scale")}
     rows = read_manifest(args.manifest, defaults, bad_bits=args.bad_bits)
     prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
-    todo = [r for r in rows if not part_path(out, Path(r.exposure_id)).exists()]
-    if len(todo) < len(rows):
-        print(f"{len(rows) - len(todo)} of {len(rows)} exposures already done in {out}; "
-              f"skipping them", file=sys.stderr)
+    todo = _resumed(out, rows, [(r.exposure_id, part_path(out, Path(r.exposure_id)),
+                                 lambda r=r: survey_inputs_record(r)) for r in rows], args)
     model = None if args.boost_model is None else args.boost_model.resolve()
     units = [(r, str(out.resolve()), args.boost, model, config, args.seed, _options(args))
              for r in todo]
     return _run_units(process_survey_inputs, units, args, out)
+
+
+def _resumed(out: Path, items: list, units: list, args) -> list:
+    """The ``items`` a run into ``out`` still has to do (``catalogues.resume_plan`` over their
+    ``units``); says how many are done already and prints the plan's notes."""
+    todo, notes = resume_plan(units, redo_changed=args.redo_changed)
+    for note in notes:
+        print(note, file=sys.stderr)
+    if len(todo) < len(items):
+        print(f"{len(items) - len(todo)} of {len(items)} exposures already done in {out}; "
+              f"skipping them", file=sys.stderr)
+    return [items[i] for i in todo]
 
 
 def _run_units(worker, units: list, args, out: Path) -> int:
@@ -195,14 +214,14 @@ def _survey_run(args, config, out: Path) -> int:
     from bsm_ml.survey import SurveyInputs, read_survey_exposure
 
     inputs = SurveyInputs(image=args.image, **{k: getattr(args, k) for k in _SURVEY_OPTIONS})
+    record = survey_inputs_record(inputs)   # hashed before reading (measure_exposure)
     exposure, notes = read_survey_exposure(inputs)
     prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
     part = part_path(out, Path(exposure.exposure_id))
-    if part.exists():
-        print(f"{exposure.exposure_id}: already done in {out}; skipping it", file=sys.stderr)
+    if not _resumed(out, [inputs], [(exposure.exposure_id, part, lambda: record)], args):
         return 0
     n, more = measure_exposure(exposure, part, args.boost, args.boost_model, config, args.seed,
-                       _options(args))
+                               _options(args), record)
     for note in notes + more:
         print(note, file=sys.stderr)
     print(f"wrote 1 exposure catalogue, {n} rows, to {out}")
@@ -241,10 +260,8 @@ def run_command(args) -> int:
         raise ValueError("give exposure files or directories, or --image (survey products)")
     files = find_exposures(args.inputs)
     prepare_output(out, run_settings(args, config), overwrite=args.overwrite)
-    todo = [f for f in files if not part_path(out, f).exists()]
-    if len(todo) < len(files):
-        print(f"{len(files) - len(todo)} of {len(files)} exposures already done in {out}; "
-              f"skipping them", file=sys.stderr)
+    todo = _resumed(out, files, [(f.stem, part_path(out, f), lambda f=f: exposure_file_inputs(f))
+                                 for f in files], args)
     # Absolute paths: Dask workers on other hosts need not share this working directory.
     model = None if args.boost_model is None else args.boost_model.resolve()
     units = [(str(f.resolve()), str(out.resolve()), args.boost, model, config, args.seed,

@@ -2,14 +2,16 @@
 library side of ``bsm-ml metadetect``, whose options are in ``bsm_ml.cli.metadetect``).
 
 ``find_exposures`` lists the inputs, ``prepare_output`` records (or checks) the settings beside
-the parts, ``process_exposure_file`` / ``measure_exposure`` measure one exposure into
-``part_path(out, exposure)``, written atomically (``process_survey_inputs`` the same for one
-exposure of survey files, a manifest row); ``resolve_sigma_w`` is the weight-width rule.
+the parts, ``resume_plan`` decides which exposures a re-run does (those without a part, and
+those whose inputs changed since their part was written: an error unless asked to redo them;
+``bsm_ml.metadetect.fingerprint``), ``process_exposure_file`` / ``measure_exposure`` measure
+one exposure into ``part_path(out, exposure)``, written atomically with the record of its
+inputs (``process_survey_inputs`` the same for one exposure of survey files, a manifest row);
+``resolve_sigma_w`` is the weight-width rule.
 """
 
 from __future__ import annotations
 
-import hashlib
 import re
 from pathlib import Path
 
@@ -18,6 +20,14 @@ import yaml
 from bsm_ml.atomic import write_text_atomic
 from bsm_ml.catalog import write_catalogue
 from bsm_ml.exposure import read_exposure
+from bsm_ml.metadetect.fingerprint import (
+    INPUTS_KEY,
+    exposure_file_inputs,
+    file_sha256,
+    input_changes,
+    read_inputs_record,
+    survey_inputs_record,
+)
 from bsm_ml.metadetect.pipeline import (
     MetadetectConfig,
     exposure_rng,
@@ -28,7 +38,7 @@ from bsm_ml.metadetect.pipeline import run as metadetect_exposure
 
 __all__ = ["part_path", "find_exposures", "prepare_output", "file_sha256", "SETTINGS_FILE",
            "resolve_sigma_w", "measure_exposure", "process_exposure_file",
-           "process_survey_inputs"]
+           "process_survey_inputs", "resume_plan"]
 
 def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
     """The weight width (arcsec) for an exposure, and a note when a rule chose it.
@@ -51,15 +61,6 @@ def resolve_sigma_w(exposure, option, config_value) -> tuple[float, str | None]:
 
 #: The file beside the parts that records the settings they were made with.
 SETTINGS_FILE = "metadetect_settings.yaml"
-
-
-def file_sha256(path) -> str:
-    """SHA-256 of a file's bytes (the identity of a boost model a catalogue was made with)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _differences(old: dict, new: dict) -> list[str]:
@@ -109,6 +110,47 @@ def part_path(out_dir: Path, exposure_file: Path) -> Path:
     return Path(out_dir) / f"part-{safe}.parquet"
 
 
+def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]]:
+    """Which units a re-run into a catalogue directory does: (their indices, notes to print).
+
+    ``units``: (name, part, record) per exposure, ``record`` a callable returning the record
+    of the exposure's inputs now (``fingerprint.exposure_file_inputs``,
+    ``survey_inputs_record``; called only for an exposure whose part exists, since it hashes
+    the files). An exposure without a part is done; one whose part records other inputs
+    (``fingerprint.input_changes``) is a ValueError naming it and what changed, unless
+    ``redo_changed``: then it is redone, its new part replacing the old one atomically (the
+    old part stays if the redo fails). A part written without a record (before 2026-12-17)
+    cannot be checked: it is resumed as it is, and a note says so.
+    """
+    todo, changed, unrecorded = [], [], []
+    for i, (name, part, record) in enumerate(units):
+        if not part.exists():
+            todo.append(i)
+            continue
+        recorded = read_inputs_record(part)
+        if recorded is None:
+            unrecorded.append(part)
+            continue
+        what = input_changes(recorded, record())
+        if what:
+            changed.append((f"{name}: {'; '.join(what)} since its part was written", part))
+            todo.append(i)
+    if changed and not redo_changed:
+        if len(changed) == 1:
+            line, part = changed[0]
+            raise ValueError(f"{line}; remove {part} to redo it, or pass --redo-changed")
+        raise ValueError(f"the inputs of {len(changed)} exposures changed since their parts "
+                         f"were written: " + " | ".join(line for line, _ in changed)
+                         + "; remove their parts to redo them, or pass --redo-changed")
+    notes = [f"{line}; redoing it (--redo-changed)" for line, _ in changed]
+    if unrecorded:
+        notes.append(f"{len(unrecorded)} part(s) ({unrecorded[0].name}"
+                     f"{', ...' if len(unrecorded) > 1 else ''}) were written without a record "
+                     f"of their inputs (bsm-ml before 2026-12-17): their inputs cannot be "
+                     f"checked; resuming them as they are (remove them to redo them)")
+    return todo, notes
+
+
 def _prepare(exposure, options: dict, config: dict) -> tuple[object, dict, list[str]]:
     """Background subtraction and the resolved weight width: (exposure, config, notes)."""
     notes = []
@@ -128,9 +170,12 @@ def _prepare(exposure, options: dict, config: dict) -> tuple[object, dict, list[
 
 
 def measure_exposure(exposure, part: Path, boost, boost_model, config, seed,
-                     options) -> tuple[int, list]:
+                     options, inputs: dict | None = None) -> tuple[int, list]:
     """Prepare (background, sigma_w), measure and write one exposure's catalogue to ``part``:
-    (rows, notes). ``options``: sigma_w, background, background_box."""
+    (rows, notes). ``options``: sigma_w, background, background_box. ``inputs``: the record of
+    the exposure's inputs (``bsm_ml.metadetect.fingerprint``), stored in the part's metadata
+    under ``INPUTS_KEY``; hash the files before reading them, so that a file changed in
+    between is redone, not kept under its new hash."""
     exposure, config, notes = _prepare(exposure, options, config)
     if boost_model is not None:
         # A trained model is an input to this stage, made by an earlier run of a later stage.
@@ -138,7 +183,7 @@ def measure_exposure(exposure, part: Path, boost, boost_model, config, seed,
         boost = load(boost_model)
     cat = metadetect_exposure(exposure, boost=boost, config=config,
                               rng=exposure_rng(exposure, seed))
-    write_catalogue(cat, part)
+    write_catalogue(cat, part, metadata=None if inputs is None else {INPUTS_KEY: inputs})
     return len(cat), notes
 
 
@@ -147,9 +192,10 @@ def process_exposure_file(unit) -> tuple[str, int | None, list[str]]:
     so the others go on."""
     path, out_dir, boost, boost_model, config, seed, options = unit
     try:
+        inputs = exposure_file_inputs(path)
         exposure = read_exposure(path)
         n, notes = measure_exposure(exposure, part_path(out_dir, Path(path)), boost,
-                                    boost_model, config, seed, options)
+                                    boost_model, config, seed, options, inputs)
     except ValueError as err:
         # A bad exposure (ExposureError, PSFModelError, MetacalError are ValueErrors): the
         # others go on. Environment failures (OSError: disk full, read-only) stop the run.
@@ -165,9 +211,10 @@ def process_survey_inputs(unit) -> tuple[str, int | None, list[str]]:
 
     inputs, out_dir, boost, boost_model, config, seed, options = unit
     try:
+        record = survey_inputs_record(inputs)
         exposure, notes = read_survey_exposure(inputs)
         n, more = measure_exposure(exposure, part_path(out_dir, Path(exposure.exposure_id)),
-                                   boost, boost_model, config, seed, options)
+                                   boost, boost_model, config, seed, options, record)
     except ValueError as err:
         return inputs.exposure_id, None, [f"{inputs.exposure_id}: {err}"]
     return inputs.exposure_id, n, notes + more
