@@ -5,7 +5,9 @@ It recognises the three resumable outputs:
 - a ``bsm-ml simulate`` directory (it holds ``config_resolved.yaml``): exposures on disk against
   those the resolved config names, and whether ``truth.parquet`` was written;
 - a ``bsm-ml metadetect`` catalogue directory (``part-*.parquet``): parts and rows; with
-  ``--inputs EXPOSURES`` (or the run's manifest) also how many exposures still lack a part;
+  ``--inputs EXPOSURES`` (or the run's manifest) also how many exposures still lack a part,
+  and with ``--check-inputs`` which finished exposures' files changed since their part was
+  written (``bsm_ml.metadetect.fingerprint``; this hashes the files);
 - a ``bsm-ml experiment`` run directory (one sub-directory of ``part-<field>.parquet`` per scan
   point, and reduced tables under ``reduced/NAME/``): fields done per scan point; with the experiment
   (``--experiment YAML``, or the ``experiment.yaml`` the run wrote into the directory) also
@@ -16,7 +18,8 @@ A finished file is one that exists: every writer writes a temporary file whose n
 temporaries, which Parquet readers and the resume logic ignore; they are counted here as
 ``leftover_tmp`` and may be deleted once no run writes into the directory.
 
-Nothing is computed or imported beyond the configs: status is cheap while a run goes on.
+Nothing is computed or imported beyond the configs (except the hashes ``--check-inputs``
+asks for): status is cheap while a run goes on.
 """
 
 from __future__ import annotations
@@ -128,11 +131,14 @@ def simulate_status(directory: Path) -> Progress:
 _MANIFEST_SUFFIXES = (".csv", ".yaml", ".yml")
 
 
-def metadetect_status(directory: Path, inputs=None) -> Progress:
+def metadetect_status(directory: Path, inputs=None, check_inputs: bool = False) -> Progress:
     """Parts of a ``bsm-ml metadetect`` catalogue; with ``inputs`` (exposure files or
     directories, or the manifest, as given to metadetect) also the exposures that still lack a
-    part."""
+    part, and with ``check_inputs`` the finished ones whose input files changed since their
+    part was written (files only: the command line's defaults of a manifest's rows, such as
+    ``--zp-key``, are not known here)."""
     from bsm_ml.metadetect.catalogues import find_exposures, part_path
+    from bsm_ml.metadetect.fingerprint import exposure_file_inputs, survey_inputs_record
 
     parts = _parts(directory)
     prog = Progress("metadetect", directory, len(parts), None, "part", rows=_n_rows(parts),
@@ -140,20 +146,51 @@ def metadetect_status(directory: Path, inputs=None) -> Progress:
     if inputs:
         manifests = [Path(i) for i in inputs if Path(i).suffix.lower() in _MANIFEST_SUFFIXES]
         others = [i for i in inputs if Path(i).suffix.lower() not in _MANIFEST_SUFFIXES]
-        files = find_exposures(others) if others else []
+        # (name, part, record of the inputs now) per exposure.
+        units = [(f.name, part_path(directory, f), lambda f=f: exposure_file_inputs(f))
+                 for f in (find_exposures(others) if others else [])]
         if manifests:
             from bsm_ml.survey import read_manifest
 
             # A manifest row's part is named by its exposure id, not by a file.
-            files += [Path(row.exposure_id) for m in manifests for row in read_manifest(m)]
-        todo = [f for f in files if not part_path(directory, f).exists()]
-        prog.expected, prog.done = len(files), len(files) - len(todo)
+            units += [(row.exposure_id, part_path(directory, Path(row.exposure_id)),
+                       lambda row=row: survey_inputs_record(row))
+                      for m in manifests for row in read_manifest(m)]
+        todo = [name for name, part, _ in units if not part.exists()]
+        prog.expected, prog.done = len(units), len(units) - len(todo)
         if todo:
-            prog.notes.append(f"to do: {_first(f.name for f in todo)}")
+            prog.notes.append(f"to do: {_first(todo)}")
         extra = len(parts) - prog.done
         if extra:
             prog.notes.append(f"{extra} part(s) do not match any input exposure")
+        if check_inputs:
+            prog.notes.extend(_changed_inputs(units))
+    elif check_inputs:
+        raise ValueError("--check-inputs needs --inputs (the exposures or manifest of the run)")
     return prog
+
+
+def _changed_inputs(units) -> list[str]:
+    """Notes on the finished exposures of ``units`` whose files changed since their part was
+    written, and on parts without a record of their inputs."""
+    from bsm_ml.metadetect.fingerprint import input_changes, read_inputs_record
+
+    changed, unrecorded = [], 0
+    for name, part, record in units:
+        if not part.exists():
+            continue
+        recorded = read_inputs_record(part)
+        if recorded is None:
+            unrecorded += 1
+        elif what := input_changes(recorded, record(), files_only=True):
+            changed.append(f"{name} ({'; '.join(what)})")
+    notes = [f"inputs changed since their part was written: {_first(changed)} (a re-run "
+             f"refuses them; --redo-changed redoes them)"] if changed else \
+        ["inputs checked: every finished exposure's files are the ones its part records"]
+    if unrecorded:
+        notes.append(f"{unrecorded} part(s) without a record of their inputs (written before "
+                     f"2026-12-17): not checked")
+    return notes
 
 
 def _find_experiment(directory: Path, experiment, quick):
@@ -212,7 +249,7 @@ def experiment_status(directory: Path, experiment=None, quick: bool = False,
 
 
 def status(directory, *, inputs=None, experiment=None, quick: bool = False,
-           fields_dir=None) -> Progress:
+           fields_dir=None, check_inputs: bool = False) -> Progress:
     """Progress of a run directory of ``bsm-ml simulate``, ``metadetect`` or ``experiment``
     (the kind is recognised from its files; see the module docstring)."""
     directory = Path(directory)
@@ -221,7 +258,7 @@ def status(directory, *, inputs=None, experiment=None, quick: bool = False,
     if (directory / "config_resolved.yaml").exists():
         return simulate_status(directory)
     if _parts(directory) or inputs:
-        return metadetect_status(directory, inputs)
+        return metadetect_status(directory, inputs, check_inputs)
     if experiment is not None or (directory / "experiment.yaml").exists() or any(
             d.is_dir() and _parts(d) for d in directory.iterdir()):
         return experiment_status(directory, experiment, quick, fields_dir)

@@ -267,3 +267,15 @@ def test_parts_without_an_inputs_record_are_resumed_with_a_note(night, tmp_path,
     assert (f"1 part(s) (part-{EIDS[0]}.parquet) were written without a record of their "
             f"inputs") in err and "cannot be checked; resuming them as they are" in err
     assert _snapshot(d) == before
+
+
+def test_status_lists_the_exposures_whose_files_changed(night, tmp_path, capsys):
+    d = _copy(night, tmp_path)
+    _touch_header(d / "survey" / f"{EIDS[0]}_psf.fits")
+    argv = ["status", str(d / "cat"), "--inputs", str(d / "night.csv")]
+    assert main(argv) == 0
+    assert "2 of 2 parts done, complete" in capsys.readouterr().out   # names only: cheap
+    assert main([*argv, "--check-inputs"]) == 0
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "changed" in ln]
+    assert f"{EIDS[0]} (PSF file {EIDS[0]}_psf.fits changed (sha256 " in line
+    assert EIDS[1] not in line

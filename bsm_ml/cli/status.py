@@ -17,6 +17,9 @@ def add_arguments(p) -> None:
     p.add_argument("--inputs", nargs="+", type=Path, default=None,
                    help="metadetect: the exposure files/directories or the --manifest of the "
                         "run, to count the exposures remaining")
+    p.add_argument("--check-inputs", action="store_true",
+                   help="metadetect, with --inputs: hash the finished exposures' input files "
+                        "and list those that changed since their part was written")
     p.add_argument("--experiment", default=None,
                    help="experiment: YAML of the run (default: the experiment.yaml in the "
                         "directory)")
@@ -28,6 +31,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     prog = status(args.directory, inputs=args.inputs, experiment=args.experiment,
-                  quick=args.quick, fields_dir=args.fields_dir)
+                  quick=args.quick, fields_dir=args.fields_dir,
+                  check_inputs=args.check_inputs)
     print("\n".join(prog.lines()), file=sys.stdout)
     return 0

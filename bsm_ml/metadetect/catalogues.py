@@ -117,7 +117,8 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
     of the exposure's inputs now (``fingerprint.exposure_file_inputs``,
     ``survey_inputs_record``; called only for an exposure whose part exists, since it hashes
     the files). An exposure without a part is done; one whose part records other inputs
-    (``fingerprint.input_changes``) is a ValueError naming it and what changed, unless
+    (``fingerprint.input_changes``) is a ValueError naming it and what changed (one line per
+    exposure), unless
     ``redo_changed``: then it is redone, its new part replacing the old one atomically (the
     old part stays if the redo fails). A part written without a record (before 2026-12-17)
     cannot be checked: it is resumed as it is, and a note says so.
@@ -139,9 +140,10 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
         if len(changed) == 1:
             line, part = changed[0]
             raise ValueError(f"{line}; remove {part} to redo it, or pass --redo-changed")
+        # One line per exposure, so that a long list can be read and grepped.
         raise ValueError(f"the inputs of {len(changed)} exposures changed since their parts "
-                         f"were written: " + " | ".join(line for line, _ in changed)
-                         + "; remove their parts to redo them, or pass --redo-changed")
+                         f"were written; remove those parts to redo them, or pass "
+                         f"--redo-changed:" + "".join(f"\n  {line}" for line, _ in changed))
     notes = [f"{line}; redoing it (--redo-changed)" for line, _ in changed]
     if unrecorded:
         notes.append(f"{len(unrecorded)} part(s) ({unrecorded[0].name}"

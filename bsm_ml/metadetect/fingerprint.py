@@ -10,8 +10,8 @@ per-exposure values that enter the measurement besides the files (zero point or 
 pixel-scale overrides, field id). A re-run compares that record with the exposure's inputs now
 (:func:`input_changes`): a part whose exposure changed is not resumed silently.
 
-Hashing costs about 17 CPU-ms per 1000 x 1000 exposure of survey files (science, weight, mask:
-20 MB; SHA-NI at about 1.2 GB/s), under 1% of the 3-6 CPU-s MetaDetection takes on it
+Hashing costs 18 CPU-ms per 1000 x 1000 exposure of survey files (science, weight, mask, PSF:
+20.5 MB; SHA-NI at 1.15 GB per CPU-s), 0.3% of its MetaDetection in the same run
 (benchmarks/README.md, "Inputs of a part"); so the bytes are always hashed, never trusted to
 a file's size and modification time.
 """
