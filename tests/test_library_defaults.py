@@ -115,3 +115,36 @@ def test_infinite_weight_width_is_an_error_not_a_traceback():
     for option in ("inf", "nan", "-1"):
         with pytest.raises(ValueError, match="--sigma-w must be a positive finite number"):
             resolve_sigma_w(_exposure(), option, None)
+
+
+def _stars(psf_pixel_scale):
+    """9 bright point sources (the PSF itself) on unit noise, with a PSF model of the given
+    pixel scale (the true one is SCALE / OVERSAMPLING)."""
+    rng = np.random.default_rng(7)
+    n = 120
+    img = rng.normal(0.0, 1.0, (n, n))
+    y, x = np.mgrid[0:n, 0:n]
+    for cx in (25, 60, 95):
+        for cy in (25, 60, 95):
+            img += 300.0 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * PSF_SIGMA_PIX**2))
+    return Exposure(image=img, psf_image=_psf(), psf_pixel_scale=psf_pixel_scale,
+                    pixel_scale=SCALE, variance=1.0, zero_point=30.0,
+                    meta={"exposure_id": "obs", "sigma_w_arcsec": 0.25})
+
+
+def test_psf_model_larger_than_the_stars_is_warned_about():
+    """Stars measured against their own PSF (T_ratio ~ 1): no warning. Against a PSF model
+    whose pixel scale is twice the true one (twice as wide, as from a wrong PSF_SAMP) every
+    star is smaller than the model, which nothing on the sky is: the run warns."""
+    import warnings
+
+    from bsm_ml.catalog import t_ratio
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cat = run(_stars(SCALE / OVERSAMPLING), rng=np.random.default_rng(0))
+    good = cat[(cat["mcal_type"] == "noshear") & (cat["flags"] == 0)]
+    assert len(good) == 9 and np.all(np.abs(t_ratio(good) - 1) < 0.05)
+    with pytest.warns(UserWarning, match=r"obs: \d+ of the \d+ unflagged detections with snr_w "
+                      r">= 20 are smaller than the PSF model \(median T_ratio 0\.\d+"):
+        run(_stars(2 * SCALE / OVERSAMPLING), rng=np.random.default_rng(0))

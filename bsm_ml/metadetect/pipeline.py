@@ -34,9 +34,12 @@ from bsm_ml.catalog import (
     FLAGS,
     MCAL_TYPES,
     SKY_COLUMNS,
+    STAR_SIZE_FLOOR,
     TRUTH_COLUMNS,
     chi_out_of_range,
     empty_catalogue,
+    t_ratio,
+    t_ratio_err,
 )
 from bsm_ml.exposure import SKY_LEVEL_WARN_SIGMA, Exposure, ExposureError, psf_fwhm_arcsec
 from bsm_ml.measure import correct, measure_psf, measure_stamp_arrays
@@ -52,7 +55,8 @@ __all__ = ["MetadetectConfig", "run", "cells", "object_cells", "cell_layout", "e
            "check_weight_width", "flag_radius_pix", "WEIGHT_WIDTH_MIN_PIX",
            "WEIGHT_WIDTH_MIN_PSF_FWHM", "weight_width", "SIGMA_W_AUTO_FACTOR",
            "SIGMA_W_AUTO_RULE", "check_sky_level", "check_noise_level",
-           "NOISE_RATIO_WARN"]
+           "NOISE_RATIO_WARN", "check_psf_size", "PSF_CHECK_SNR_MIN", "PSF_CHECK_MIN_ROWS",
+           "PSF_CHECK_N_SIGMA"]
 
 #: Messages of the rules :func:`run` applies (the weight width's ``auto`` rule), at INFO
 #: level: the command prints its own notes; a library user enables this logger to see them.
@@ -795,6 +799,41 @@ def check_noise_level(exposure: Exposure) -> None:
                       UserWarning, stacklevel=3)
 
 
+#: The PSF-size check of an observed exposure (:func:`check_psf_size`): detections of
+#: snr_w >= PSF_CHECK_SNR_MIN, at least PSF_CHECK_MIN_ROWS of them, and "smaller than the PSF"
+#: meaning T_ratio < 1 - STAR_SIZE_FLOOR - PSF_CHECK_N_SIGMA sigma(T_ratio) (the star cut's 5%
+#: PSF-size tolerance and a 5-sigma noise tail; docs/method.md 5.8). Fixed from the statistic,
+#: not tuned on data.
+PSF_CHECK_SNR_MIN = 20.0
+PSF_CHECK_MIN_ROWS = 5
+PSF_CHECK_N_SIGMA = 5.0
+
+
+def check_psf_size(cat: pd.DataFrame, exposure: Exposure) -> None:
+    """Warn when most bright detections of an observed exposure (no truth) are smaller than
+    its PSF model. Nothing on the sky is smaller than the PSF (a star has T_ratio = 1), so that
+    model is too large: its size, or its pixel scale (e.g. a PSFEx PSF_SAMP or a PSF image's
+    PIXSCALE off by a factor). Cosmic rays and hot pixels are smaller too, hence "most"; a PSF
+    model too small is not caught (galaxies are larger than the PSF anyway). Uses the unflagged
+    noshear rows of snr_w >= PSF_CHECK_SNR_MIN (module constants)."""
+    if exposure.truth is not None or not len(cat):
+        return      # a simulation: its PSF is the one its images were drawn with
+    rows = cat[(cat["mcal_type"] == "noshear") & (cat["flags"] == 0)
+               & (cat["snr_w"] >= PSF_CHECK_SNR_MIN)]
+    if len(rows) < PSF_CHECK_MIN_ROWS:
+        return
+    ratio = t_ratio(rows)
+    with np.errstate(invalid="ignore"):
+        smaller = ratio < 1.0 - STAR_SIZE_FLOOR - PSF_CHECK_N_SIGMA * t_ratio_err(rows)
+    if smaller.sum() > len(rows) / 2:
+        warnings.warn(f"{exposure.exposure_id or 'exposure'}: {int(smaller.sum())} of the "
+                      f"{len(rows)} unflagged detections with snr_w >= {PSF_CHECK_SNR_MIN:g} are "
+                      f"smaller than the PSF model (median T_ratio {np.nanmedian(ratio):.3g}; a "
+                      f"star has 1): the PSF model is too large; check its size and its pixel "
+                      f"scale (PSFEx PSF_SAMP, the PSF image's PIXSCALE)", UserWarning,
+                      stacklevel=3)
+
+
 def check_weight_width(sigma_w_arcsec: float, exposure: Exposure) -> None:
     """ExposureError unless the weight width is plausible for the exposure's pixels and PSF
     (``WEIGHT_WIDTH_MIN_PIX``, ``WEIGHT_WIDTH_MIN_PSF_FWHM``) and the PSF stamp reaches
@@ -977,6 +1016,7 @@ def run(exposure: Exposure, *, boost=1.0, config=None, rng=None) -> pd.DataFrame
     cat["mask_flag_radius_pix"] = radius
     for name, values in _sky_columns(cat, exposure.wcs).items():
         cat[name] = values
+    check_psf_size(cat, exposure)
     template = empty_catalogue()
     for name in template.columns:
         if name not in cat.columns:
