@@ -173,16 +173,19 @@ def metadetect_status(directory: Path, inputs=None, check_inputs: bool = False) 
 def _changed_inputs(units) -> list[str]:
     """Notes on the finished exposures of ``units`` whose files changed since their part was
     written, and on parts without a record of their inputs."""
-    from bsm_ml.metadetect.fingerprint import input_changes, read_inputs_record
+    from bsm_ml.metadetect.fingerprint import input_changes, missing_files, read_inputs_record
 
-    changed, unrecorded = [], 0
+    changed, unrecorded, gone = [], 0, 0
     for name, part, record in units:
         if not part.exists():
             continue
         recorded = read_inputs_record(part)
         if recorded is None:
             unrecorded += 1
-        elif what := input_changes(recorded, record(), files_only=True):
+            continue
+        current = record()
+        gone += bool(missing_files(current))
+        if what := input_changes(recorded, current, files_only=True):
             changed.append(f"{name} ({'; '.join(what)})")
     notes = [f"inputs changed since their part was written: {_first(changed)} (a re-run "
              f"refuses them; --redo-changed redoes them)"] if changed else \
@@ -190,6 +193,9 @@ def _changed_inputs(units) -> list[str]:
     if unrecorded:
         notes.append(f"{unrecorded} part(s) without a record of their inputs (written before "
                      f"2026-12-17): not checked")
+    if gone:
+        notes.append(f"{gone} finished exposure(s) with input files that no longer exist: "
+                     f"those files not checked")
     return notes
 
 

@@ -279,3 +279,24 @@ def test_status_lists_the_exposures_whose_files_changed(night, tmp_path, capsys)
     (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "changed" in ln]
     assert f"{EIDS[0]} (PSF file {EIDS[0]}_psf.fits changed (sha256 " in line
     assert EIDS[1] not in line
+
+
+def test_a_finished_exposure_whose_files_are_gone_is_resumed_with_a_note(night, tmp_path,
+                                                                         capsys):
+    """Inputs archived or deleted after processing: nothing to mix with, so the part is kept
+    (a note says it cannot be checked); its row's values are still compared."""
+    d = _copy(night, tmp_path)
+    before = _snapshot(d)
+    (d / "survey" / f"{EIDS[0]}_wht.fits").unlink()
+    capsys.readouterr()
+    assert _run_night(d) == 0
+    err = capsys.readouterr().err
+    assert f"{EIDS[0]}: {d.resolve() / 'survey' / EIDS[0]}_wht.fits no longer exist(s)" in err
+    assert "cannot be checked against them; resuming it as it is" in err
+    assert _snapshot(d) == before
+    (d / "night.csv").write_text(_night_csv([29.0, 29.0]))
+    assert _run_night(d) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert "the inputs of 2 exposures changed" in lines[0]
+    assert [ln.strip() for ln in lines[1:]] == [
+        f"{e}: zero_point 30.0 -> 29.0 since its part was written" for e in EIDS]

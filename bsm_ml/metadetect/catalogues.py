@@ -25,6 +25,7 @@ from bsm_ml.metadetect.fingerprint import (
     exposure_file_inputs,
     file_sha256,
     input_changes,
+    missing_files,
     read_inputs_record,
     survey_inputs_record,
 )
@@ -121,9 +122,11 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
     exposure), unless
     ``redo_changed``: then it is redone, its new part replacing the old one atomically (the
     old part stays if the redo fails). A part written without a record (before 2026-12-17)
-    cannot be checked: it is resumed as it is, and a note says so.
+    cannot be checked, nor one whose input files no longer exist (archived or deleted after
+    processing; the values and the remaining files are still compared): it is resumed as it
+    is, and a note says so.
     """
-    todo, changed, unrecorded = [], [], []
+    todo, changed, unrecorded, gone = [], [], [], []
     for i, (name, part, record) in enumerate(units):
         if not part.exists():
             todo.append(i)
@@ -132,10 +135,14 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
         if recorded is None:
             unrecorded.append(part)
             continue
-        what = input_changes(recorded, record())
+        current = record()
+        what = input_changes(recorded, current)
         if what:
             changed.append((f"{name}: {'; '.join(what)} since its part was written", part))
             todo.append(i)
+        elif missing_files(current):
+            gone.append(f"{name}: {', '.join(missing_files(current))} no longer exist(s), so "
+                        f"its part cannot be checked against them; resuming it as it is")
     if changed and not redo_changed:
         if len(changed) == 1:
             line, part = changed[0]
@@ -145,6 +152,7 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
                          f"were written; remove those parts to redo them, or pass "
                          f"--redo-changed:" + "".join(f"\n  {line}" for line, _ in changed))
     notes = [f"{line}; redoing it (--redo-changed)" for line, _ in changed]
+    notes += gone
     if unrecorded:
         notes.append(f"{len(unrecorded)} part(s) ({unrecorded[0].name}"
                      f"{', ...' if len(unrecorded) > 1 else ''}) were written without a record "

@@ -23,7 +23,7 @@ import json
 from pathlib import Path
 
 __all__ = ["INPUTS_KEY", "INPUTS_SCHEMA", "file_sha256", "file_record", "exposure_file_inputs",
-           "survey_inputs_record", "read_inputs_record", "input_changes"]
+           "survey_inputs_record", "read_inputs_record", "input_changes", "missing_files"]
 
 #: Key of the record in a part's Parquet key-value metadata (docs/formats.md 2).
 INPUTS_KEY = "bsm_ml.inputs"
@@ -103,6 +103,11 @@ def read_inputs_record(part) -> dict | None:
     return record
 
 
+def missing_files(current: dict) -> list[str]:
+    """The paths of a record's files that did not exist when it was made."""
+    return [rec["path"] for rec in current.get("files", {}).values() if rec["sha256"] is None]
+
+
 def _short(sha) -> str:
     return "none" if sha is None else sha[:12]
 
@@ -112,7 +117,8 @@ def input_changes(recorded: dict, current: dict, files_only: bool = False) -> li
     one phrase each (empty: the same inputs).
 
     A file is the same if its HDU, size and bytes are: a data tree moved to another path with
-    the same bytes is the same data. ``files_only``: compare the files, not the values (for a
+    the same bytes is the same data. A file that no longer exists is not compared
+    (:func:`missing_files`): there is no other version of it to mix with. ``files_only``: compare the files, not the values (for a
     caller that does not know the command-line defaults of a manifest's rows).
     """
     out = []
@@ -125,7 +131,7 @@ def input_changes(recorded: dict, current: dict, files_only: bool = False) -> li
         elif a is None:
             out.append(f"{name} {Path(b['path']).name} is given now (it was not)")
         elif b["sha256"] is None:
-            out.append(f"{name} {b['path']} no longer exists")
+            continue    # gone: nothing to compare with (missing_files)
         elif a.get("hdu") != b["hdu"]:
             out.append(f"{name} {Path(b['path']).name}: HDU {a.get('hdu')} -> {b['hdu']}")
         elif (a.get("size"), a.get("sha256")) != (b["size"], b["sha256"]):
