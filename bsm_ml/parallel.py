@@ -116,12 +116,16 @@ def map_units(func: Callable, units: Iterable, *, jobs: int = 1, backend: str = 
         # The workers are forked while the units are submitted. A signal landing during a fork
         # runs its handler inside the fork's at-fork hooks, whose exceptions Python ignores, so
         # a Ctrl-C there was lost and the run went on. Held over the submissions, it is
-        # delivered (and raised here) once they are done.
+        # delivered (and raised here) once they are done. Blocking it in this thread is not
+        # enough: another thread (OpenBLAS's, started at import) takes the signal and Python
+        # still runs the handler here, so the handlers only record it meanwhile.
         held = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_DURING_SPAWN)
+        saved = _record_signals()
         try:
             futures = {pool.submit(func, unit): i for i, unit in enumerate(units)}
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
+            _release_signals(saved)
         if ordered:
             for fut, i in futures.items():
                 yield i, fut.result()
@@ -158,22 +162,30 @@ def _start_local_cluster(jobs):
     start = functools.partial(LocalCluster, n_workers=jobs, threads_per_worker=1,
                               processes=True, dashboard_address=None,
                               silence_logs=logging.CRITICAL, preload=["bsm_ml.parallel"])
-    if threading.current_thread() is not threading.main_thread():
-        return start(), None     # signal handlers belong to the main thread
-    received = []
-    handlers = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    saved = _record_signals()
     try:
         cluster = start()
     except BaseException:
-        _release_signals((handlers, received))
+        _release_signals(saved)
         raise
-    return cluster, (handlers, received)
+    return cluster, saved
+
+
+def _record_signals():
+    """Replace the SIGINT and SIGTERM handlers by ones that only record the signal; returns
+    what to pass to ``_release_signals`` (None outside the main thread, to which signal
+    handlers belong)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    received = []
+    handlers = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    return handlers, received
 
 
 def _release_signals(saved) -> None:
-    """Restore the handlers ``_start_local_cluster`` replaced, then deliver to them what it
-    recorded (so a Ctrl-C during the start is a KeyboardInterrupt here)."""
+    """Restore the handlers ``_record_signals`` replaced, then deliver to them what was
+    recorded (so a Ctrl-C meanwhile is a KeyboardInterrupt here)."""
     if saved is None:
         return
     handlers, received = saved

@@ -73,3 +73,38 @@ def test_simulate_on_dask_writes_the_same_files_as_one_process(tmp_path):
     for name in names:
         one, dask = (tmp_path / "one" / name).read_bytes(), (tmp_path / "dask" / name).read_bytes()
         assert one == dask, name
+
+
+def test_ctrl_c_while_units_are_submitted_is_raised_after_the_submissions(monkeypatch):
+    """The workers are forked during the submissions, where a KeyboardInterrupt raised in a
+    fork's at-fork hooks is lost. Blocking SIGINT in the main thread does not hold it: any
+    other thread without the block (OpenBLAS's, started at import) takes it and Python runs
+    the handler in the main thread all the same (here: a Python thread, signalled directly).
+    It must be raised once every unit is submitted, not inside a submission."""
+    import concurrent.futures as cf
+    import signal
+    import threading
+    import time
+
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)    # SIGINT not blocked there
+    other.start()
+    submitted = []
+    real_submit = cf.ProcessPoolExecutor.submit
+
+    def submit(self, fn, *args, **kwargs):
+        if not submitted:
+            signal.pthread_kill(other.ident, signal.SIGINT)
+            time.sleep(0.2)            # the main thread runs the Python handler meanwhile
+        submitted.append(args)
+        return real_submit(self, fn, *args, **kwargs)
+
+    monkeypatch.setattr(cf.ProcessPoolExecutor, "submit", submit)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            list(map_units(_draw, range(3), jobs=2))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        stop.set()
+    assert len(submitted) == 3
