@@ -119,12 +119,11 @@ def resume_plan(units, redo_changed: bool = False) -> tuple[list[int], list[str]
     ``survey_inputs_record``; called only for an exposure whose part exists, since it hashes
     the files). An exposure without a part is done; one whose part records other inputs
     (``fingerprint.input_changes``) is a ValueError naming it and what changed (one line per
-    exposure), unless
-    ``redo_changed``: then it is redone, its new part replacing the old one atomically (the
-    old part stays if the redo fails). A part written without a record (before 2026-12-17)
-    cannot be checked, nor one whose input files no longer exist (archived or deleted after
-    processing; the values and the remaining files are still compared): it is resumed as it
-    is, and a note says so.
+    exposure), unless ``redo_changed``: then it is redone, its new part replacing the old one
+    atomically (the old part stays if the redo fails). A part written without a record
+    (before 2026-12-17) cannot be checked, nor one whose input files no longer exist (archived
+    or deleted after processing; the values and the remaining files are still compared): it
+    is resumed as it is, and a note says so.
     """
     todo, changed, unrecorded, gone = [], [], [], []
     for i, (name, part, record) in enumerate(units):
