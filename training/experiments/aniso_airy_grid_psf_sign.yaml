@@ -10,7 +10,7 @@ sim:
   shear: 0.01
   shear_angle_deg: [0.0, 45.0]
   variants: [shear_sign, rotation, psf_sign]
-  n_fields: 3400             # sigma_m ~ 1e-3 with the ramped cuts (docs/results.md 17); a field's seed is independent of n_fields
+  n_fields: 5500             # sigma_m ~ 1e-3 with the ramped cuts (docs/results.md 17, 18); a field's seed is independent of n_fields
   seed: 31                   # not 21: new fields, independent of those of euclid_grid_eps_sw02
 quick:
   n_fields: 2
